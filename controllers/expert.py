@@ -1,0 +1,506 @@
+"""Fuel-optimal landing expert: Drake MathematicalProgram + IPOPT, free final time.
+
+Transcription (documented choice): trapezoidal direct collocation on N nodes with a
+uniform step h = t_f / (N - 1), h a decision variable (free final time). The defect
+constraints are built from the lander's own Drake system converted with
+``ToSymbolic()`` and evaluated on the decision variables, so the OCP has no second copy
+of the equations. The running cost sqrt(u.u + eps) is integrated with the same
+trapezoid rule. Controls are piecewise linear between nodes (first-order hold), which
+is the interpolation to replay them with.
+
+A good initial guess is the lever on speed (Drake's IPOPT runs a limited-memory
+Hessian, so iterations are expensive): for a fixed t_f the point-mass problem is a
+convex SOCP (sqrt(u.u + eps) = ||[u; sqrt(eps)]||), solved by Clarabel in
+milliseconds; a short search over t_f gives the global optimum of the fixed-t_f
+problems, from which IPOPT polishes t_f and the rest. For the rigid body the same
+SOCP on the planar point mass, with the tilt limit as a linear cone on the thrust
+direction, gives the translational guess, and the attitude follows the thrust.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import tempfile
+import time
+from typing import Optional
+
+import numpy as np
+import pydrake.symbolic as sym
+from pydrake.math import eq
+from pydrake.solvers import (
+    ClarabelSolver,
+    IpoptSolver,
+    MathematicalProgram,
+    SolverOptions,
+)
+
+from landers.spec import LanderSpec, get_spec
+from landers.systems import make_lander
+
+
+@dataclasses.dataclass
+class ExpertSettings:
+    """Settings of the fuel-optimal OCP and its solver."""
+
+    nodes: int = 100
+    """Collocation nodes N (>= 5)."""
+    smoothing: float = 0.1
+    """eps in the running cost sqrt(u.u + eps) [N^2]; the authors' 0.1."""
+    t_final_min: float = 0.5
+    """Lower bound on the free final time [s]."""
+    t_final_max: float = 40.0
+    """Upper bound on the free final time [s]."""
+    tolerance: float = 1e-8
+    """IPOPT tol and constr_viol_tol (IPOPT's default tol; Drake's default is 1.05e-10)."""
+    max_iterations: int = 3000
+    """IPOPT max_iter per attempt."""
+    attempts: int = 4
+    """Initial guesses tried before a problem is recorded as failed."""
+    defect_tolerance: float = 1e-5
+    """Validation: max |collocation defect| allowed [state units]."""
+    bound_tolerance: float = 1e-6
+    """Validation: max control-bound / tilt violation allowed [N, rad]."""
+    terminal_tolerance: float = 1e-6
+    """Validation: max |x(t_f) - 0| allowed [state units]."""
+    t_final_grid: int = 7
+    """Fixed-t_f SOCP evaluations in the coarse initial-guess search (0 disables)."""
+
+    def validate(self) -> None:
+        def bad(field, why):
+            raise ValueError(f"ExpertSettings.{field} {why}")
+
+        if int(self.nodes) != self.nodes or self.nodes < 5:
+            bad("nodes", f"must be an integer >= 5, got {self.nodes}")
+        if not (self.smoothing > 0 and math.isfinite(self.smoothing)):
+            bad("smoothing", f"must be a finite eps > 0 N^2, got {self.smoothing}")
+        if not (0 < self.t_final_min < self.t_final_max and math.isfinite(self.t_final_max)):
+            bad("t_final_min/t_final_max", f"need 0 < min < max, got {self.t_final_min}, {self.t_final_max}")
+        if not self.tolerance > 0:
+            bad("tolerance", "must be > 0")
+        if self.attempts < 1:
+            bad("attempts", "must be >= 1")
+
+
+@dataclasses.dataclass
+class ExpertSolution:
+    """Result of one expert solve (a value: nothing is printed)."""
+
+    lander: str
+    x0: np.ndarray
+    success: bool
+    reason: str
+    cost: float
+    t_final: float
+    times: np.ndarray  # [N] s
+    states: np.ndarray  # [N, 6]
+    controls: np.ndarray  # [N, n_u]
+    iterations: int  # IPOPT iterations of the accepted (or last) attempt
+    total_iterations: int  # over all attempts
+    attempts: int
+    solve_seconds: float  # wall time of the whole solve, guesses included
+    max_defect: float
+    max_bound_violation: float
+    terminal_error: float
+    guess: str
+
+    def to_json(self) -> dict:
+        return {
+            "lander": self.lander,
+            "x0": self.x0.tolist(),
+            "success": bool(self.success),
+            "reason": self.reason,
+            "cost": float(self.cost),
+            "t_final": float(self.t_final),
+            "times": self.times.tolist(),
+            "states": self.states.tolist(),
+            "controls": self.controls.tolist(),
+            "iterations": int(self.iterations),
+            "total_iterations": int(self.total_iterations),
+            "attempts": int(self.attempts),
+            "solve_seconds": float(self.solve_seconds),
+            "max_defect": float(self.max_defect),
+            "max_bound_violation": float(self.max_bound_violation),
+            "terminal_error": float(self.terminal_error),
+            "guess": self.guess,
+        }
+
+
+def trapezoid_weights(nodes: int) -> np.ndarray:
+    w = np.ones(nodes)
+    w[0] = w[-1] = 0.5
+    return w
+
+
+def numeric_derivatives(spec: LanderSpec, states: np.ndarray, controls: np.ndarray) -> np.ndarray:
+    """f at each node, vectorised, from the same dynamics function as the Drake system."""
+    cols = spec.derivatives(list(states.T), list(controls.T), spec.parameters, np)
+    return np.stack([np.broadcast_to(np.asarray(c, float), states.shape[:1]) for c in cols], 1)
+
+
+def trajectory_cost(spec: LanderSpec, times: np.ndarray, controls: np.ndarray, eps: float) -> float:
+    c = np.sqrt(np.sum(controls**2, axis=1) + eps)
+    return float(np.trapezoid(c, times))
+
+
+def validate_solution(spec, states, controls, h, settings) -> tuple[float, float, float]:
+    """(max defect, max bound violation, terminal error) of a trapezoid solution."""
+    f = numeric_derivatives(spec, states, controls)
+    defects = states[1:] - states[:-1] - 0.5 * h * (f[1:] + f[:-1])
+    max_defect = float(np.max(np.abs(defects)))
+    viol = max(
+        float(np.max(spec.control_lower - controls)),
+        float(np.max(controls - spec.control_upper)),
+        0.0,
+    )
+    if spec.tilt_index is not None:
+        viol = max(viol, float(np.max(np.abs(states[:, spec.tilt_index]) - spec.tilt_limit)))
+    terminal = float(np.max(np.abs(states[-1] - spec.equilibrium)))
+    return max_defect, viol, terminal
+
+
+# ----------------------------------------------------------------------------- guesses
+class FixedTimeSocp:
+    """Fuel-optimal landing of a linear model x_dot = A x + B u + c at a fixed t_f (SOCP).
+
+    Same trapezoid transcription and cost as the OCP; sqrt(u.u + eps) is the Lorentz
+    cone ||[u; sqrt(eps)]|| <= s. Built once per initial state; ``cost(t_f)`` only
+    updates the coefficients that depend on the step h, then calls Clarabel.
+
+    Args:
+        A, B, c: the linear model (n x n, n x m, n).
+        x0: initial state (n); the target is x = 0.
+        nodes, eps: as in ExpertSettings.
+        u_lower, u_upper: per-axis thrust bounds [N] (or None).
+        norm_max: bound on ||u|| [N] (or None).
+        cone: (lateral index, vertical index, tan(max tilt)) for |u_lat| <= tan * u_vert.
+    """
+
+    def __init__(self, A, B, c, x0, nodes, eps, u_lower=None, u_upper=None, norm_max=None, cone=None):
+        n, m = B.shape
+        self.A, self.B, self.c, self.nodes, self.n, self.m = A, B, c, nodes, n, m
+        prog = self.prog = MathematicalProgram()
+        self.X = prog.NewContinuousVariables(nodes, n, "x")
+        self.U = prog.NewContinuousVariables(nodes, m, "u")
+        s = prog.NewContinuousVariables(nodes, "s")
+        prog.AddBoundingBoxConstraint(x0, x0, self.X[0])
+        prog.AddBoundingBoxConstraint(np.zeros(n), np.zeros(n), self.X[-1])
+        self._dyn = []
+        for k in range(nodes - 1):
+            v = np.concatenate([self.X[k], self.X[k + 1], self.U[k], self.U[k + 1]])
+            A_eq, b_eq = self._defect_matrix(1.0)
+            self._dyn.append(prog.AddLinearEqualityConstraint(A_eq, b_eq, v))
+        self._cost = prog.AddLinearCost(trapezoid_weights(nodes), 0.0, s)
+        se = math.sqrt(eps)
+        Acone = np.zeros((m + 2, m + 1))
+        Acone[0, 0] = 1.0
+        Acone[1:m + 1, 1:] = np.eye(m)
+        bcone = np.zeros(m + 2)
+        bcone[-1] = se
+        for k in range(nodes):
+            prog.AddLorentzConeConstraint(Acone, bcone, np.concatenate([[s[k]], self.U[k]]))
+            if norm_max is not None:
+                An = np.zeros((m + 1, m))
+                An[1:] = np.eye(m)
+                bn = np.zeros(m + 1)
+                bn[0] = norm_max
+                prog.AddLorentzConeConstraint(An, bn, self.U[k])
+            if cone is not None:
+                i_lat, i_vert, tan = cone
+                row = np.zeros((2, m))
+                row[0, i_lat], row[0, i_vert] = 1.0, -tan
+                row[1, i_lat], row[1, i_vert] = -1.0, -tan
+                prog.AddLinearConstraint(row, -np.inf * np.ones(2), np.zeros(2), self.U[k])
+        if u_lower is not None:
+            prog.AddBoundingBoxConstraint(np.tile(u_lower, nodes), np.tile(u_upper, nodes), self.U.flatten())
+        self.solver = ClarabelSolver()
+        self.evaluations = 0
+
+    def _defect_matrix(self, h):
+        n, I = self.n, np.eye(self.n)
+        A_eq = np.hstack([-(I + 0.5 * h * self.A), I - 0.5 * h * self.A, -0.5 * h * self.B, -0.5 * h * self.B])
+        return A_eq, h * self.c
+
+    def solve(self, t_final):
+        """(cost, X, U) at this t_final [s], or (inf, None, None) if infeasible."""
+        h = t_final / (self.nodes - 1)
+        A_eq, b_eq = self._defect_matrix(h)
+        for b in self._dyn:
+            b.evaluator().UpdateCoefficients(A_eq, b_eq)
+        self._cost.evaluator().UpdateCoefficients(h * trapezoid_weights(self.nodes), 0.0)
+        self.evaluations += 1
+        result = self.solver.Solve(self.prog)
+        if not result.is_success():
+            return np.inf, None, None
+        return float(result.get_optimal_cost()), result.GetSolution(self.X), result.GetSolution(self.U)
+
+    def best_final_time(self, t_min, t_max, grid=7, xtol=0.01):
+        """Minimises the fixed-t_f optimum over t_f: a log grid, then Brent in log t_f.
+
+        Returns (cost, t_final, X, U), or None when no grid point is feasible.
+        """
+        from scipy.optimize import minimize_scalar
+
+        ts = np.geomspace(t_min, t_max, grid)
+        costs = [self.solve(t)[0] for t in ts]
+        i = int(np.argmin(costs))
+        if not np.isfinite(costs[i]):
+            return None
+        lo = math.log(ts[max(i - 1, 0)])
+        hi = math.log(ts[min(i + 1, grid - 1)])
+        res = minimize_scalar(
+            lambda z: min(self.solve(math.exp(z))[0], 1e12), bounds=(lo, hi), method="bounded",
+            options={"xatol": xtol},
+        )
+        t_best = math.exp(res.x) if res.fun < costs[i] else ts[i]
+        cost, X, U = self.solve(t_best)
+        return cost, t_best, X, U
+
+
+def _affine_model(expert):
+    """x_dot = A x + B u + c, read exactly off the lander system's symbolic derivatives.
+
+    Raises ValueError when the dynamics are not affine (the rigid body)."""
+    variables = np.concatenate([expert._xs, expert._us])
+    for fi in expert._f:
+        if not fi.is_polynomial() or sym.Polynomial(fi, sym.Variables(variables)).TotalDegree() > 1:
+            raise ValueError("dynamics are not affine")
+    M, c = sym.DecomposeAffineExpressions(expert._f, variables)
+    n = len(expert._xs)
+    return M[:, :n], M[:, n:], c
+
+
+def _socp_guess(expert, x0):
+    spec, s = expert.spec, expert.settings
+    t_min, t_max = max(s.t_final_min, 0.5), min(s.t_final_max, 40.0)
+    if spec.name == "point-mass":
+        A, B, c = _affine_model(expert)
+        socp = FixedTimeSocp(A, B, c, x0, s.nodes, s.smoothing, spec.control_lower, spec.control_upper)
+        best = socp.best_final_time(t_min, t_max, grid=s.t_final_grid)
+        if best is None:
+            return None
+        _, tf, X, U = best
+        return tf, X, U
+    # Rigid body: a planar point mass [x, y, vx, vy] with thrust vector T = (T_x, T_y);
+    # 10 % of axial thrust and 20 % of tilt are left in reserve for attitude control.
+    p = spec.parameters
+    A = np.zeros((4, 4))
+    A[0, 2] = A[1, 3] = 1.0
+    B = np.zeros((4, 2))
+    B[2, 0] = B[3, 1] = 1.0 / p.mass
+    c = np.array([0.0, 0.0, 0.0, -p.gravity])
+    z0 = x0[[0, 1, 3, 4]]
+    socp = FixedTimeSocp(A, B, c, z0, s.nodes, s.smoothing, norm_max=0.9 * spec.control_upper[0],
+                         cone=(0, 1, math.tan(0.8 * spec.tilt_limit)))
+    best = socp.best_final_time(t_min, t_max, grid=s.t_final_grid)
+    if best is None:
+        return None
+    _, tf, Z, T = best
+    n = s.nodes
+    t = np.linspace(0.0, tf, n)
+    # Attitude along the thrust (body axis y_b = [-sin phi, cos phi] for u1).
+    phi = np.arctan2(-T[:, 0], np.maximum(T[:, 1], 1e-6))
+    phi[0], phi[-1] = x0[2], 0.0
+    omega = np.gradient(phi, t)
+    omega[0], omega[-1] = x0[5], 0.0
+    X = np.column_stack([Z[:, 0], Z[:, 1], phi, Z[:, 2], Z[:, 3], omega])
+    u1 = np.clip(np.linalg.norm(T, axis=1), spec.control_lower[0], spec.control_upper[0])
+    u2 = np.clip(p.inertia / p.moment_arm * np.gradient(omega, t), spec.control_lower[1], spec.control_upper[1])
+    return tf, X, np.column_stack([u1, u2])
+
+
+def _linear_guess(spec, x0, tf, nodes):
+    s = np.linspace(0, 1, nodes)[:, None]
+    X = (1 - s) * x0[None, :] + s * spec.equilibrium[None, :]
+    U = np.tile(spec.hover_thrust, (nodes, 1))
+    return tf, X, U
+
+
+# ----------------------------------------------------------------------------- OCP
+class FuelOptimalExpert:
+    """Builds and solves the free-final-time fuel-optimal landing OCP for one lander.
+
+    The symbolic dynamics are taken once from the lander system (``ToSymbolic()``) and
+    reused for every solve.
+    """
+
+    def __init__(self, lander: str, settings: Optional[ExpertSettings] = None, parameters=None):
+        self.settings = settings or ExpertSettings()
+        self.settings.validate()
+        self.spec = get_spec(lander, parameters)
+        self.system = make_lander(self.spec.name, self.spec.parameters)
+        symbolic = self.system.ToSymbolic()
+        context = symbolic.CreateDefaultContext()
+        self._xs = np.array([sym.Variable(f"x{i}") for i in range(self.spec.num_states)])
+        self._us = np.array([sym.Variable(f"u{i}") for i in range(self.spec.num_controls)])
+        context.SetContinuousState(self._xs)
+        symbolic.get_input_port(0).FixValue(context, self._us)
+        self._f = symbolic.EvalTimeDerivatives(context).CopyToVector()
+
+    def _f_at(self, x_vars, u_vars):
+        env = {v: e for v, e in zip(self._xs, x_vars)}
+        env.update({v: e for v, e in zip(self._us, u_vars)})
+        return np.array([fi.Substitute(env) for fi in self._f])
+
+    def _build(self, x0):
+        s, spec, n = self.settings, self.spec, self.settings.nodes
+        prog = MathematicalProgram()
+        X = prog.NewContinuousVariables(n, spec.num_states, "x")
+        U = prog.NewContinuousVariables(n, spec.num_controls, "u")
+        # One step variable per interval, chained equal. A single shared h would be a
+        # dense column in the KKT matrix; SPRAL's ordering then fills the factor
+        # completely (measured: 0.4 s per factorization at N = 100 versus ~1 ms).
+        H = prog.NewContinuousVariables(n - 1, "h")
+        prog.AddBoundingBoxConstraint(
+            s.t_final_min / (n - 1) * np.ones(n - 1), s.t_final_max / (n - 1) * np.ones(n - 1), H
+        )
+        for k in range(n - 2):
+            prog.AddLinearEqualityConstraint(np.array([[1.0, -1.0]]), np.zeros(1), H[k:k + 2])
+        prog.AddBoundingBoxConstraint(x0, x0, X[0])
+        prog.AddBoundingBoxConstraint(spec.equilibrium, spec.equilibrium, X[-1])
+        prog.AddBoundingBoxConstraint(
+            np.tile(spec.control_lower, n), np.tile(spec.control_upper, n), U.flatten()
+        )
+        if spec.tilt_index is not None:
+            prog.AddBoundingBoxConstraint(
+                -spec.tilt_limit * np.ones(n), spec.tilt_limit * np.ones(n), X[:, spec.tilt_index]
+            )
+        F = [self._f_at(X[k], U[k]) for k in range(n)]
+        for k in range(n - 1):
+            defect = X[k + 1] - X[k] - 0.5 * H[k] * (F[k] + F[k + 1])
+            prog.AddConstraint(eq(defect, 0))
+        # Trapezoid cost: sum_k h_k (c_k + c_{k+1}) / 2, c_k = sqrt(u_k.u_k + eps).
+        c = [sym.sqrt(U[k].dot(U[k]) + s.smoothing) for k in range(n)]
+        for k in range(n - 1):
+            prog.AddCost(0.5 * H[k] * (c[k] + c[k + 1]))
+        return prog, X, U, H
+
+    def solve(self, x0) -> ExpertSolution:
+        """Solves the OCP from x0 (6 floats), trying several initial guesses."""
+        spec, s, n = self.spec, self.settings, self.settings.nodes
+        x0 = np.asarray(x0, dtype=float).reshape(-1)
+        if x0.shape != (spec.num_states,):
+            raise ValueError(f"x0 must have {spec.num_states} entries for {spec.name}, got {x0.size}")
+        if not np.all(np.isfinite(x0)):
+            raise ValueError(f"x0 must be finite, got {x0.tolist()}")
+        if spec.tilt_index is not None and abs(x0[spec.tilt_index]) > spec.tilt_limit:
+            raise ValueError(
+                f"x0 tilt |{x0[spec.tilt_index]:.4f}| rad exceeds the limit {spec.tilt_limit:.4f} rad"
+            )
+        start = time.perf_counter()
+        prog, X, U, h = self._build(x0)
+        guesses = []
+        g = _socp_guess(self, x0)
+        if g is not None:
+            guesses.append(("socp", g))
+        tf_mid = math.sqrt(s.t_final_min * s.t_final_max)
+        for tf in (8.0, 15.0, tf_mid, 4.0):
+            tf = min(max(tf, s.t_final_min), s.t_final_max)
+            guesses.append((f"linear(tf={tf:g})", _linear_guess(spec, x0, tf, n)))
+        guesses = guesses[: s.attempts]
+        solver = IpoptSolver()
+        total_iters = 0
+        last = None
+        for attempt, (name, (tf, Xg, Ug)) in enumerate(guesses, start=1):
+            prog.SetInitialGuess(X, Xg)
+            prog.SetInitialGuess(U, Ug)
+            prog.SetInitialGuess(h, np.full(n - 1, tf / (n - 1)))
+            options, log_path = _ipopt_options(solver, s, warm=(name == "socp"))
+            try:
+                result = solver.Solve(prog, None, options)
+                iters = _read_iterations(log_path)
+            finally:
+                if os.path.exists(log_path):
+                    os.remove(log_path)
+            total_iters += iters
+            Xs, Us, hs = result.GetSolution(X), result.GetSolution(U), float(np.mean(result.GetSolution(h)))
+            times = np.arange(n) * hs
+            defect, viol, term = validate_solution(spec, Xs, Us, hs, s)
+            ok = result.is_success()
+            reason = "ok"
+            if not ok:
+                reason = f"IPOPT: {result.get_solver_details().ConvertStatusToString()}"
+            elif defect > s.defect_tolerance:
+                ok, reason = False, f"max defect {defect:.2e} > {s.defect_tolerance:.0e}"
+            elif viol > s.bound_tolerance:
+                ok, reason = False, f"bound violation {viol:.2e} > {s.bound_tolerance:.0e}"
+            elif term > s.terminal_tolerance:
+                ok, reason = False, f"terminal error {term:.2e} > {s.terminal_tolerance:.0e}"
+            last = ExpertSolution(
+                lander=spec.name, x0=x0, success=ok, reason=reason,
+                cost=trajectory_cost(spec, times, Us, s.smoothing), t_final=hs * (n - 1),
+                times=times, states=Xs, controls=Us, iterations=iters,
+                total_iterations=total_iters, attempts=attempt, solve_seconds=0.0,
+                max_defect=defect, max_bound_violation=viol, terminal_error=term, guess=name,
+            )
+            if ok:
+                break
+        last.solve_seconds = time.perf_counter() - start
+        return last
+
+
+def _ipopt_options(solver, s: ExpertSettings, warm: bool = False):
+    options = SolverOptions()
+    sid = solver.solver_id()
+    fd, path = tempfile.mkstemp(prefix="pinpoint_ipopt_", suffix=".txt")
+    os.close(fd)
+    options.SetOption(sid, "tol", s.tolerance)
+    options.SetOption(sid, "constr_viol_tol", s.tolerance)
+    options.SetOption(sid, "acceptable_tol", 1e-6)
+    options.SetOption(sid, "acceptable_constr_viol_tol", 1e-6)
+    options.SetOption(sid, "dual_inf_tol", 1.0)
+    options.SetOption(sid, "compl_inf_tol", 1e-4)
+    options.SetOption(sid, "max_iter", int(s.max_iterations))
+    # SPRAL's default MC64-style scaling and supernode amalgamation cost ~5x per
+    # iteration on these banded KKT systems (measured 33 ms -> 7 ms per iteration).
+    options.SetOption(sid, "spral_scaling", "none")
+    options.SetOption(sid, "spral_nemin", 8)
+    if warm:
+        # Start near the guess: a small barrier and bound push keep IPOPT from
+        # first pushing a near-optimal guess far from its active bounds.
+        options.SetOption(sid, "mu_init", 1e-4)
+        options.SetOption(sid, "bound_push", 1e-6)
+        options.SetOption(sid, "bound_frac", 1e-6)
+    options.SetOption(sid, "print_level", 0)
+    options.SetOption(sid, "output_file", path)
+    options.SetOption(sid, "file_print_level", 3)
+    return options, path
+
+
+def _read_iterations(path: str) -> int:
+    try:
+        with open(path) as f:
+            for line in f:
+                if line.startswith("Number of Iterations"):
+                    return int(line.split(":")[1])
+    except OSError:
+        pass
+    return -1
+
+
+def replay_open_loop(solution: ExpertSolution, parameters=None, accuracy: float = 1e-10) -> np.ndarray:
+    """Replays the expert's controls (first-order hold, as transcribed) through the
+    lander's Drake system in Drake's Simulator; returns the states at the node times."""
+    from pydrake.systems.analysis import Simulator
+    from pydrake.systems.framework import DiagramBuilder
+    from pydrake.systems.primitives import TrajectorySource
+    from pydrake.trajectories import PiecewisePolynomial
+
+    builder = DiagramBuilder()
+    lander = builder.AddNamedSystem("lander", make_lander(solution.lander, parameters))
+    source = builder.AddNamedSystem(
+        "expert_controls",
+        TrajectorySource(PiecewisePolynomial.FirstOrderHold(solution.times, solution.controls.T)),
+    )
+    builder.Connect(source.get_output_port(), lander.GetInputPort("thrust"))
+    diagram = builder.Build()
+    simulator = Simulator(diagram)
+    context = simulator.get_mutable_context()
+    lander.GetMyMutableContextFromRoot(context).SetContinuousState(solution.x0)
+    simulator.get_mutable_integrator().set_target_accuracy(accuracy)
+    out = [solution.x0.copy()]
+    for t in solution.times[1:]:
+        simulator.AdvanceTo(float(t))
+        out.append(lander.GetMyContextFromRoot(context).get_continuous_state_vector().CopyToVector())
+    return np.array(out)

@@ -1,0 +1,161 @@
+"""Lander specs: names, bounds, equilibrium, initial-condition boxes, X_MC."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable
+
+import numpy as np
+
+from landers.dynamics import point_mass_derivatives, rigid_body_derivatives
+from landers.parameters import PointMassParameters, RigidBodyParameters
+
+LANDER_NAMES = ("point-mass", "rigid-body")
+
+
+def canonical_lander_name(name: str) -> str:
+    """Maps user spellings ('point_mass', 'PointMass') to 'point-mass' / 'rigid-body'."""
+    key = str(name).strip().lower().replace("_", "-").replace(" ", "-")
+    aliases = {"pointmass": "point-mass", "rigidbody": "rigid-body"}
+    key = aliases.get(key, key)
+    if key not in LANDER_NAMES:
+        raise ValueError(
+            f"unknown lander {name!r}: choose one of {', '.join(LANDER_NAMES)}"
+        )
+    return key
+
+
+@dataclasses.dataclass(frozen=True)
+class LanderSpec:
+    """Everything the other packages need to know about a lander but its dynamics code.
+
+    All arrays are float64 numpy arrays; units follow ``state_units``/``control_units``.
+    """
+
+    name: str
+    state_names: tuple[str, ...]
+    state_units: tuple[str, ...]
+    control_names: tuple[str, ...]
+    control_lower: np.ndarray  # [N]
+    control_upper: np.ndarray  # [N]
+    hover_thrust: np.ndarray  # u_eq [N], holds x = 0 at rest
+    equilibrium: np.ndarray  # x_eq = 0 (the landing target)
+    tilt_index: int | None  # index of phi in the state, rigid body only
+    tilt_limit: float | None  # |phi| <= tilt_limit [rad]
+    box_lower: np.ndarray  # initial-condition box (uniform)
+    box_upper: np.ndarray
+    xmc_sigma: np.ndarray  # X_MC: zero-mean Gaussian standard deviations
+    parameters: object
+    derivatives: Callable  # landers.dynamics function (state, thrust, params, math)
+    phase_plane: tuple[int, int]  # state indices for the V_dot-sign phase plot
+
+    @property
+    def num_states(self) -> int:
+        return len(self.state_names)
+
+    @property
+    def num_controls(self) -> int:
+        return len(self.control_names)
+
+    def sample_initial_states(self, rng: np.random.Generator, count: int) -> np.ndarray:
+        """Uniform samples from the initial-condition box, shape [count, n_x]."""
+        return rng.uniform(self.box_lower, self.box_upper, size=(count, self.num_states))
+
+    def sample_xmc(self, rng: np.random.Generator, count: int) -> np.ndarray:
+        """Samples of X_MC: zero-mean Gaussian with ``xmc_sigma``.
+
+        For the rigid body the tilt is resampled until |phi| <= tilt_limit
+        (a truncated Gaussian), so no sample violates the state constraint.
+        """
+        x = rng.normal(size=(count, self.num_states)) * self.xmc_sigma
+        if self.tilt_index is not None:
+            i = self.tilt_index
+            bad = np.abs(x[:, i]) > self.tilt_limit
+            while bad.any():
+                x[bad, i] = rng.normal(size=int(bad.sum())) * self.xmc_sigma[i]
+                bad = np.abs(x[:, i]) > self.tilt_limit
+        return x
+
+    def clip_controls(self, u: np.ndarray) -> np.ndarray:
+        return np.clip(u, self.control_lower, self.control_upper)
+
+    def xmc_description(self) -> str:
+        s = ", ".join(f"{n}:{v:g}" for n, v in zip(self.state_names, self.xmc_sigma))
+        extra = (
+            f"; |{self.state_names[self.tilt_index]}| <= {self.tilt_limit:.4f} rad (truncated)"
+            if self.tilt_index is not None
+            else ""
+        )
+        return f"X_MC Gaussian N(0, diag(sigma^2)), sigma = [{s}]{extra}"
+
+    def box_description(self) -> str:
+        s = ", ".join(
+            f"{n} in [{lo:g}, {hi:g}]"
+            for n, lo, hi in zip(self.state_names, self.box_lower, self.box_upper)
+        )
+        return f"uniform box: {s}"
+
+
+def point_mass_spec(params: PointMassParameters | None = None) -> LanderSpec:
+    """Point mass: box and X_MC from the authors' code (DOMAIN.md)."""
+    p = params or PointMassParameters()
+    p.validate()
+    return LanderSpec(
+        name="point-mass",
+        state_names=("x", "y", "z", "vx", "vy", "vz"),
+        state_units=("m", "m", "m", "m/s", "m/s", "m/s"),
+        control_names=("u1", "u2", "u3"),
+        control_lower=np.array([-20.0, -20.0, 0.0]),
+        control_upper=np.array([20.0, 20.0, 20.0]),
+        hover_thrust=np.array([0.0, 0.0, p.mass * p.gravity]),
+        equilibrium=np.zeros(6),
+        tilt_index=None,
+        tilt_limit=None,
+        box_lower=np.array([-5.0, -5.0, -20.0, -1.0, -1.0, -1.0]),
+        box_upper=np.array([5.0, 5.0, 20.0, 1.0, 1.0, 1.0]),
+        xmc_sigma=np.array([3.0, 3.0, 10.0, 3.0, 3.0, 3.0]),
+        parameters=p,
+        derivatives=point_mass_derivatives,
+        phase_plane=(2, 5),
+    )
+
+
+def rigid_body_spec(params: RigidBodyParameters | None = None) -> LanderSpec:
+    """Planar rigid body.
+
+    X_MC is our choice (the authors publish none for this lander): the point-mass
+    sigmas for position and velocity, sigma_phi = 0.3 rad truncated at the 50 deg tilt
+    limit, and sigma_omega = 1 rad/s (the initial-condition box's range).
+    """
+    p = params or RigidBodyParameters()
+    p.validate()
+    return LanderSpec(
+        name="rigid-body",
+        state_names=("x", "y", "phi", "vx", "vy", "omega"),
+        state_units=("m", "m", "rad", "m/s", "m/s", "rad/s"),
+        control_names=("u1", "u2"),
+        control_lower=np.array([0.0, -20.0]),
+        control_upper=np.array([20.0, 20.0]),
+        hover_thrust=np.array([p.mass * p.gravity, 0.0]),
+        equilibrium=np.zeros(6),
+        tilt_index=2,
+        tilt_limit=float(np.deg2rad(50.0)),
+        box_lower=np.array([-5.0, -20.0, -np.pi / 10, -1.0, -1.0, -1.0]),
+        box_upper=np.array([5.0, 20.0, np.pi / 10, 1.0, 1.0, 1.0]),
+        xmc_sigma=np.array([3.0, 10.0, 0.3, 3.0, 3.0, 1.0]),
+        parameters=p,
+        derivatives=rigid_body_derivatives,
+        phase_plane=(2, 5),
+    )
+
+
+def get_spec(lander: str, params: object | None = None) -> LanderSpec:
+    """The spec of 'point-mass' or 'rigid-body' (optionally with custom parameters)."""
+    name = canonical_lander_name(lander)
+    if name == "point-mass":
+        if params is not None and not isinstance(params, PointMassParameters):
+            raise TypeError("point-mass needs PointMassParameters")
+        return point_mass_spec(params)
+    if params is not None and not isinstance(params, RigidBodyParameters):
+        raise TypeError("rigid-body needs RigidBodyParameters")
+    return rigid_body_spec(params)

@@ -1,0 +1,90 @@
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from controllers.campaign import CampaignSettings, TrajectoryDataset, dataset_info, run_campaign
+from controllers.expert import ExpertSettings
+
+ARGS = ["--lander", "point-mass", "--trajectories", "6", "--nodes", "30", "--seed", "5"]
+
+
+def _cli(*args, **kw):
+    return subprocess.run([sys.executable, "-m", "certification.cli", *args], capture_output=True, text=True, **kw)
+
+
+def test_sigkill_then_resume_equals_uninterrupted(tmp_path, root):
+    env = dict(os.environ, PYTHONPATH=str(root))
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "certification.cli", "generate", *ARGS, "--out", str(killed), "--quiet"],
+        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        if len(list((killed / "trajectories").glob("0*.npz"))) >= 2 if (killed / "trajectories").exists() else False:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    partial = len(list((killed / "trajectories").glob("0*.npz")))
+    assert 2 <= partial < 6
+    r = _cli("generate", *ARGS, "--out", str(killed), "--quiet", "--workers", "2", env=env)
+    assert r.returncode == 0, r.stderr
+    clean = tmp_path / "clean"
+    r = _cli("generate", *ARGS, "--out", str(clean), "--quiet", env=env)
+    assert r.returncode == 0, r.stderr
+    a, b = TrajectoryDataset(killed).records(), TrajectoryDataset(clean).records()
+    assert sorted(a) == sorted(b) == list(range(6))
+    for i in a:
+        assert a[i]["success"]
+        for key in ("x0", "states", "controls", "times", "cost"):
+            np.testing.assert_array_equal(a[i][key], b[i][key])
+    info = json.loads(_cli("dataset", "info", str(killed), "--json", env=env).stdout)
+    assert info["trajectory_ids"] == list(range(6)) and info["failures"] == []
+    assert sum(s["trajectories"] for s in info["splits"].values()) == 6
+
+
+def test_split_is_by_trajectory_and_proportional(tmp_path):
+    settings = CampaignSettings(trajectories=9, seed=1, expert=ExpertSettings(nodes=20))
+    run_campaign(tmp_path / "d", settings, progress=False)
+    ds = TrajectoryDataset(tmp_path / "d")
+    sizes = {k: len(v) for k, v in ds.splits.items()}
+    assert sizes == {"train": 4, "validation": 1, "test": 4}
+    ids = [set(v) for v in ds.splits.values()]
+    assert not (ids[0] & ids[1]) and not (ids[0] & ids[2]) and not (ids[1] & ids[2])
+    X, U, tid = ds.pairs("train")
+    assert set(tid) <= set(ds.splits["train"]) and X.shape == (4 * 20, 6) and U.shape == (80, 3)
+
+
+def test_cli_rejects_other_settings_and_keeps_data(tmp_path, root):
+    env = dict(os.environ, PYTHONPATH=str(root))
+    out = tmp_path / "d"
+    assert _cli("generate", "--lander", "point-mass", "--trajectories", "2", "--nodes", "20", "--out", str(out), "--quiet", env=env).returncode == 0
+    before = sorted(p.read_bytes() for p in (out / "trajectories").glob("*.npz"))
+    r = _cli("generate", "--lander", "point-mass", "--trajectories", "2", "--nodes", "25", "--out", str(out), "--quiet", env=env)
+    assert r.returncode == 2 and "other settings" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    after = sorted(p.read_bytes() for p in (out / "trajectories").glob("*.npz"))
+    assert before == after
+    for bad in (["--lander", "moon"], ["--lander", "point-mass", "--x0", "1,2"], ["--lander", "point-mass", "--x0", "1,2,nan,0,0,0"]):
+        args = ["expert", *bad] if "--x0" in bad else ["expert", *bad, "--x0", "1,2,3,0,0,0"]
+        r = _cli(*args, env=env)
+        assert r.returncode == 2 and r.stderr.startswith("pinpoint: error:"), r.stderr
+    r = _cli("dataset", "info", str(tmp_path / "missing"), env=env)
+    assert r.returncode == 2 and "no dataset" in r.stderr
+
+
+def test_expert_json(root):
+    env = dict(os.environ, PYTHONPATH=str(root))
+    r = _cli("expert", "--lander", "point-mass", "--x0", "1,2,10,0.5,0.2,-0.3", "--nodes", "40", "--json", env=env)
+    assert r.returncode == 0, r.stderr
+    data = json.loads(r.stdout)
+    assert data["success"] and len(data["states"]) == 40 and len(data["controls"][0]) == 3
+    for key in ("cost", "t_final", "times", "iterations", "solve_seconds", "max_defect"):
+        assert key in data

@@ -1,0 +1,58 @@
+import numpy as np
+import pytest
+
+from controllers.expert import ExpertSettings, FuelOptimalExpert, replay_open_loop
+
+X0 = {
+    "point-mass": np.array([3.0, -2.0, 12.0, 0.5, -0.4, -0.8]),
+    "rigid-body": np.array([-2.5, 15.0, 0.2, 0.6, -0.5, 0.3]),
+}
+
+
+@pytest.fixture(scope="module")
+def solutions():
+    return {name: FuelOptimalExpert(name).solve(x0) for name, x0 in X0.items()}
+
+
+@pytest.mark.parametrize("name", list(X0))
+def test_solution_is_validated(solutions, name):
+    sol = solutions[name]
+    assert sol.success, sol.reason
+    assert sol.states.shape == (100, 6)
+    assert sol.max_defect < 1e-6 and sol.terminal_error < 1e-6 and sol.max_bound_violation < 1e-6
+    np.testing.assert_allclose(sol.states[0], X0[name])
+    assert sol.t_final > 0 and sol.iterations > 0
+
+
+@pytest.mark.parametrize("name,tolerance", [("point-mass", 0.05), ("rigid-body", 0.2)])
+def test_open_loop_replay_in_drake_simulator_lands(solutions, name, tolerance):
+    states = replay_open_loop(solutions[name])
+    pos = [0, 1, 2] if name == "point-mass" else [0, 1]
+    assert np.linalg.norm(states[-1, pos]) < tolerance
+
+
+@pytest.mark.parametrize("name", list(X0))
+def test_cost_matches_high_resolution_solution(solutions, name):
+    fine = FuelOptimalExpert(name, ExpertSettings(nodes=400)).solve(X0[name])
+    assert fine.success, fine.reason
+    assert abs(fine.cost - solutions[name].cost) / fine.cost < 0.01
+
+
+def test_point_mass_matches_global_socp_optimum(solutions):
+    """At the expert's t_f the fixed-time problem is a convex SOCP: IPOPT must match it."""
+    from controllers.expert import FixedTimeSocp, _affine_model
+
+    expert = FuelOptimalExpert("point-mass")
+    A, B, c = _affine_model(expert)
+    socp = FixedTimeSocp(A, B, c, X0["point-mass"], 100, 0.1, expert.spec.control_lower, expert.spec.control_upper)
+    cost, _, _ = socp.solve(solutions["point-mass"].t_final)
+    assert abs(cost - solutions["point-mass"].cost) / cost < 1e-4
+
+
+def test_bad_settings_name_the_field():
+    with pytest.raises(ValueError, match="ExpertSettings.nodes"):
+        FuelOptimalExpert("point-mass", ExpertSettings(nodes=2))
+    with pytest.raises(ValueError, match="x0 must have 6"):
+        FuelOptimalExpert("point-mass").solve([1, 2, 3])
+    with pytest.raises(ValueError, match="tilt"):
+        FuelOptimalExpert("rigid-body").solve([0, 10, 1.2, 0, 0, 0])

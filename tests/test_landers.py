@@ -1,0 +1,81 @@
+import numpy as np
+import pydrake.symbolic as sym
+import pytest
+import torch
+from pydrake.autodiffutils import AutoDiffXd, InitializeAutoDiff, ExtractGradient
+
+from landers import get_spec, make_lander, torch_dynamics
+
+
+@pytest.mark.parametrize("name", ["point-mass", "rigid-body"])
+def test_ports_state_and_scalar_conversion(name):
+    lander = make_lander(name)
+    spec = lander.spec
+    assert lander.num_continuous_states() == 6
+    assert lander.GetInputPort("thrust").size() == spec.num_controls
+    assert lander.GetOutputPort("state").size() == 6
+    ad = lander.ToAutoDiffXd()
+    symbolic = lander.ToSymbolic()
+    assert ad.spec.parameters == spec.parameters
+    # Symbolic derivatives evaluated at a point equal the float ones.
+    rng = np.random.default_rng(0)
+    x = spec.sample_initial_states(rng, 1)[0]
+    u = rng.uniform(spec.control_lower, spec.control_upper)
+    ctx = lander.CreateDefaultContext()
+    ctx.SetContinuousState(x)
+    lander.GetInputPort("thrust").FixValue(ctx, u)
+    f = lander.EvalTimeDerivatives(ctx).CopyToVector()
+    sctx = symbolic.CreateDefaultContext()
+    xs = [sym.Variable(f"x{i}") for i in range(6)]
+    us = [sym.Variable(f"u{i}") for i in range(spec.num_controls)]
+    sctx.SetContinuousState(xs)
+    symbolic.GetInputPort("thrust").FixValue(sctx, us)
+    fs = symbolic.EvalTimeDerivatives(sctx).CopyToVector()
+    env = {**dict(zip(xs, x)), **dict(zip(us, u))}
+    np.testing.assert_allclose([e.Evaluate(env) for e in fs], f, atol=1e-12)
+    # AutoDiff derivative of f wrt x equals the symbolic Jacobian.
+    actx = ad.CreateDefaultContext()
+    actx.SetContinuousState(InitializeAutoDiff(x).reshape(-1))
+    ad.GetInputPort("thrust").FixValue(actx, np.array([AutoDiffXd(v) for v in u]))
+    J_ad = ExtractGradient(ad.EvalTimeDerivatives(actx).CopyToVector())
+    J_sym = sym.Jacobian(fs, xs)
+    J_sym = np.array([[e.Evaluate(env) for e in row] for row in J_sym])
+    np.testing.assert_allclose(J_ad, J_sym, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["point-mass", "rigid-body"])
+def test_torch_twin_matches_drake(name):
+    lander = make_lander(name)
+    spec = lander.spec
+    rng = np.random.default_rng(1)
+    X = spec.sample_xmc(rng, 64)
+    U = rng.uniform(spec.control_lower, spec.control_upper, size=(64, spec.num_controls))
+    ctx = lander.CreateDefaultContext()
+    port = lander.GetInputPort("thrust")
+    ref = []
+    for x, u in zip(X, U):
+        ctx.SetContinuousState(x)
+        port.FixValue(ctx, u)
+        ref.append(lander.EvalTimeDerivatives(ctx).CopyToVector())
+    got = torch_dynamics(spec, torch.tensor(X), torch.tensor(U)).numpy()
+    np.testing.assert_allclose(got, np.array(ref), atol=1e-10, rtol=0)
+
+
+@pytest.mark.parametrize("name", ["point-mass", "rigid-body"])
+def test_equilibrium_is_hover(name):
+    spec = get_spec(name)
+    f = torch_dynamics(spec, torch.zeros(1, 6, dtype=torch.float64), torch.tensor(spec.hover_thrust)[None])
+    assert torch.all(f.abs() < 1e-12)
+    assert np.all(spec.hover_thrust >= spec.control_lower) and np.all(spec.hover_thrust <= spec.control_upper)
+
+
+def test_xmc_rigid_body_respects_tilt_limit():
+    spec = get_spec("rigid-body")
+    X = spec.sample_xmc(np.random.default_rng(2), 20000)
+    assert np.abs(X[:, 2]).max() <= spec.tilt_limit
+    assert abs(X[:, 1].std() - 10.0) < 0.3  # untruncated axes keep their sigma
+
+
+def test_unknown_lander_message():
+    with pytest.raises(ValueError, match="choose one of point-mass, rigid-body"):
+        get_spec("lunar-module")
