@@ -1,0 +1,151 @@
+"""Lyapunov candidates and their time derivative along the lander dynamics.
+
+V_dot(x, u) = grad V(x) . f(x, u) with f the lander's torch twin (the same equations
+as the Drake system). Both candidates return V and V_dot for a batch together, by
+forward-mode propagation of the tangent f through the network (one pass, differentiable
+with respect to the weights and the states).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import torch
+from torch import nn
+
+from landers.spec import LanderSpec, get_spec
+from landers.torch_twin import torch_dynamics
+
+NNLF_FORMAT = "pinpoint-nnlf-v1"
+
+
+class QuadraticLyapunov(nn.Module):
+    """V(x) = x^T P x with P > 0 (default P = I / 2, the paper's V = x^T x / 2)."""
+
+    def __init__(self, P: Optional[np.ndarray] = None, num_states: int = 6):
+        super().__init__()
+        P = 0.5 * np.eye(num_states) if P is None else np.asarray(P, float)
+        if P.shape != (num_states, num_states) or not np.allclose(P, P.T):
+            raise ValueError("QuadraticLyapunov: P must be a symmetric n_x x n_x matrix")
+        if np.linalg.eigvalsh(P).min() <= 0:
+            raise ValueError("QuadraticLyapunov: P must be positive definite")
+        self.register_buffer("P", torch.as_tensor(P, dtype=torch.float64))
+
+    def value_and_derivative(self, x: torch.Tensor, xdot: torch.Tensor):
+        P = self.P.to(x.dtype)
+        Px = x @ P
+        return (Px * x).sum(-1), 2.0 * (Px * xdot).sum(-1)
+
+    def forward(self, x):
+        P = self.P.to(x.dtype)
+        return ((x @ P) * x).sum(-1)
+
+
+class NeuralLyapunov(nn.Module):
+    """Richards, Berkenkamp & Krause (2018) Lyapunov network: V(x) = v(x)^T v(x).
+
+    v = tanh layers without biases, widths ``layers`` (default 6 -> 100 -> 200 -> 300),
+    each weight W_l = [G_l1^T G_l1 + eps I ; G_l2] with G_l1 in R^{q_l x n_{l-1}},
+    q_l = ceil((n_{l-1} + 1) / 2). Since each W_l has full column rank and tanh is
+    injective with tanh(0) = 0, v(x) = 0 only at x = 0: V(0) = 0 and V > 0 elsewhere by
+    construction. The input is scaled by the fixed positive diagonal ``input_scale``
+    (1 / the initial-condition box half-widths by default), which keeps both properties.
+    """
+
+    def __init__(self, num_states: int = 6, layers=(100, 200, 300), eps: float = 1e-3,
+                 input_scale: Optional[np.ndarray] = None, seed: int = 0):
+        super().__init__()
+        widths = [int(num_states), *[int(w) for w in layers]]
+        for a, b in zip(widths, widths[1:]):
+            if b < a:
+                raise ValueError(f"NeuralLyapunov: layer widths must not shrink, got {widths}")
+        self.widths = widths
+        self.eps = float(eps)
+        gen = torch.Generator().manual_seed(seed)
+        self.G1 = nn.ParameterList()
+        self.G2 = nn.ParameterList()
+        for n_in, n_out in zip(widths, widths[1:]):
+            q = math.ceil((n_in + 1) / 2)
+            scale = 1.0 / math.sqrt(n_in)
+            self.G1.append(nn.Parameter(torch.randn(q, n_in, generator=gen) * scale))
+            self.G2.append(nn.Parameter(torch.randn(n_out - n_in, n_in, generator=gen) * scale))
+        s = np.ones(num_states) if input_scale is None else np.asarray(input_scale, float)
+        if s.shape != (num_states,) or np.any(s <= 0):
+            raise ValueError("NeuralLyapunov: input_scale must be n_x positive numbers")
+        self.register_buffer("input_scale", torch.as_tensor(s, dtype=torch.float32))
+
+    def weights(self):
+        for G1, G2 in zip(self.G1, self.G2):
+            eye = torch.eye(G1.shape[1], dtype=G1.dtype, device=G1.device)
+            yield torch.cat([G1.T @ G1 + self.eps * eye, G2], dim=0)
+
+    def value_and_derivative(self, x: torch.Tensor, xdot: torch.Tensor):
+        """(V [B], V_dot [B]) for states x [B, n] and their time derivatives xdot [B, n]."""
+        s = self.input_scale.to(x.dtype)
+        h, dh = x * s, xdot * s
+        for W in self.weights():
+            W = W.to(x.dtype)
+            h = torch.tanh(h @ W.T)
+            dh = (1.0 - h * h) * (dh @ W.T)
+        return (h * h).sum(-1), 2.0 * (h * dh).sum(-1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        s = self.input_scale.to(x.dtype)
+        h = x * s
+        for W in self.weights():
+            h = torch.tanh(h @ W.to(x.dtype).T)
+        return (h * h).sum(-1)
+
+    def save(self, path: Path, extra: Optional[dict] = None) -> None:
+        from controllers.policy import _atomic_torch_save
+
+        _atomic_torch_save({
+            "format": NNLF_FORMAT, "widths": self.widths, "eps": self.eps,
+            "state_dict": {k: v.detach().cpu() for k, v in self.state_dict().items()},
+            "extra": extra or {},
+        }, Path(path))
+
+    @classmethod
+    def load(cls, path: Path) -> "NeuralLyapunov":
+        from controllers.policy import _safe_torch_load
+
+        payload = _safe_torch_load(path, NNLF_FORMAT)
+        w = payload["widths"]
+        net = cls(w[0], w[1:], payload["eps"])
+        net.load_state_dict(payload["state_dict"])
+        return net
+
+
+def default_input_scale(spec: LanderSpec) -> np.ndarray:
+    return 2.0 / (spec.box_upper - spec.box_lower)
+
+
+def vdot(candidate: nn.Module, spec: LanderSpec, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """V_dot(x, u) = grad V . f(x, u) for a batch (u is used as given; clip it first)."""
+    _, d = candidate.value_and_derivative(x, torch_dynamics(spec, x, u))
+    return d
+
+
+def vdot_policy(candidate: nn.Module, policy, x: torch.Tensor) -> torch.Tensor:
+    """V_dot under the saturated policy, u = clip(pi(x))."""
+    return vdot(candidate, policy.spec, x, policy.clipped(x))
+
+
+def batched_vdot(candidate, spec, X: np.ndarray, U: Optional[np.ndarray] = None, policy=None,
+                 batch: int = 65536, dtype=torch.float64) -> np.ndarray:
+    """V_dot over a large array in batches, float64 by default, no gradients."""
+    cand = candidate.to(dtype)
+    pol = policy.to(dtype) if policy is not None else None
+    out = []
+    with torch.no_grad():
+        for i in range(0, len(X), batch):
+            x = torch.as_tensor(X[i:i + batch], dtype=dtype)
+            u = pol.clipped(x) if pol is not None else torch.as_tensor(U[i:i + batch], dtype=dtype)
+            out.append(vdot(cand, spec, x, u).numpy())
+    candidate.to(torch.float32)
+    if policy is not None:
+        policy.to(torch.float32)
+    return np.concatenate(out) if out else np.zeros(0)

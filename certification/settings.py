@@ -1,0 +1,187 @@
+"""Typed study settings, presets (quick, paper) and YAML overrides."""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from pathlib import Path
+
+from certification.errors import PinpointError
+from certification.training import ConstrainedSettings, NnlfSettings
+from controllers.expert import ExpertSettings
+from controllers.policy import ImitationSettings
+
+
+@dataclasses.dataclass
+class DataSettings:
+    trajectories: int = 90
+    """Expert trajectories (paper: 90,000)."""
+    seed: int = 0
+    expert: ExpertSettings = dataclasses.field(default_factory=ExpertSettings)
+
+
+@dataclasses.dataclass
+class CertificateSettings:
+    xmc_test_samples: int = 100000
+    """Independent X_MC test states for nnlf_mc_test (paper: 10^6 and more)."""
+    p_satisfy: float = 0.999
+    """Level II threshold on P(V_dot <= 0)."""
+    adversarial_steps: int = 100
+    """Projected gradient ascent steps before a 100 % fraction is reported."""
+    seed: int = 12345
+
+
+@dataclasses.dataclass
+class MonteCarloSettings:
+    landings: int = 200
+    """Closed-loop landings from the initial-condition box (paper: 1,000)."""
+    seed: int = 2024
+    horizon_factor: float = 3.0
+    """Simulate up to horizon_factor x the expert's t_f (at least min_horizon) [-]."""
+    min_horizon: float = 10.0
+    """Shortest simulated horizon [s]."""
+    position_tolerance: float = 0.1
+    """Landed: final |position| below this [m] ..."""
+    velocity_tolerance: float = 0.1
+    """... and final |velocity| below this [m/s] ..."""
+    tilt_tolerance: float = 0.0873
+    """... and (rigid body) final |phi| below this [rad] (5 deg), never beyond the 50 deg limit."""
+    expert_fuel: bool = True
+    """Solve the expert from every initial state for the fuel gap."""
+
+
+@dataclasses.dataclass
+class SosSettings:
+    solver: str = "scs"
+    """Open-source conic solver for the SDPs: scs or clarabel (Mosek is never used)."""
+    surrogate_degree: int = 1
+    """Degree of the least-squares polynomial surrogate of the policy around hover."""
+    surrogate_radius: float = 0.5
+    """Half-width of the fit box, as a fraction of the initial-condition box [-]."""
+    multiplier_degree: int = 2
+    """Degree of the S-procedure multiplier in the ROA program."""
+    check_samples: int = 200000
+
+
+@dataclasses.dataclass
+class StudySettings:
+    """Everything a study needs; recorded in RUN/settings.json."""
+
+    preset: str = "quick"
+    data: DataSettings = dataclasses.field(default_factory=DataSettings)
+    imitation: ImitationSettings = dataclasses.field(default_factory=ImitationSettings)
+    nnlf: NnlfSettings = dataclasses.field(default_factory=NnlfSettings)
+    constrained: ConstrainedSettings = dataclasses.field(default_factory=ConstrainedSettings)
+    certificates: CertificateSettings = dataclasses.field(default_factory=CertificateSettings)
+    monte_carlo: MonteCarloSettings = dataclasses.field(default_factory=MonteCarloSettings)
+    sos: SosSettings = dataclasses.field(default_factory=SosSettings)
+
+    def validate(self) -> None:
+        checks = [
+            ("data.trajectories", self.data.trajectories >= 3, "must be >= 3 (train, validation and test need one each)"),
+            ("imitation.max_epochs", self.imitation.max_epochs >= 1, "must be >= 1"),
+            ("imitation.batch_size", self.imitation.batch_size >= 1, "must be >= 1"),
+            ("imitation.learning_rate", self.imitation.learning_rate > 0, "must be > 0"),
+            ("nnlf.batch_size", self.nnlf.batch_size >= 1, "must be >= 1"),
+            ("constrained.batch_size", self.constrained.batch_size >= 1, "must be >= 1"),
+            ("constrained.samples_per_episode", self.constrained.samples_per_episode >= self.constrained.batch_size,
+             "must be >= constrained.batch_size"),
+            ("certificates.xmc_test_samples", self.certificates.xmc_test_samples >= 1, "must be >= 1"),
+            ("certificates.p_satisfy", 0 < self.certificates.p_satisfy < 1, "must be in (0, 1)"),
+            ("monte_carlo.landings", self.monte_carlo.landings >= 1, "must be >= 1"),
+            ("sos.solver", self.sos.solver in ("scs", "clarabel"), "must be 'scs' or 'clarabel'"),
+        ]
+        for field, ok, why in checks:
+            if not ok:
+                raise PinpointError(f"setting {field} {why}")
+        try:
+            self.data.expert.validate()
+        except ValueError as err:
+            raise PinpointError(f"setting data.expert: {err}") from err
+
+
+def preset(name: str) -> StudySettings:
+    """'quick': the embedded default (minutes on 2 cores); 'paper': the paper's sizes."""
+    if name == "quick":
+        s = StudySettings(preset="quick")
+        s.data.trajectories = 90
+        s.imitation.max_epochs = 150
+        s.imitation.batch_size = 100
+        s.imitation.max_minutes = 1.5
+        s.nnlf.expert_steps = 800
+        s.nnlf.policy_steps = 300
+        s.nnlf.batch_size = 4000
+        s.constrained.max_episodes = 25
+        s.constrained.samples_per_episode = 20000
+        s.constrained.batch_size = 4000
+        s.constrained.validation_samples = 20000
+        s.constrained.max_minutes = 2.0
+        s.certificates.xmc_test_samples = 100000
+        s.monte_carlo.landings = 200
+        return s
+    if name == "paper":
+        s = StudySettings(preset="paper")
+        s.data.trajectories = 90000
+        s.imitation.max_epochs = 10000
+        s.imitation.max_minutes = 24 * 60
+        s.nnlf.expert_steps = 20000
+        s.nnlf.policy_steps = 20000
+        s.constrained.max_episodes = 1000
+        s.constrained.max_minutes = 7 * 24 * 60
+        s.certificates.xmc_test_samples = 10_000_000
+        s.certificates.p_satisfy = 0.99999
+        s.monte_carlo.landings = 1000
+        return s
+    raise PinpointError(f"unknown preset {name!r}: choose quick or paper")
+
+
+def apply_overrides(obj, data: dict, where: str = ""):
+    """Writes a nested dict onto a dataclass, rejecting unknown fields by name."""
+    if not isinstance(data, dict):
+        raise PinpointError(f"config {where or 'root'}: expected a mapping, got {type(data).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(obj)}
+    hints = typing.get_type_hints(type(obj))
+    for key, value in data.items():
+        path = f"{where}.{key}" if where else key
+        if key not in fields:
+            raise PinpointError(f"config: unknown setting {path!r}; known: {', '.join(sorted(fields))}")
+        current = getattr(obj, key)
+        if dataclasses.is_dataclass(current):
+            apply_overrides(current, value, path)
+            continue
+        hint = hints.get(key)
+        try:
+            if hint in (int, float, str, bool):
+                if hint is bool and not isinstance(value, bool):
+                    raise TypeError
+                if hint is int and (isinstance(value, bool) or float(value) != int(value)):
+                    raise TypeError
+                value = hint(value)
+            elif isinstance(current, tuple):
+                value = tuple(value)
+        except (TypeError, ValueError):
+            raise PinpointError(f"config: setting {path!r} must be {getattr(hint, '__name__', hint)}, got {value!r}") from None
+        setattr(obj, key, value)
+    return obj
+
+
+def load_settings(preset_name: str, config: str | None = None) -> StudySettings:
+    settings = preset(preset_name)
+    if config:
+        import yaml
+
+        path = Path(config)
+        if not path.exists():
+            raise PinpointError(f"--config {config}: no such file")
+        try:
+            data = yaml.safe_load(path.read_text()) or {}
+        except yaml.YAMLError as err:
+            raise PinpointError(f"--config {config}: not valid YAML ({str(err).splitlines()[0]})") from err
+        data.pop("preset", None)
+        apply_overrides(settings, data)
+    settings.validate()
+    return settings
+
+
+def to_dict(settings) -> dict:
+    return dataclasses.asdict(settings)

@@ -1,0 +1,348 @@
+"""The study's stages, cached and resumable, writing RUN/<lander>/... and RUN/report.json.
+
+Each stage records in RUN/<lander>/stages.json a key (hash of its settings and of the
+keys of the stages it depends on). A rerun skips a stage whose key and outputs are
+unchanged, so changing a late stage's settings redoes only that stage and the ones
+after it; an interrupted stage resumes from its own checkpoints where it has them
+(the campaign per trajectory, constrained training per episode).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import time
+from pathlib import Path
+from typing import Callable, Optional
+
+import numpy as np
+import torch
+
+from certification.certificates import (
+    adversarial_search,
+    phase_plot,
+    sampled_certificate,
+    xmc_support_box,
+)
+from certification.errors import PinpointError
+from certification.lyapunov import NeuralLyapunov, QuadraticLyapunov, batched_vdot
+from certification.settings import StudySettings, to_dict
+from certification.training import (
+    constrained_training,
+    make_nnlf,
+    pretrain_on_expert,
+    pretrain_on_policy,
+)
+from controllers.campaign import (
+    CampaignSettings,
+    DatasetError,
+    LocalProcessExecutor,
+    SerialExecutor,
+    TrajectoryDataset,
+    run_campaign,
+    software_versions,
+)
+from controllers.policy import PolicyNetwork, policy_mse, train_policy
+from landers.spec import canonical_lander_name, get_spec
+
+STAGES = ("data", "train", "certify", "simulate", "sos")
+
+
+def _hash(obj) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def write_json(path: Path, data) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2, sort_keys=True, default=_json_default))
+    os.replace(tmp, path)
+
+
+def _json_default(o):
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(type(o).__name__)
+
+
+def read_json(path: Path, default=None):
+    path = Path(path)
+    if not path.exists():
+        return default
+    return json.loads(path.read_text())
+
+
+class Run:
+    """A run folder: RUN/report.json (all landers) and RUN/<lander>/ per lander."""
+
+    def __init__(self, root: Path):
+        self.root = Path(root)
+
+    def lander_dir(self, lander: str) -> Path:
+        return self.root / canonical_lander_name(lander)
+
+    @property
+    def report_path(self) -> Path:
+        return self.root / "report.json"
+
+    def report(self) -> dict:
+        return read_json(self.report_path, {})
+
+    def update_report(self, lander: str, section: str, value) -> None:
+        rep = self.report()
+        rep.setdefault(canonical_lander_name(lander), {})
+        entry = rep[canonical_lander_name(lander)]
+        if isinstance(value, dict) and isinstance(entry.get(section), dict):
+            entry[section].update(value)
+        else:
+            entry[section] = value
+        write_json(self.report_path, rep)
+
+    def landers(self) -> list[str]:
+        return [d.name for d in sorted(self.root.iterdir()) if d.is_dir() and (d / "stages.json").exists()] \
+            if self.root.exists() else []
+
+    # ------------------------------------------------------------------ caching
+    def stages(self, lander: str) -> dict:
+        return read_json(self.lander_dir(lander) / "stages.json", {})
+
+    def stage(self, lander: str, name: str, key_material, outputs: list[str], fn: Callable[[], dict],
+              log: Callable[[str], None] = print) -> dict:
+        d = self.lander_dir(lander)
+        d.mkdir(parents=True, exist_ok=True)
+        key = _hash(key_material)
+        done = self.stages(lander).get(name)
+        if done and done.get("key") == key and all((d / o).exists() for o in outputs):
+            log(f"[{lander}] {name}: cached ({done.get('seconds', 0):.1f} s when run)")
+            return done
+        log(f"[{lander}] {name}: running")
+        start = time.perf_counter()
+        info = fn() or {}
+        record = {"key": key, "seconds": time.perf_counter() - start, "finished": time.time(), **info}
+        st = self.stages(lander)
+        st[name] = record
+        write_json(d / "stages.json", st)
+        rep = self.report()
+        rep.setdefault(lander, {}).setdefault("timings", {})[name] = record["seconds"]
+        write_json(self.report_path, rep)
+        return record
+
+    def key(self, lander: str, name: str) -> Optional[str]:
+        return self.stages(lander).get(name, {}).get("key")
+
+
+# ----------------------------------------------------------------------------- stages
+def stage_data(run: Run, lander: str, s: StudySettings, workers: int, log=print, data_dir: Optional[Path] = None):
+    """Expert campaign into RUN/<lander>/data (or use an existing dataset folder)."""
+    d = run.lander_dir(lander)
+    data = Path(data_dir) if data_dir else d / "data"
+    campaign = CampaignSettings(lander=lander, trajectories=s.data.trajectories, seed=s.data.seed, expert=s.data.expert)
+
+    def fn():
+        executor = LocalProcessExecutor(workers) if workers > 1 else SerialExecutor()
+        info = run_campaign(data, campaign, executor=executor)
+        return {"data_dir": str(data), "dataset": {k: info[k] for k in ("splits", "median_solve_seconds",
+                                                                          "median_iterations", "completed")},
+                "failures": len(info["failures"])}
+
+    key = {"campaign": campaign.identity(), "data": str(data)}
+    rec = run.stage(lander, "data", key, [], fn, log)
+    run.update_report(lander, "dataset", rec.get("dataset", {}))
+    return data
+
+
+def _load_splits(data: Path):
+    try:
+        ds = TrajectoryDataset(data)
+    except DatasetError as err:
+        raise PinpointError(str(err)) from err
+    return ds, {k: ds.pairs(k) for k in ("train", "validation", "test")}
+
+
+def stage_train(run: Run, lander: str, s: StudySettings, data: Path, log=print, device: str = "cpu"):
+    """Behavioral cloning, NNLF steps 1 and 2, constrained maximin co-training."""
+    d = run.lander_dir(lander)
+    ds, sp = _load_splits(data)
+    if ds.spec.name != canonical_lander_name(lander):
+        raise PinpointError(f"dataset {data} is for {ds.spec.name}, not {lander}")
+    spec = ds.spec
+    (X, U, _), (Xv, Uv, _), (Xt, Ut, _) = sp["train"], sp["validation"], sp["test"]
+    if len(X) == 0:
+        raise PinpointError(f"dataset {data} has no solved training trajectories; generate more")
+    data_key = run.key(lander, "data") or _hash(sorted(p.name for p in (data / "trajectories").glob("*.npz")))
+
+    def fn_bc():
+        res = train_policy(spec.name, X, U, Xv, Uv, s.imitation)
+        res.policy.save(d / "policy_pretrained.pt", {"best_epoch": res.best_epoch})
+        write_json(d / "bc_log.json", {"train_loss": res.train_loss, "validation_loss": res.validation_loss,
+                                       "best_epoch": res.best_epoch, "seconds": res.seconds})
+        return {"best_epoch": res.best_epoch}
+
+    bc_key = {"data": data_key, "imitation": dataclasses.asdict(s.imitation)}
+    rec = run.stage(lander, "train.imitation", bc_key, ["policy_pretrained.pt"], fn_bc, log)
+
+    def fn_nnlf():
+        V = make_nnlf(spec, s.nnlf)
+        log1 = pretrain_on_expert(V, spec, X, U, s.nnlf)
+        V.save(d / "nnlf_step1.pt")
+        policy = PolicyNetwork.load(d / "policy_pretrained.pt")
+        log2 = pretrain_on_policy(V, policy, spec, s.nnlf)
+        V.save(d / "nnlf_step2.pt")
+        write_json(d / "nnlf_log.json", {"step1": log1, "step2": log2})
+        return {}
+
+    nnlf_key = {"bc": rec["key"], "nnlf": dataclasses.asdict(s.nnlf)}
+    rec2 = run.stage(lander, "train.nnlf", nnlf_key, ["nnlf_step1.pt", "nnlf_step2.pt"], fn_nnlf, log)
+
+    def fn_con():
+        policy = PolicyNetwork.load(d / "policy_pretrained.pt")
+        V = NeuralLyapunov.load(d / "nnlf_step2.pt")
+        out = constrained_training(V, policy, spec, X, U, Xv, Uv, s.constrained, checkpoint=d / "constrained_checkpoint.pt")
+        policy.save(d / "policy.pt", {"converged": out["converged"]})
+        V.save(d / "nnlf.pt")
+        write_json(d / "constrained_log.json", out)
+        return {"converged": out["converged"], "episodes": len(out["episodes"])}
+
+    con_key = {"nnlf": rec2["key"], "constrained": dataclasses.asdict(s.constrained)}
+    ck = d / "constrained_checkpoint.pt"
+    prev = run.stages(lander).get("train.constrained", {})
+    if ck.exists() and prev.get("key") not in (None, _hash(con_key)) and prev.get("key") != "in-progress":
+        ck.unlink()  # settings changed: the old checkpoint belongs to another problem
+    con_rec = run.stage(lander, "train.constrained", con_key, ["policy.pt", "nnlf.pt"], fn_con, log)
+    if ck.exists():
+        ck.unlink()
+    pre = PolicyNetwork.load(d / "policy_pretrained.pt")
+    post = PolicyNetwork.load(d / "policy.pt")
+    run.update_report(lander, "policy", {
+        "open_loop_test_mse": policy_mse(post, Xt, Ut),
+        "open_loop_test_mse_pretrained": policy_mse(pre, Xt, Ut),
+        "equilibrium_error": post.equilibrium_error(),
+        "pin_equilibrium": post.pin_equilibrium,
+        "test_pairs": int(len(Xt)),
+        "constrained_converged": bool(con_rec.get("converged", False)),
+        "constrained_episodes": int(con_rec.get("episodes", 0)),
+    })
+    _training_figures(d, spec)
+    return con_rec
+
+
+def stage_certify(run: Run, lander: str, s: StudySettings, data: Path, log=print):
+    d = run.lander_dir(lander)
+    ds, sp = _load_splits(data)
+    spec = ds.spec
+    Xt, Ut, _ = sp["test"]
+    cs = s.certificates
+
+    def fn():
+        figs = d / "figures"
+        figs.mkdir(exist_ok=True)
+        certs = {}
+        q = QuadraticLyapunov(num_states=spec.num_states)
+        vq = batched_vdot(q, spec, Xt, Ut)
+        certs["quadratic_expert_test"] = sampled_certificate(
+            vq, "expert test states and controls (all nodes of the test trajectories), V = x^T x / 2", cs.p_satisfy)
+        phase_plot(figs / "vdot_quadratic_expert_test.png", spec, Xt, vq, "V = ½xᵀx on expert test pairs")
+        V1 = NeuralLyapunov.load(d / "nnlf_step1.pt")
+        v1 = batched_vdot(V1, spec, Xt, Ut)
+        certs["nnlf_expert_test"] = sampled_certificate(
+            v1, "expert test states and controls, NNLF after step 1", cs.p_satisfy)
+        phase_plot(figs / "vdot_nnlf_expert_test.png", spec, Xt, v1, "NNLF (step 1) on expert test pairs")
+        V = NeuralLyapunov.load(d / "nnlf.pt")
+        policy = PolicyNetwork.load(d / "policy.pt")
+        xmc = spec.sample_xmc(np.random.default_rng([cs.seed, 1]), cs.xmc_test_samples)
+        vm = batched_vdot(V, spec, xmc, policy=policy)
+        lo, hi = xmc_support_box(spec)
+        adv = adversarial_search(V, policy, spec, xmc, lo, hi, steps=cs.adversarial_steps)
+        certs["nnlf_mc_test"] = sampled_certificate(
+            vm, spec.xmc_description() + ", independent test sample, u = clip(pi(x))", cs.p_satisfy,
+            adversarial_worst=adv["worst_vdot"])
+        certs["nnlf_mc_test"]["adversarial"] = adv
+        phase_plot(figs / "vdot_nnlf_mc_test.png", spec, xmc, vm, "NNLF, X_MC test under π_θ")
+        # The paper's baseline on the closed loop too, for comparison.
+        vqm = batched_vdot(q, spec, xmc, policy=policy)
+        certs["quadratic_mc_test"] = sampled_certificate(vqm, spec.xmc_description() + ", V = x^T x / 2, u = clip(pi(x))", cs.p_satisfy)
+        write_json(d / "certificates.json", certs)
+        _open_loop_figure(figs / "open_loop_policy_test.png", ds, policy)
+        return {}
+
+    key = {"train": run.key(lander, "train.constrained"), "cert": dataclasses.asdict(cs)}
+    run.stage(lander, "certify", key, ["certificates.json"], fn, log)
+    run.update_report(lander, "certificates", read_json(d / "certificates.json"))
+
+
+# ----------------------------------------------------------------------------- figures
+def _training_figures(d: Path, spec) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figs = d / "figures"
+    figs.mkdir(exist_ok=True)
+    bc = read_json(d / "bc_log.json", {})
+    nn = read_json(d / "nnlf_log.json", {})
+    con = read_json(d / "constrained_log.json", {})
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    if bc:
+        axes[0].semilogy(bc["train_loss"], label="train (normalised)")
+        axes[0].semilogy(bc["validation_loss"], label="validation [N²]")
+        axes[0].set_title("behavioral cloning MSE")
+        axes[0].set_xlabel("epoch")
+        axes[0].legend(fontsize=8)
+    if nn:
+        for k, lab in (("step1", "step 1: expert pairs"), ("step2", "step 2: X_MC under π")):
+            axes[1].plot([r["max_vdot"] for r in nn[k]], label=lab)
+        axes[1].axhline(0, color="k", lw=0.5)
+        axes[1].set_yscale("symlog", linthresh=1e-3)
+        axes[1].set_title("NNLF pretraining: batch max V̇")
+        axes[1].set_xlabel("Adam step")
+        axes[1].legend(fontsize=8)
+    if con and con.get("episodes"):
+        ep = con["episodes"]
+        ax = axes[2]
+        ax.plot([e["max_vdot_val"] for e in ep], label="max V̇ (validation X_MC)")
+        ax.plot([e["lambda"] for e in ep], label="λ")
+        ax.plot([e["mse_val"] for e in ep], label="imitation MSE_val [N²]")
+        ax.axhline(0, color="k", lw=0.5)
+        ax.set_yscale("symlog", linthresh=1e-3)
+        ax.set_xlabel("episode")
+        ax.set_title("constrained maximin")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(figs / "training_curves.png", dpi=110)
+    plt.close(fig)
+
+
+def _open_loop_figure(path: Path, ds: TrajectoryDataset, policy: PolicyNetwork) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    spec = ds.spec
+    ids = [i for i in ds.splits["test"] if (r := ds.trajectory(i)) is not None and r["success"]][:3]
+    fig, axes = plt.subplots(1, spec.num_controls, figsize=(4 * spec.num_controls, 3.2))
+    p = policy.to(torch.float64)
+    for i in ids:
+        r = ds.trajectory(i)
+        with torch.no_grad():
+            u = p.clipped(torch.as_tensor(r["states"])).numpy()
+        for j, ax in enumerate(np.atleast_1d(axes)):
+            line, = ax.plot(r["times"], r["controls"][:, j], lw=1.5)
+            ax.plot(r["times"], u[:, j], "--", color=line.get_color(), lw=1)
+            ax.set_title(f"{spec.control_names[j]} [N]: expert (—) vs π_θ(x*) (--)", fontsize=9)
+            ax.set_xlabel("t [s]")
+    policy.to(torch.float32)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def record_run_metadata(run: Run, s: StudySettings, landers: list[str], argv: list[str]) -> None:
+    run.root.mkdir(parents=True, exist_ok=True)
+    write_json(run.root / "settings.json", {"settings": to_dict(s), "landers": landers, "command": argv,
+                                           "software": software_versions()})
