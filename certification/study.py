@@ -346,3 +346,98 @@ def record_run_metadata(run: Run, s: StudySettings, landers: list[str], argv: li
     run.root.mkdir(parents=True, exist_ok=True)
     write_json(run.root / "settings.json", {"settings": to_dict(s), "landers": landers, "command": argv,
                                            "software": software_versions()})
+
+
+def stage_simulate(run: Run, lander: str, s: StudySettings, workers: int, log=print, landings: Optional[int] = None):
+    from certification.monte_carlo import run_monte_carlo
+
+    d = run.lander_dir(lander)
+    mc = dataclasses.replace(s.monte_carlo, landings=landings or s.monte_carlo.landings)
+    if not (d / "policy.pt").exists():
+        raise PinpointError(f"{d} has no trained policy; run 'pinpoint train' (or 'pinpoint run') first")
+
+    def fn():
+        out = run_monte_carlo(d / "policy.pt", d / "nnlf.pt", mc, workers=workers, expert_settings=s.data.expert, out_dir=d)
+        write_json(d / "monte_carlo.json", out)
+        return {}
+
+    key = {"train": run.key(lander, "train.constrained"), "mc": dataclasses.asdict(mc), "expert": dataclasses.asdict(s.data.expert)}
+    run.stage(lander, "simulate", key, ["monte_carlo.json"], fn, log)
+    out = read_json(d / "monte_carlo.json")
+    run.update_report(lander, "monte_carlo", out["summary"])
+    run.update_report(lander, "certificates", {"nnlf_closed_loop": out["certificate"]})
+
+
+def stage_sos(run: Run, lander: str, s: StudySettings, data: Path, log=print):
+    from certification.sos import best_quadratic_on_pairs, coverage, roa_certificate
+    from controllers.expert import numeric_derivatives
+
+    d = run.lander_dir(lander)
+    if not (d / "policy.pt").exists():
+        raise PinpointError(f"{d} has no trained policy; run 'pinpoint train' (or 'pinpoint run') first")
+    ds, sp = _load_splits(data)
+    spec = ds.spec
+    Xt, Ut, _ = sp["test"]
+
+    def fn():
+        best = best_quadratic_on_pairs(spec, Xt, numeric_derivatives(spec, Xt, Ut), solver="clarabel")
+        # Cross-check the SDP's share on all test pairs in physical units.
+        vq = batched_vdot(QuadraticLyapunov(np.array(best["best_P"]), spec.num_states), spec, Xt, Ut)
+        best["quadratic_expert_best_fraction_all_test_pairs"] = float(np.mean(vq <= 0))
+        policy = PolicyNetwork.load(d / "policy.pt")
+        roa = roa_certificate(policy, spec, s.sos.surrogate_degree, s.sos.surrogate_radius,
+                              s.sos.multiplier_degree, s.sos.solver, check_samples=s.sos.check_samples)
+        V = NeuralLyapunov.load(d / "nnlf.pt")
+        rng = np.random.default_rng(77)
+        xmc = spec.sample_xmc(rng, 50000)
+        box = spec.sample_initial_states(rng, 50000)
+        cov = coverage(spec, roa.get("P", np.eye(6)), roa["roa_rho"], batched_vdot(V, spec, xmc, policy=policy), xmc,
+                       box, batched_vdot(V, spec, box, policy=policy))
+        out = {"best_quadratic": best, "roa": roa, "coverage": cov}
+        write_json(d / "sos.json", out)
+        _coverage_figure(d / "figures" / "sos_vs_nnlf_coverage.png", spec, roa, V, policy, xmc)
+        return {}
+
+    key = {"train": run.key(lander, "train.constrained"), "sos": dataclasses.asdict(s.sos), "data": run.key(lander, "data")}
+    run.stage(lander, "sos", key, ["sos.json"], fn, log)
+    out = read_json(d / "sos.json")
+    run.update_report(lander, "sos", {
+        "quadratic_expert_best_fraction": out["best_quadratic"]["quadratic_expert_best_fraction_all_test_pairs"],
+        "quadratic_expert_all_pairs_feasible": out["best_quadratic"]["all_pairs_feasible"],
+        "roa_rho": out["roa"]["roa_rho"],
+        "roa_surrogate_error": out["roa"]["roa_surrogate_error"],
+        "roa_check_positive_vdot_true_closed_loop": out["roa"].get("check_positive_vdot_true_closed_loop"),
+        "roa_check_samples": out["roa"].get("check_samples"),
+        "solver": out["roa"]["solver"],
+        "coverage": out["coverage"],
+    })
+
+
+def _coverage_figure(path: Path, spec, roa, V, policy, xmc):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    i, j = spec.phase_plane
+    vd = batched_vdot(V, spec, xmc, policy=policy)
+    fig, ax = plt.subplots(figsize=(5.5, 4.5))
+    ok = vd <= 0
+    ax.scatter(xmc[ok, i], xmc[ok, j], s=1, c="tab:blue", alpha=0.3, label="NNLF V̇ ≤ 0 (X_MC)", rasterized=True)
+    ax.scatter(xmc[~ok, i], xmc[~ok, j], s=6, c="tab:red", label="NNLF V̇ > 0", rasterized=True)
+    if roa.get("roa_rho", 0) > 0:
+        P = np.array(roa["P"])
+        # Projection of the ellipsoid {x^T P x <= rho} onto the (i, j) plane.
+        S = np.linalg.inv(P)[np.ix_([i, j], [i, j])] * roa["roa_rho"]
+        th = np.linspace(0, 2 * np.pi, 200)
+        L = np.linalg.cholesky(S)
+        e = L @ np.vstack([np.cos(th), np.sin(th)])
+        ax.plot(e[0], e[1], "k-", lw=2, label=f"SOS quadratic ROA (ρ = {roa['roa_rho']:.3g})")
+    ax.set_xlabel(f"{spec.state_names[i]} [{spec.state_units[i]}]")
+    ax.set_ylabel(f"{spec.state_names[j]} [{spec.state_units[j]}]")
+    ax.set_title("SOS quadratic region vs NNLF certificate", fontsize=10)
+    ax.legend(fontsize=7, loc="upper right", markerscale=3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

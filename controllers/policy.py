@@ -211,7 +211,7 @@ def train_policy(lander: str, X: np.ndarray, U: np.ndarray, Xv: np.ndarray, Uv: 
             opt.zero_grad()
             loss.backward()
             opt.step()
-            total += float(loss) * len(idx)
+            total += float(loss.detach()) * len(idx)
         train_hist.append(total / len(Xt))
         with torch.no_grad():
             val = float(torch.mean((policy(Xvt) - Uvt) ** 2))

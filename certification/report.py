@@ -1,0 +1,132 @@
+"""RUN/report.md from RUN/report.json and RUN/settings.json (``pinpoint report RUN``)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+PAPER = {
+    "point-mass": {"quadratic_expert_test": "74.8 %", "nnlf_expert_test": "100 %", "nnlf_mc_test": "100 %",
+                   "monte_carlo": "1000 / 1000 land", "nnlf_closed_loop": "99.9935 %"},
+    "rigid-body": {"quadratic_expert_test": "72.7 %", "nnlf_expert_test": "100 %", "nnlf_mc_test": "99.9999 %",
+                   "monte_carlo": "1000 / 1000 land", "nnlf_closed_loop": "99.9999 %"},
+}
+ROWS = [
+    ("quadratic_expert_test", "P(V̇ ≤ 0), V = ½xᵀx, expert test pairs"),
+    ("nnlf_expert_test", "P(V̇_φ ≤ 0), expert test pairs (NNLF step 1)"),
+    ("nnlf_mc_test", "P(V̇_φ ≤ 0), X_MC test under π_θ (after constrained training)"),
+    ("nnlf_closed_loop", "P(V̇_φ ≤ 0) on simulated closed-loop states"),
+]
+FIGURES = [
+    ("vdot_quadratic_expert_test.png", "V̇ sign, quadratic V on expert test pairs"),
+    ("vdot_nnlf_expert_test.png", "V̇ sign, NNLF (step 1) on expert test pairs"),
+    ("vdot_nnlf_mc_test.png", "V̇ sign, NNLF on X_MC test states under π_θ"),
+    ("vdot_nnlf_closed_loop.png", "V̇ sign, NNLF on simulated states"),
+    ("training_curves.png", "Training: behavioral cloning, NNLF pretraining, constrained maximin"),
+    ("open_loop_policy_test.png", "Open-loop policy test on expert test trajectories"),
+    ("monte_carlo_histories.png", "Monte Carlo closed-loop histories"),
+    ("sos_vs_nnlf_coverage.png", "SOS quadratic region vs NNLF certificate"),
+]
+
+
+def _pct(x):
+    return "—" if x is None else f"{100 * x:.4f} %"
+
+
+def _f(x, fmt="{:.4g}"):
+    try:
+        return fmt.format(x)
+    except (TypeError, ValueError):
+        return "—"
+
+
+def write_report(run_dir: Path) -> Path:
+    run_dir = Path(run_dir)
+    rep = json.loads((run_dir / "report.json").read_text()) if (run_dir / "report.json").exists() else {}
+    meta = json.loads((run_dir / "settings.json").read_text()) if (run_dir / "settings.json").exists() else {}
+    L = ["# Pinpoint study report", ""]
+    if meta:
+        L += [f"Command: `{' '.join(meta.get('command', []))}`  ", f"Preset: **{meta.get('settings', {}).get('preset', '?')}**  ",
+              "Software: " + ", ".join(f"{k} {v}" for k, v in meta.get("software", {}).items()), ""]
+    L += ["Sampled fractions are estimates: each comes with its count, its sampling distribution and a one-sided 95 % "
+          "Clopper–Pearson lower bound; the level is Brunke et al.'s Level II when that bound reaches p_satisfy. "
+          "None of them is a Level III (everywhere) guarantee.", ""]
+    for lander, r in rep.items():
+        if not isinstance(r, dict):
+            continue
+        certs = r.get("certificates", {})
+        L += [f"## {lander}", "", "### Results (paper layout)", "",
+              "| quantity | ours | 95 % lower bound | samples | level | worst V̇ | paper |", "|---|---|---|---|---|---|---|"]
+        for key, label in ROWS:
+            c = certs.get(key)
+            if c:
+                L.append(f"| {label} | {_pct(c['fraction'])} | {_pct(c['lower_bound_95'])} | {c['satisfied']} / {c['total']} "
+                         f"| {c['level']} | {_f(c['worst_vdot'])} | {PAPER.get(lander, {}).get(key, '—')} |")
+            else:
+                L.append(f"| {label} | not run | | | | | {PAPER.get(lander, {}).get(key, '—')} |")
+        mc = r.get("monte_carlo")
+        if mc:
+            L.append(f"| Monte Carlo closed-loop landings | {mc['landed']} / {mc['landings']} land "
+                     f"({_pct(mc['landed_fraction'])}) | {_pct(mc['landed_lower_95'])} | {mc['landings']} | | | "
+                     f"{PAPER.get(lander, {}).get('monte_carlo', '—')} |")
+        L.append("")
+        if "nnlf_mc_test" in certs and "adversarial" in certs["nnlf_mc_test"]:
+            a = certs["nnlf_mc_test"]["adversarial"]
+            L += [f"Adversarial search (projected gradient ascent on V̇ over ±4σ of X_MC, {a['steps']} steps): "
+                  f"worst V̇ = {_f(a['worst_vdot'])}.", ""]
+        for key in ("quadratic_mc_test",):
+            if key in certs:
+                c = certs[key]
+                L += [f"For comparison, V = ½xᵀx on the same X_MC test under π_θ: {_pct(c['fraction'])} "
+                      f"(lower bound {_pct(c['lower_bound_95'])}).", ""]
+        L += ["Distributions:", ""]
+        for key, _ in ROWS:
+            if key in certs:
+                L.append(f"- `{key}`: {certs[key]['distribution']}")
+        L.append("")
+        pol = r.get("policy")
+        if pol:
+            L += ["### Policy", "", "| | value |", "|---|---|",
+                  f"| open-loop test MSE after constrained training [N²] | {_f(pol['open_loop_test_mse'])} |",
+                  f"| open-loop test MSE after behavioral cloning [N²] | {_f(pol['open_loop_test_mse_pretrained'])} |",
+                  f"| \\|π(0) − u_eq\\| [N] (hover pin {'on' if pol.get('pin_equilibrium') else 'off'}) | {_f(pol['equilibrium_error'], '{:.3g}')} |",
+                  f"| constrained training converged (paper's stopping rule) | {pol.get('constrained_converged')} after {pol.get('constrained_episodes')} episodes |",
+                  ""]
+        if mc:
+            L += ["### Monte Carlo", "", "| | value |", "|---|---|",
+                  f"| landed | {mc['landed']} / {mc['landings']} (95 % interval {_pct(mc['landed_lower_95'])} – {_pct(mc.get('landed_upper_95'))}) |",
+                  f"| fuel gap to the expert, median / 95th percentile | {_f(mc['fuel_gap_median_pct'], '{:.2f}')} % / {_f(mc['fuel_gap_p95_pct'], '{:.2f}')} % |",
+                  f"| median time to land [s] | {_f(mc.get('time_to_land_median'))} |",
+                  f"| landed thresholds | {mc.get('thresholds')} |",
+                  f"| simulation wall time [s] | {_f(mc.get('simulation_seconds'))} |", ""]
+        sos = r.get("sos")
+        if sos:
+            cov = sos.get("coverage", {})
+            L += ["### Quadratic SOS baseline vs NNLF", "", "| | value |", "|---|---|",
+                  f"| best quadratic xᵀPx on expert test pairs (SDP, L1 relaxation) | {_pct(sos['quadratic_expert_best_fraction'])} |",
+                  f"| some quadratic certifies every sampled test pair | {sos.get('quadratic_expert_all_pairs_feasible')} |",
+                  f"| ROA sublevel ρ of xᵀPx (surrogate closed loop, SOS, {sos.get('solver')}) | {_f(sos['roa_rho'])} |",
+                  f"| surrogate RMS fitting error of clip(π) [N] | {_f(sos['roa_surrogate_error'])} |",
+                  f"| true closed loop: samples inside the ROA with V̇ > 0 | {sos.get('roa_check_positive_vdot_true_closed_loop')} / {sos.get('roa_check_samples')} |",
+                  f"| share of X_MC: inside SOS region / NNLF V̇ ≤ 0 | {_pct(cov.get('sos_share_xmc'))} / {_pct(cov.get('nnlf_share_xmc'))} |",
+                  f"| share of the initial box: inside SOS region / NNLF V̇ ≤ 0 | {_pct(cov.get('sos_share_box'))} / {_pct(cov.get('nnlf_share_box'))} |",
+                  ""]
+        ds = r.get("dataset")
+        if ds:
+            L += ["### Dataset", "", "| split | trajectories | pairs |", "|---|---|---|"]
+            for k, v in ds.get("splits", {}).items():
+                L.append(f"| {k} | {v['trajectories']} | {v['pairs']} |")
+            L += ["", f"Median expert solve {_f(ds.get('median_solve_seconds'), '{:.3f}')} s, median IPOPT iterations {_f(ds.get('median_iterations'), '{:.0f}')}.", ""]
+        t = r.get("timings")
+        if t:
+            L += ["### Stage timings", "", "| stage | seconds |", "|---|---|"] + [f"| {k} | {v:.1f} |" for k, v in t.items()] + [""]
+        L += ["### Figures", ""]
+        for fname, cap in FIGURES:
+            p = run_dir / lander / "figures" / fname
+            if p.exists():
+                L += [f"**{cap}**", "", f"![{cap}]({lander}/figures/{fname})", ""]
+    if meta:
+        L += ["## Settings", "", "```json", json.dumps(meta.get("settings", {}), indent=1), "```", ""]
+    out = run_dir / "report.md"
+    out.write_text("\n".join(L))
+    return out
