@@ -189,6 +189,11 @@ def roa_certificate(policy, spec, degree: int = 1, radius: float = 0.5, multipli
     rho = lo
     # Sampling cross-check inside {V <= rho}: the surrogate and the true closed loop.
     rng = np.random.default_rng(1)
+    if rho <= 0:
+        return {"roa_rho": 0.0, "roa_rho_box_limit": rho_box, "P": P.tolist(), "roa_surrogate_error": rms,
+                "roa_surrogate_max_error": max_err, "surrogate_degree": degree, "solver": solver,
+                "reason": "no positive rho certified", "check_samples": 0,
+                "check_positive_vdot_true_closed_loop": 0, "seconds": time.perf_counter() - start}
     L = np.linalg.cholesky(Pinv * rho)
     z = rng.normal(size=(check_samples, n))
     z = z / np.linalg.norm(z, axis=1, keepdims=True) * rng.uniform(0, 1, (check_samples, 1)) ** (1 / n)

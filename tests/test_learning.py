@@ -1,0 +1,117 @@
+import pickle
+
+import numpy as np
+import pytest
+import torch
+
+from certification.certificates import clopper_pearson_lower, sampled_certificate
+from certification.lyapunov import NeuralLyapunov, QuadraticLyapunov, default_input_scale, vdot
+from certification.training import ConstrainedSettings, constrained_training, make_nnlf, NnlfSettings
+from controllers.drake_policy import make_policy_controller
+from controllers.policy import PolicyNetwork
+from landers import get_spec, make_lander, torch_dynamics
+
+
+def _policy(name="point-mass", pin=True, seed=0):
+    torch.manual_seed(seed)
+    spec = get_spec(name)
+    return PolicyNetwork(name, x_mean=np.linspace(-1, 1, 6), x_std=np.linspace(1, 3, 6),
+                         u_mean=spec.hover_thrust, u_std=np.full(spec.num_controls, 4.0), pin_equilibrium=pin)
+
+
+@pytest.mark.parametrize("name", ["point-mass", "rigid-body"])
+def test_hover_pin_and_drake_controller_equal_torch(name):
+    p = _policy(name).double()
+    assert p.equilibrium_error() < 1e-12
+    assert _policy(name, pin=False).equilibrium_error() > 1e-6  # the pin is what makes it hold
+    c = make_policy_controller(p)
+    ctx = c.CreateDefaultContext()
+    X = get_spec(name).sample_xmc(np.random.default_rng(0), 50)
+    got = []
+    for x in X:
+        c.GetInputPort("state").FixValue(ctx, x)
+        got.append(c.GetOutputPort("thrust").Eval(ctx).copy())
+    with torch.no_grad():
+        ref = p.clipped(torch.as_tensor(X)).numpy()
+    np.testing.assert_allclose(np.array(got), ref, atol=1e-9, rtol=0)
+
+
+def test_policy_files_round_trip_and_refuse_code(tmp_path):
+    p = _policy()
+    p.save(tmp_path / "p.pt")
+    q = PolicyNetwork.load(tmp_path / "p.pt")
+    x = torch.randn(4, 6)
+    assert torch.equal(p(x), q(x))
+
+    class Evil:
+        def __reduce__(self):
+            return (print, ("code ran",))
+
+    with open(tmp_path / "evil.pt", "wb") as f:
+        pickle.dump({"format": "pinpoint-policy-v1", "x": Evil()}, f)
+    with pytest.raises(ValueError, match="refusing"):
+        PolicyNetwork.load(tmp_path / "evil.pt")
+
+
+def test_nnlf_structure_positive_definite_and_vdot():
+    spec = get_spec("rigid-body")
+    V = NeuralLyapunov(input_scale=default_input_scale(spec), seed=3).double()
+    assert V(torch.zeros(1, 6, dtype=torch.float64)).item() == 0.0
+    X = torch.as_tensor(spec.sample_xmc(np.random.default_rng(1), 2000))
+    X = torch.cat([X, 1e-4 * X[:10]])  # also close to the origin
+    assert torch.all(V(X) > 0)
+    U = torch.as_tensor(np.random.default_rng(2).uniform(spec.control_lower, spec.control_upper, (len(X), 2)))
+    f = torch_dynamics(spec, X, U)
+    h = 1e-6
+    fd = (V(X + h * f) - V(X - h * f)) / (2 * h)
+    np.testing.assert_allclose(vdot(V, spec, X, U).detach().numpy(), fd.detach().numpy(), rtol=1e-5, atol=1e-7)
+    with pytest.raises(ValueError, match="must not shrink"):
+        NeuralLyapunov(6, (100, 50))
+
+
+def test_vdot_uses_the_drake_dynamics():
+    spec = get_spec("point-mass")
+    lander = make_lander("point-mass")
+    ctx = lander.CreateDefaultContext()
+    rng = np.random.default_rng(4)
+    x, u = spec.sample_xmc(rng, 1)[0], np.array([3.0, -2.0, 12.0])
+    ctx.SetContinuousState(x)
+    lander.GetInputPort("thrust").FixValue(ctx, u)
+    f = lander.EvalTimeDerivatives(ctx).CopyToVector()
+    q = QuadraticLyapunov()
+    got = vdot(q, spec, torch.as_tensor(x)[None], torch.as_tensor(u)[None]).item()
+    assert abs(got - x @ f) < 1e-10  # V = x^T x / 2 -> V_dot = x . f
+
+
+def test_clopper_pearson_and_levels():
+    assert abs(clopper_pearson_lower(3000, 3000) - 0.05 ** (1 / 3000)) < 1e-12
+    assert clopper_pearson_lower(0, 10) == 0.0
+    c = sampled_certificate(np.full(10000, -1.0), "test", p_satisfy=0.999)
+    assert c["fraction"] == 1.0 and c["level"] == "II" and c["lower_bound_95"] < 1.0
+    c = sampled_certificate(np.full(1000, -1.0), "test", p_satisfy=0.999)
+    assert c["level"] == "none"  # 1000/1000 is not enough evidence for 99.9 %
+    c = sampled_certificate(np.r_[np.full(99, -1.0), 2.0], "test")
+    assert c["satisfied"] == 99 and c["worst_vdot"] == 2.0
+
+
+def test_constrained_training_resumes_identically(tmp_path):
+    spec = get_spec("point-mass")
+    rng = np.random.default_rng(0)
+    X = spec.sample_initial_states(rng, 300)
+    U = np.tile(spec.hover_thrust, (300, 1)) - X[:, :3] - 2 * X[:, 3:]
+    s = ConstrainedSettings(max_episodes=4, samples_per_episode=600, batch_size=300, validation_samples=500)
+
+    def fresh():
+        torch.manual_seed(0)
+        return _policy(), make_nnlf(spec, NnlfSettings(layers=(10, 12, 14)))
+
+    p1, v1 = fresh()
+    full = constrained_training(v1, p1, spec, X, U, X, U, s, checkpoint=tmp_path / "a.pt", progress=False)
+    p2, v2 = fresh()
+    constrained_training(v2, p2, spec, X, U, X, U, ConstrainedSettings(**{**s.__dict__, "max_episodes": 2}),
+                         checkpoint=tmp_path / "b.pt", progress=False)
+    p3, v3 = fresh()  # a new process would start from fresh weights and load the checkpoint
+    resumed = constrained_training(v3, p3, spec, X, U, X, U, s, checkpoint=tmp_path / "b.pt", progress=False)
+    assert [e["max_vdot_val"] for e in full["episodes"]] == [e["max_vdot_val"] for e in resumed["episodes"]]
+    for a, b in zip(p1.state_dict().values(), p3.state_dict().values()):
+        assert torch.equal(a, b)

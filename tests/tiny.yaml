@@ -1,0 +1,25 @@
+# Tiny settings for the test suite (seconds, not minutes).
+data:
+  trajectories: 9
+  expert:
+    nodes: 30
+imitation:
+  max_epochs: 30
+  batch_size: 50
+nnlf:
+  layers: [20, 30, 40]
+  expert_steps: 40
+  policy_steps: 20
+  batch_size: 500
+constrained:
+  max_episodes: 3
+  samples_per_episode: 1000
+  batch_size: 500
+  validation_samples: 1000
+certificates:
+  xmc_test_samples: 5000
+  adversarial_steps: 10
+monte_carlo:
+  landings: 6
+sos:
+  check_samples: 2000
