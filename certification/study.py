@@ -201,20 +201,19 @@ def stage_train(run: Run, lander: str, s: StudySettings, data: Path, log=print, 
     def fn_con():
         policy = PolicyNetwork.load(d / "policy_pretrained.pt")
         V = NeuralLyapunov.load(d / "nnlf_step2.pt")
-        out = constrained_training(V, policy, spec, X, U, Xv, Uv, s.constrained, checkpoint=d / "constrained_checkpoint.pt")
+        out = constrained_training(V, policy, spec, X, U, Xv, Uv, s.constrained, checkpoint=ck)
         policy.save(d / "policy.pt", {"converged": out["converged"]})
         V.save(d / "nnlf.pt")
         write_json(d / "constrained_log.json", out)
         return {"converged": out["converged"], "episodes": len(out["episodes"])}
 
     con_key = {"nnlf": rec2["key"], "constrained": dataclasses.asdict(s.constrained)}
-    ck = d / "constrained_checkpoint.pt"
-    prev = run.stages(lander).get("train.constrained", {})
-    if ck.exists() and prev.get("key") not in (None, _hash(con_key)) and prev.get("key") != "in-progress":
-        ck.unlink()  # settings changed: the old checkpoint belongs to another problem
+    # The checkpoint's name carries the settings hash, so an interrupted run resumes only
+    # into the same problem; checkpoints of other settings are left alone until done.
+    ck = d / f"constrained_checkpoint_{_hash(con_key)}.pt"
     con_rec = run.stage(lander, "train.constrained", con_key, ["policy.pt", "nnlf.pt"], fn_con, log)
-    if ck.exists():
-        ck.unlink()
+    for old in d.glob("constrained_checkpoint_*.pt"):
+        old.unlink()
     pre = PolicyNetwork.load(d / "policy_pretrained.pt")
     post = PolicyNetwork.load(d / "policy.pt")
     run.update_report(lander, "policy", {
