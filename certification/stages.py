@@ -64,16 +64,22 @@ def cmd_train(args) -> int:
     return 0
 
 
-def cmd_certify(args) -> int:
+def _per_lander_stage(args, stage_name: str) -> int:
+    """certify / sos: the named stage for each lander of RUN, then the report."""
+    from certification import study
     from certification.report import write_report
-    from certification.study import Run, stage_certify
 
-    run = Run(Path(args.run))
+    run = study.Run(Path(args.run))
     s = _settings_for(run.root)
+    stage = getattr(study, f"stage_{stage_name}")
     for lander in _landers_of(run, getattr(args, "lander", None)):
-        stage_certify(run, lander, s, _data_dir(run, lander), _log)
+        stage(run, lander, s, _data_dir(run, lander), _log)
     write_report(run.root)
     return 0
+
+
+def cmd_certify(args) -> int:
+    return _per_lander_stage(args, "certify")
 
 
 def cmd_simulate(args) -> int:
@@ -91,15 +97,7 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_sos(args) -> int:
-    from certification.report import write_report
-    from certification.study import Run, stage_sos
-
-    run = Run(Path(args.run))
-    s = _settings_for(run.root)
-    for lander in _landers_of(run, getattr(args, "lander", None)):
-        stage_sos(run, lander, s, _data_dir(run, lander), _log)
-    write_report(run.root)
-    return 0
+    return _per_lander_stage(args, "sos")
 
 
 def cmd_report(args) -> int:
