@@ -115,6 +115,23 @@ def _simulate_chunk(task):
     return out
 
 
+def median_interval(values: np.ndarray, confidence: float = 0.95) -> list:
+    """Distribution-free two-sided interval for the median: order statistics
+    (x_(k), x_(n+1-k)) with the largest k such that P(Bin(n, 1/2) < k) <= (1 - confidence)/2.
+    [nan, nan] when n is too small for the requested confidence."""
+    from scipy.stats import binom
+
+    x = np.sort(np.asarray(values, float))
+    n = len(x)
+    alpha = (1 - confidence) / 2
+    k = 0
+    while k + 1 <= n and binom.cdf(k, n, 0.5) <= alpha:
+        k += 1
+    if k == 0:
+        return [float("nan"), float("nan")]
+    return [float(x[k - 1]), float(x[n - k])]
+
+
 def run_monte_carlo(policy_path: Path, nnlf_path: Path, s: MonteCarloSettings, workers: int = 1,
                     expert_settings=None, out_dir: Optional[Path] = None, progress: bool = True) -> dict:
     """Simulates ``s.landings`` closed-loop landings; returns the aggregate and per-landing rows."""
@@ -124,11 +141,12 @@ def run_monte_carlo(policy_path: Path, nnlf_path: Path, s: MonteCarloSettings, w
     x0s = spec.sample_initial_states(rng, s.landings)
     expert_fuel = np.full(s.landings, np.nan)
     expert_tf = np.full(s.landings, np.nan)
-    if s.expert_fuel:
+    n_expert = min(s.expert_fuel_landings, s.landings)
+    if n_expert:
         from controllers.campaign import LocalProcessExecutor, SerialExecutor, solve_task
 
         ex = LocalProcessExecutor(workers) if workers > 1 else SerialExecutor()
-        tasks = [(spec.name, dataclasses.asdict(expert_settings), i, x0) for i, x0 in enumerate(x0s)]
+        tasks = [(spec.name, dataclasses.asdict(expert_settings), i, x0) for i, x0 in enumerate(x0s[:n_expert])]
         bar = _bar(progress, len(tasks), "expert fuel (same x0)")
         for i, sol in ex.map_unordered(solve_task, tasks):
             if sol.success:
@@ -169,6 +187,7 @@ def run_monte_carlo(policy_path: Path, nnlf_path: Path, s: MonteCarloSettings, w
     for i, row in enumerate(rows):
         row["x0"] = x0s[i].tolist()
         row["expert_fuel"] = float(expert_fuel[i])
+        row["expert_t_final"] = float(expert_tf[i])
         row["fuel_gap_pct"] = float(100 * (row["fuel"] - expert_fuel[i]) / expert_fuel[i]) if row["landed"] and np.isfinite(expert_fuel[i]) else float("nan")
     landed = sum(r["landed"] for r in rows)
     lo, hi = clopper_pearson_interval(landed, s.landings)
@@ -184,6 +203,9 @@ def run_monte_carlo(policy_path: Path, nnlf_path: Path, s: MonteCarloSettings, w
         "landed_lower_95": lo, "landed_upper_95": hi,
         "fuel_gap_median_pct": float(np.median(gaps)) if len(gaps) else float("nan"),
         "fuel_gap_p95_pct": float(np.percentile(gaps, 95)) if len(gaps) else float("nan"),
+        "fuel_gap_median_ci95": median_interval(gaps),
+        "fuel_gap_samples": int(len(gaps)),
+        "expert_fuel_landings": int(n_expert),
         "time_to_land_median": float(np.nanmedian([r["time_to_land"] for r in rows])) if landed else float("nan"),
         "max_tilt": float(max(r["max_tilt"] for r in rows)),
         "simulation_seconds": sim_seconds,

@@ -29,6 +29,12 @@ FIGURES = [
 ]
 
 
+def _interval(v) -> str:
+    if not v or any(x is None or x != x for x in v):
+        return "—"
+    return f"[{v[0]:.2f} %, {v[1]:.2f} %]"
+
+
 def _pct(x):
     return "—" if x is None else f"{100 * x:.4f} %"
 
@@ -96,6 +102,8 @@ def write_report(run_dir: Path) -> Path:
             L += ["### Monte Carlo", "", "| | value |", "|---|---|",
                   f"| landed | {mc['landed']} / {mc['landings']} (95 % interval {_pct(mc['landed_lower_95'])} – {_pct(mc.get('landed_upper_95'))}) |",
                   f"| fuel gap to the expert, median / 95th percentile | {_f(mc['fuel_gap_median_pct'], '{:.2f}')} % / {_f(mc['fuel_gap_p95_pct'], '{:.2f}')} % |",
+                  f"| 95 % interval on the median gap (order statistics) | {_interval(mc.get('fuel_gap_median_ci95'))} |",
+                  f"| landings with an expert solve from the same x0 / with a gap | {mc.get('expert_fuel_landings', '—')} / {mc.get('fuel_gap_samples', '—')} |",
                   f"| median time to land [s] | {_f(mc.get('time_to_land_median'))} |",
                   f"| landed thresholds | {mc.get('thresholds')} |",
                   f"| simulation wall time [s] | {_f(mc.get('simulation_seconds'))} |", ""]

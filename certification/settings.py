@@ -46,8 +46,10 @@ class MonteCarloSettings:
     """... and final |velocity| below this [m/s] ..."""
     tilt_tolerance: float = 0.0873
     """... and (rigid body) final |phi| below this [rad] (5 deg), never beyond the 50 deg limit."""
-    expert_fuel: bool = True
-    """Solve the expert from every initial state for the fuel gap."""
+    expert_fuel_landings: int = 1000
+    """Solve the expert from the initial states of the first this-many landings for the
+    fuel gap (0: none). The rest still count for the landed fraction and the closed-loop
+    certificate; the report gives the gap's sample size and a 95 % interval on its median."""
 
 
 @dataclasses.dataclass
@@ -89,6 +91,7 @@ class StudySettings:
             ("certificates.xmc_test_samples", self.certificates.xmc_test_samples >= 1, "must be >= 1"),
             ("certificates.p_satisfy", 0 < self.certificates.p_satisfy < 1, "must be in (0, 1)"),
             ("monte_carlo.landings", self.monte_carlo.landings >= 1, "must be >= 1"),
+            ("monte_carlo.expert_fuel_landings", self.monte_carlo.expert_fuel_landings >= 0, "must be >= 0 (0 skips the fuel gap)"),
             ("sos.solver", self.sos.solver in ("scs", "clarabel"), "must be 'scs' or 'clarabel'"),
         ]
         for field, ok, why in checks:
@@ -111,13 +114,14 @@ def preset(name: str) -> StudySettings:
         s.nnlf.expert_steps = 800
         s.nnlf.policy_steps = 300
         s.nnlf.batch_size = 4000
-        s.constrained.max_episodes = 25
+        s.constrained.max_episodes = 200
         s.constrained.samples_per_episode = 20000
         s.constrained.batch_size = 4000
         s.constrained.validation_samples = 20000
         s.constrained.max_minutes = 2.0
         s.certificates.xmc_test_samples = 100000
         s.monte_carlo.landings = 200
+        s.monte_carlo.expert_fuel_landings = 60
         return s
     if name == "paper":
         s = StudySettings(preset="paper")

@@ -112,14 +112,17 @@ def cmd_report(args) -> int:
 
 def estimate_seconds(s, lander: str, workers: int) -> dict:
     """Time estimate from measured rates on this machine kind (2 cores), scaled by size."""
+    from landers.spec import get_spec
+
     per_solve = {"point-mass": 1.5, "rigid-body": 4.5}[lander]  # s, median measured (benchmarks/expert.py)
     data = s.data.trajectories * per_solve / max(workers, 1)
     pairs = s.data.trajectories * s.data.expert.nodes * 4 / 9
-    bc = s.imitation.max_epochs * pairs / 40000.0  # ~40k pair-steps per second at batch 100
+    aug = (1 + len(get_spec(lander).symmetries)) if s.imitation.symmetry_augmentation else 1
+    bc = s.imitation.max_epochs * pairs * aug / 40000.0  # ~40k pair-steps per second at batch 100
     nnlf = (s.nnlf.expert_steps + s.nnlf.policy_steps) * s.nnlf.batch_size / 100000.0  # ~1e5 samples/s with gradients
     con = s.constrained.max_episodes * s.constrained.samples_per_episode * 2 / 100000.0
     cert = s.certificates.xmc_test_samples / 400000.0 + 20
-    mc = s.monte_carlo.landings * (0.02 + per_solve / max(workers, 1))
+    mc = s.monte_carlo.landings * 0.02 + min(s.monte_carlo.expert_fuel_landings, s.monte_carlo.landings) * per_solve / max(workers, 1)
     return {"data": data, "train.imitation": min(bc, 60 * s.imitation.max_minutes), "train.nnlf": nnlf,
             "train.constrained": min(con, 60 * s.constrained.max_minutes), "certify": cert, "simulate": mc, "sos": 30}
 

@@ -173,6 +173,10 @@ def stage_train(run: Run, lander: str, s: StudySettings, data: Path, log=print, 
     (X, U, _), (Xv, Uv, _), (Xt, Ut, _) = sp["train"], sp["validation"], sp["test"]
     if len(X) == 0:
         raise PinpointError(f"dataset {data} has no solved training trajectories; generate more")
+    if s.imitation.symmetry_augmentation:
+        X, U = spec.symmetry_images(X, U)
+        Xv, Uv = spec.symmetry_images(Xv, Uv)
+        log(f"{spec.name}: symmetry augmentation x{1 + len(spec.symmetries)}: {len(X)} train, {len(Xv)} validation pairs")
     data_key = run.key(lander, "data") or _hash(sorted(p.name for p in (data / "trajectories").glob("*.npz")))
 
     def fn_bc():

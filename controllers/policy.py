@@ -160,6 +160,11 @@ class ImitationSettings:
     """Early stopping: epochs without validation improvement (authors: 25)."""
     pin_equilibrium: bool = True
     """Enforce pi(0) = u_eq exactly (beyond the paper)."""
+    symmetry_augmentation: bool = True
+    """Add the lander's symmetry images (LanderSpec.symmetries) of the train and validation
+    pairs: 8x for the point mass, 2x for the rigid body (beyond the paper). The study uses
+    the augmented pairs for cloning, NNLF step 1 and the constrained stage; the test split
+    is never augmented."""
     seed: int = 0
     max_minutes: float = 30.0
     """Wall-clock cap on training [min]; the best validation checkpoint is kept."""

@@ -13,6 +13,30 @@ from landers.parameters import PointMassParameters, RigidBodyParameters
 LANDER_NAMES = ("point-mass", "rigid-body")
 
 
+@dataclasses.dataclass(frozen=True)
+class Symmetry:
+    """A signed permutation g of states and controls that the lander problem is invariant
+    under: f(g x, g u) = g f(x, u), and g maps the thrust bounds, the target, the
+    initial-condition box, X_MC and the cost |u| onto themselves. Then g applied to an
+    optimal trajectory is the optimal trajectory from g x0, so the images of expert pairs
+    are expert pairs too (tested in tests/test_landers.py).
+
+    ``state_perm[i]`` is the source index of new state i; ``state_sign[i]`` its sign.
+    """
+
+    name: str
+    state_perm: tuple[int, ...]
+    state_sign: tuple[float, ...]
+    control_perm: tuple[int, ...]
+    control_sign: tuple[float, ...]
+
+    def states(self, X: np.ndarray) -> np.ndarray:
+        return np.asarray(X)[..., list(self.state_perm)] * np.asarray(self.state_sign)
+
+    def controls(self, U: np.ndarray) -> np.ndarray:
+        return np.asarray(U)[..., list(self.control_perm)] * np.asarray(self.control_sign)
+
+
 def canonical_lander_name(name: str) -> str:
     """Maps user spellings ('point_mass', 'PointMass') to 'point-mass' / 'rigid-body'."""
     key = str(name).strip().lower().replace("_", "-").replace(" ", "-")
@@ -48,6 +72,7 @@ class LanderSpec:
     parameters: object
     derivatives: Callable  # landers.dynamics function (state, thrust, params, math)
     phase_plane: tuple[int, int]  # state indices for the V_dot-sign phase plot
+    symmetries: tuple = ()  # Symmetry maps other than the identity (see Symmetry)
 
     @property
     def num_states(self) -> int:
@@ -75,6 +100,15 @@ class LanderSpec:
                 x[bad, i] = rng.normal(size=int(bad.sum())) * self.xmc_sigma[i]
                 bad = np.abs(x[:, i]) > self.tilt_limit
         return x
+
+    def symmetry_images(self, X: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(X, U) followed by their images under every symmetry: (1 + len(symmetries)) times
+        the pairs, in blocks [identity, g1, g2, ...]."""
+        xs, us = [np.asarray(X)], [np.asarray(U)]
+        for g in self.symmetries:
+            xs.append(g.states(X))
+            us.append(g.controls(U))
+        return np.concatenate(xs), np.concatenate(us)
 
     def clip_controls(self, u: np.ndarray) -> np.ndarray:
         return np.clip(u, self.control_lower, self.control_upper)
@@ -117,7 +151,25 @@ def point_mass_spec(params: PointMassParameters | None = None) -> LanderSpec:
         parameters=p,
         derivatives=point_mass_derivatives,
         phase_plane=(2, 5),
+        symmetries=_point_mass_symmetries(),
     )
+
+
+def _point_mass_symmetries() -> tuple:
+    """The 7 non-identity elements of the square's symmetry group in the x-y plane
+    (mirrors x -> -x, y -> -y and the swap x <-> y). The thrust box |u1|, |u2| <= 20 N
+    admits no other rotation about z."""
+    out = []
+    for swap in (False, True):
+        for sx in (1.0, -1.0):
+            for sy in (1.0, -1.0):
+                if not swap and sx > 0 and sy > 0:
+                    continue
+                sp = (1, 0, 2, 4, 3, 5) if swap else (0, 1, 2, 3, 4, 5)
+                cp = (1, 0, 2) if swap else (0, 1, 2)
+                name = ("swap x-y" if swap else "") + (" mirror x" if sx < 0 else "") + (" mirror y" if sy < 0 else "")
+                out.append(Symmetry(name.strip(), sp, (sx, sy, 1.0, sx, sy, 1.0), cp, (sx, sy, 1.0)))
+    return tuple(out)
 
 
 def rigid_body_spec(params: RigidBodyParameters | None = None) -> LanderSpec:
@@ -146,6 +198,7 @@ def rigid_body_spec(params: RigidBodyParameters | None = None) -> LanderSpec:
         parameters=p,
         derivatives=rigid_body_derivatives,
         phase_plane=(2, 5),
+        symmetries=(Symmetry("mirror x", (0, 1, 2, 3, 4, 5), (-1, 1, -1, -1, 1, -1), (0, 1), (1, -1)),),
     )
 
 

@@ -56,3 +56,19 @@ def test_bad_settings_name_the_field():
         FuelOptimalExpert("point-mass").solve([1, 2, 3])
     with pytest.raises(ValueError, match="tilt"):
         FuelOptimalExpert("rigid-body").solve([0, 10, 1.2, 0, 0, 0])
+
+
+def test_symmetry_image_of_expert_solution_is_the_expert_solution(solutions):
+    """The data augmentation rests on this: g maps the optimal trajectory from x0 onto the
+    optimal trajectory from g x0 (point mass, swap x-y with a mirror)."""
+    from landers import get_spec
+
+    spec = get_spec("point-mass")
+    g = next(s for s in spec.symmetries if s.name == "swap x-y mirror x")
+    sol = solutions["point-mass"]
+    image = FuelOptimalExpert("point-mass").solve(g.states(X0["point-mass"]))
+    assert image.success, image.reason
+    assert abs(image.cost - sol.cost) / sol.cost < 1e-5
+    assert abs(image.t_final - sol.t_final) < 1e-3
+    np.testing.assert_allclose(image.states, g.states(sol.states), atol=1e-2)
+    np.testing.assert_allclose(image.controls, g.controls(sol.controls), atol=0.2)

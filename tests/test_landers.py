@@ -79,3 +79,37 @@ def test_xmc_rigid_body_respects_tilt_limit():
 def test_unknown_lander_message():
     with pytest.raises(ValueError, match="choose one of point-mass, rigid-body"):
         get_spec("lunar-module")
+
+
+@pytest.mark.parametrize("name,count", [("point-mass", 7), ("rigid-body", 1)])
+def test_symmetries_are_symmetries_of_the_drake_system(name, count):
+    """f(g x, g u) = g f(x, u) through the Drake LeafSystem, and g maps the bounds, the
+    initial-condition box and X_MC onto themselves."""
+    lander = make_lander(name)
+    spec = lander.spec
+    assert len(spec.symmetries) == count
+    ctx = lander.CreateDefaultContext()
+    rng = np.random.default_rng(3)
+
+    def f(x, u):
+        ctx.SetContinuousState(x)
+        lander.GetInputPort("thrust").FixValue(ctx, u)
+        return lander.EvalTimeDerivatives(ctx).CopyToVector()
+
+    for g in spec.symmetries:
+        for _ in range(5):
+            x = spec.sample_xmc(rng, 1)[0]
+            u = rng.uniform(spec.control_lower, spec.control_upper)
+            np.testing.assert_allclose(f(g.states(x), g.controls(u)), g.states(f(x, u)), atol=1e-12)
+        lo, hi = g.controls(spec.control_lower), g.controls(spec.control_upper)
+        np.testing.assert_allclose(np.minimum(lo, hi), spec.control_lower)
+        np.testing.assert_allclose(np.maximum(lo, hi), spec.control_upper)
+        blo, bhi = g.states(spec.box_lower), g.states(spec.box_upper)
+        np.testing.assert_allclose(np.minimum(blo, bhi), spec.box_lower)
+        np.testing.assert_allclose(np.abs(g.states(spec.xmc_sigma)), spec.xmc_sigma)
+        np.testing.assert_allclose(g.controls(spec.hover_thrust), spec.hover_thrust)
+    X = rng.normal(size=(4, 6))
+    U = rng.normal(size=(4, spec.num_controls))
+    XA, UA = spec.symmetry_images(X, U)
+    assert XA.shape == (4 * (count + 1), 6) and UA.shape == (4 * (count + 1), spec.num_controls)
+    np.testing.assert_array_equal(XA[:4], X)

@@ -94,6 +94,17 @@ def test_clopper_pearson_and_levels():
     assert c["satisfied"] == 99 and c["worst_vdot"] == 2.0
 
 
+def test_median_interval_order_statistics():
+    from certification.monte_carlo import median_interval
+
+    assert all(np.isnan(median_interval(np.arange(5.0))))  # 5 samples cannot give 95 %
+    lo, hi = median_interval(np.arange(60.0))
+    assert 0 < lo < 29.5 < hi < 59 and lo + hi == 59  # symmetric order statistics
+    rng = np.random.default_rng(1)
+    hits = sum(lo <= np.log(2) <= hi for lo, hi in (median_interval(rng.exponential(size=40)) for _ in range(1000)))
+    assert 0.95 <= hits / 1000 <= 0.995  # exponential(1) median is ln 2
+
+
 def test_constrained_training_resumes_identically(tmp_path):
     spec = get_spec("point-mass")
     rng = np.random.default_rng(0)
