@@ -18,6 +18,13 @@ class DataSettings:
     """Expert trajectories (paper: 90,000)."""
     seed: int = 0
     expert: ExpertSettings = dataclasses.field(default_factory=ExpertSettings)
+    terminal_trajectories: int = 0
+    """Extra expert trajectories from near the target (beyond the paper): initial positions
+    from the box scaled by terminal_position_scale, split 4 : 1 into train and validation
+    only (the test split stays the paper's box). They teach the policy the last metres,
+    where a clone of box-only data creeps in slowly and burns hover fuel."""
+    terminal_position_scale: float = 0.1
+    """Position scale of the terminal campaign's box [-]."""
 
 
 @dataclasses.dataclass
@@ -81,6 +88,8 @@ class StudySettings:
     def validate(self) -> None:
         checks = [
             ("data.trajectories", self.data.trajectories >= 3, "must be >= 3 (train, validation and test need one each)"),
+            ("data.terminal_trajectories", self.data.terminal_trajectories >= 0, "must be >= 0 (0: none)"),
+            ("data.terminal_position_scale", 0 < self.data.terminal_position_scale <= 1, "must be in (0, 1]"),
             ("imitation.max_epochs", self.imitation.max_epochs >= 1, "must be >= 1"),
             ("imitation.batch_size", self.imitation.batch_size >= 1, "must be >= 1"),
             ("imitation.learning_rate", self.imitation.learning_rate > 0, "must be > 0"),
@@ -107,8 +116,13 @@ def preset(name: str) -> StudySettings:
     """'quick': the embedded default (minutes on 2 cores); 'paper': the paper's sizes."""
     if name == "quick":
         s = StudySettings(preset="quick")
-        s.data.trajectories = 90
-        s.imitation.max_epochs = 150
+        s.data.trajectories = 180
+        s.data.terminal_trajectories = 60
+        # IPOPT tol 1e-5 instead of 1e-8 halves a rigid-body solve (5.6 -> 2.8 s median on 6
+        # states, 557 -> 306 iterations) with costs equal to 3e-7 relative; every solution
+        # is still validated (defects, bounds, terminal error) as at the default.
+        s.data.expert.tolerance = 1e-5
+        s.imitation.max_epochs = 1000
         s.imitation.batch_size = 100
         s.imitation.max_minutes = 1.5
         s.nnlf.expert_steps = 800

@@ -47,7 +47,7 @@ def _landers_of(run, lander_arg=None):
 
 
 def cmd_train(args) -> int:
-    from certification.study import Run, record_run_metadata, stage_certify, stage_data, stage_train
+    from certification.study import Run, record_run_metadata, stage_terminal_data, stage_train
     from controllers.campaign import TrajectoryDataset, DatasetError
 
     data = Path(args.data)
@@ -60,7 +60,14 @@ def cmd_train(args) -> int:
     lander = ds.spec.name
     record_run_metadata(run, s, [lander], sys.argv)
     run.stage(lander, "data", {"external": str(data.resolve())}, [], lambda: {"data_dir": str(data.resolve())}, _log)
-    stage_train(run, lander, s, data, _log)
+    terminal = None
+    if args.terminal_data:
+        terminal = Path(args.terminal_data)
+        run.stage(lander, "data.terminal", {"external": str(terminal.resolve())}, [],
+                  lambda: {"data_dir": str(terminal.resolve())}, _log)
+    elif s.data.terminal_trajectories:
+        terminal = stage_terminal_data(run, lander, s, args.workers, _log)
+    stage_train(run, lander, s, data, _log, terminal=terminal)
     return 0
 
 
@@ -129,7 +136,8 @@ def estimate_seconds(s, lander: str, workers: int) -> dict:
 
 def cmd_run(args) -> int:
     from certification.report import write_report
-    from certification.study import Run, record_run_metadata, stage_certify, stage_data, stage_simulate, stage_sos, stage_train
+    from certification.study import (Run, record_run_metadata, stage_certify, stage_data, stage_simulate, stage_sos,
+                                     stage_terminal_data, stage_train)
     from certification.settings import load_settings
     from landers.spec import canonical_lander_name
 
@@ -154,7 +162,8 @@ def cmd_run(args) -> int:
     start = time.perf_counter()
     for lander in landers:
         data = stage_data(run, lander, s, args.workers, _log)
-        stage_train(run, lander, s, data, _log)
+        terminal = stage_terminal_data(run, lander, s, args.workers, _log)
+        stage_train(run, lander, s, data, _log, terminal=terminal)
         stage_certify(run, lander, s, data, _log)
         stage_simulate(run, lander, s, args.workers, _log)
         stage_sos(run, lander, s, data, _log)
@@ -171,6 +180,9 @@ def add_subcommands(sub) -> None:
     t.add_argument("--out", required=True, help="run folder")
     t.add_argument("--preset", default="quick", choices=["quick", "paper"])
     t.add_argument("--config", help="YAML file overriding preset settings")
+    t.add_argument("--terminal-data", help="terminal-phase dataset folder (default: solve data.terminal_trajectories "
+                                           "into RUN/<lander>/data_terminal; 0 of them: none)")
+    t.add_argument("--workers", type=int, default=1, help="processes for the terminal-phase campaign")
     t.set_defaults(func=cmd_train)
 
     for name, func, helptext in (("certify", cmd_certify, "sampled certificates and V_dot phase plots"),

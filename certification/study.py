@@ -155,6 +155,30 @@ def stage_data(run: Run, lander: str, s: StudySettings, workers: int, log=print,
     return data
 
 
+def stage_terminal_data(run: Run, lander: str, s: StudySettings, workers: int, log=print) -> Optional[Path]:
+    """The terminal-phase expert campaign into RUN/<lander>/data_terminal (None when
+    data.terminal_trajectories is 0): initial positions from the box scaled by
+    data.terminal_position_scale, split 4 : 1 : 0 (train, validation; never test)."""
+    if s.data.terminal_trajectories == 0:
+        return None
+    d = run.lander_dir(lander)
+    data = d / "data_terminal"
+    campaign = CampaignSettings(lander=lander, trajectories=s.data.terminal_trajectories, seed=s.data.seed + 1,
+                                split=(4, 1, 0), expert=s.data.expert,
+                                position_scale=s.data.terminal_position_scale)
+
+    def fn():
+        executor = LocalProcessExecutor(workers) if workers > 1 else SerialExecutor()
+        info = run_campaign(data, campaign, executor=executor)
+        return {"data_dir": str(data), "dataset": {k: info[k] for k in ("splits", "median_solve_seconds",
+                                                                          "median_iterations", "completed")},
+                "failures": len(info["failures"])}
+
+    rec = run.stage(lander, "data.terminal", {"campaign": campaign.identity(), "data": str(data)}, [], fn, log)
+    run.update_report(lander, "dataset_terminal", rec.get("dataset", {}))
+    return data
+
+
 def _load_splits(data: Path):
     try:
         ds = TrajectoryDataset(data)
@@ -163,8 +187,12 @@ def _load_splits(data: Path):
     return ds, {k: ds.pairs(k) for k in ("train", "validation", "test")}
 
 
-def stage_train(run: Run, lander: str, s: StudySettings, data: Path, log=print, device: str = "cpu"):
-    """Behavioral cloning, NNLF steps 1 and 2, constrained maximin co-training."""
+def stage_train(run: Run, lander: str, s: StudySettings, data: Path, log=print, device: str = "cpu",
+                terminal: Optional[Path] = None):
+    """Behavioral cloning, NNLF steps 1 and 2, constrained maximin co-training.
+
+    ``terminal``: a terminal-phase dataset (stage_terminal_data) whose train and
+    validation pairs join those of ``data``; the test split is always ``data``'s."""
     d = run.lander_dir(lander)
     ds, sp = _load_splits(data)
     if ds.spec.name != canonical_lander_name(lander):
@@ -173,6 +201,15 @@ def stage_train(run: Run, lander: str, s: StudySettings, data: Path, log=print, 
     (X, U, _), (Xv, Uv, _), (Xt, Ut, _) = sp["train"], sp["validation"], sp["test"]
     if len(X) == 0:
         raise PinpointError(f"dataset {data} has no solved training trajectories; generate more")
+    terminal_key = None
+    if terminal is not None:
+        tds, tsp = _load_splits(terminal)
+        if tds.spec.name != spec.name:
+            raise PinpointError(f"terminal dataset {terminal} is for {tds.spec.name}, not {spec.name}")
+        X, U = np.concatenate([X, tsp["train"][0]]), np.concatenate([U, tsp["train"][1]])
+        Xv, Uv = np.concatenate([Xv, tsp["validation"][0]]), np.concatenate([Uv, tsp["validation"][1]])
+        terminal_key = run.key(lander, "data.terminal") or str(terminal)
+        log(f"{spec.name}: + terminal-phase pairs: {len(tsp['train'][0])} train, {len(tsp['validation'][0])} validation")
     if s.imitation.symmetry_augmentation:
         X, U = spec.symmetry_images(X, U)
         Xv, Uv = spec.symmetry_images(Xv, Uv)
@@ -187,6 +224,8 @@ def stage_train(run: Run, lander: str, s: StudySettings, data: Path, log=print, 
         return {"best_epoch": res.best_epoch}
 
     bc_key = {"data": data_key, "imitation": dataclasses.asdict(s.imitation)}
+    if terminal_key is not None:  # absent when unused, so earlier runs stay cached
+        bc_key["terminal"] = terminal_key
     rec = run.stage(lander, "train.imitation", bc_key, ["policy_pretrained.pt"], fn_bc, log)
 
     def fn_nnlf():

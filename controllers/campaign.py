@@ -58,9 +58,15 @@ class CampaignSettings:
     split: tuple = (4, 1, 4)
     """Train : validation : test proportions, by trajectory (the paper's 4 : 1 : 4)."""
     expert: ExpertSettings = dataclasses.field(default_factory=ExpertSettings)
+    position_scale: float = 1.0
+    """Initial positions are drawn from the box's position ranges times this factor
+    (velocities, tilt and rate from the full box). 1: the paper's box; a terminal-phase
+    campaign uses e.g. 0.1 to add trajectories that start near the target."""
 
     def validate(self) -> None:
         canonical_lander_name(self.lander)
+        if not (0 < self.position_scale <= 1):
+            raise ValueError(f"position_scale must be in (0, 1], got {self.position_scale}")
         if int(self.trajectories) != self.trajectories or self.trajectories < 1:
             raise ValueError(f"trajectories must be a positive integer, got {self.trajectories}")
         if len(self.split) != 3 or min(self.split) < 0 or sum(self.split) <= 0:
@@ -77,13 +83,20 @@ class CampaignSettings:
             "seed": int(self.seed),
             "split": [float(v) for v in self.split],
             "expert": dataclasses.asdict(self.expert),
+            # Recorded only when it differs from the box, so folders written before the
+            # field existed still resume.
+            **({"position_scale": float(self.position_scale)} if self.position_scale != 1.0 else {}),
         }
 
 
 def initial_state(settings: CampaignSettings, trajectory_id: int) -> np.ndarray:
     """The initial state of trajectory ``trajectory_id`` (independent of scheduling)."""
     rng = np.random.default_rng([int(settings.seed), int(trajectory_id)])
-    return get_spec(settings.lander).sample_initial_states(rng, 1)[0]
+    x0 = get_spec(settings.lander).sample_initial_states(rng, 1)[0]
+    if settings.position_scale != 1.0:
+        n_pos = 3 if canonical_lander_name(settings.lander) == "point-mass" else 2
+        x0[:n_pos] *= settings.position_scale  # the box is symmetric about the target
+    return x0
 
 
 def split_assignment(trajectories: int, seed: int, split=(4, 1, 4)) -> dict:

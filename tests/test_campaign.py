@@ -63,6 +63,30 @@ def test_split_is_by_trajectory_and_proportional(tmp_path):
     assert set(tid) <= set(ds.splits["train"]) and X.shape == (4 * 20, 6) and U.shape == (80, 3)
 
 
+def test_terminal_campaign_scales_positions_and_has_no_test_split(tmp_path):
+    from controllers.campaign import initial_state
+    from landers import get_spec
+
+    base = CampaignSettings(lander="rigid-body", trajectories=5, seed=3, expert=ExpertSettings(nodes=20))
+    term = CampaignSettings(lander="rigid-body", trajectories=5, seed=3, split=(4, 1, 0),
+                            expert=ExpertSettings(nodes=20), position_scale=0.1)
+    spec = get_spec("rigid-body")
+    for i in range(5):
+        a, b = initial_state(base, i), initial_state(term, i)
+        np.testing.assert_allclose(b[:2], 0.1 * a[:2])
+        np.testing.assert_array_equal(b[2:], a[2:])
+        assert np.all(b >= spec.box_lower) and np.all(b <= spec.box_upper)
+    assert "position_scale" not in base.identity() and term.identity()["position_scale"] == 0.1
+    with pytest.raises(ValueError, match="position_scale"):
+        CampaignSettings(position_scale=0.0).validate()
+    run_campaign(tmp_path / "t", term, progress=False)
+    ds = TrajectoryDataset(tmp_path / "t")
+    assert {k: len(v) for k, v in ds.splits.items()} == {"train": 4, "validation": 1, "test": 0}
+    assert ds.pairs("test")[0].shape == (0, 6)
+    X, _, _ = ds.pairs("train")
+    assert np.abs(X[::20, :2]).max() <= 0.1 * 20 + 1e-9  # every x0 inside the scaled box
+
+
 def test_cli_rejects_other_settings_and_keeps_data(tmp_path, root):
     env = dict(os.environ, PYTHONPATH=str(root))
     out = tmp_path / "d"

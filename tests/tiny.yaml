@@ -1,6 +1,7 @@
 # Tiny settings for the test suite (seconds, not minutes).
 data:
   trajectories: 9
+  terminal_trajectories: 3
   expert:
     nodes: 30
 imitation:
