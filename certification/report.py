@@ -124,6 +124,14 @@ def write_report(run_dir: Path) -> Path:
             L += ["### Dataset", "", "| split | trajectories | pairs |", "|---|---|---|"]
             for k, v in ds.get("splits", {}).items():
                 L.append(f"| {k} | {v['trajectories']} | {v['pairs']} |")
+            for k, v in r.get("dataset_terminal", {}).get("splits", {}).items():
+                if v["trajectories"]:
+                    L.append(f"| {k}, terminal phase (positions x{meta.get('settings', {}).get('data', {}).get('terminal_position_scale', '?')}) "
+                             f"| {v['trajectories']} | {v['pairs']} |")
+            aug = meta.get("settings", {}).get("imitation", {}).get("symmetry_augmentation")
+            if aug:
+                L += ["", "Training and validation pairs are used with their symmetry images (point mass x8, rigid body x2); "
+                          "the test split is used as solved."]
             L += ["", f"Median expert solve {_f(ds.get('median_solve_seconds'), '{:.3f}')} s, median IPOPT iterations {_f(ds.get('median_iterations'), '{:.0f}')}.", ""]
         t = r.get("timings")
         if t:

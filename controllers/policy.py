@@ -165,10 +165,6 @@ class ImitationSettings:
     pairs: 8x for the point mass, 2x for the rigid body (beyond the paper). The study uses
     the augmented pairs for cloning, NNLF step 1 and the constrained stage; the test split
     is never augmented."""
-    lr_decay_patience: int = 0
-    """Halve the step size after this many epochs without validation improvement
-    (0: constant step size, the authors' setting). Early stopping still uses patience."""
-    min_learning_rate: float = 1e-5
     seed: int = 0
     max_minutes: float = 30.0
     """Wall-clock cap on training [min]; the best validation checkpoint is kept."""
@@ -203,7 +199,7 @@ def train_policy(lander: str, X: np.ndarray, U: np.ndarray, Xv: np.ndarray, Uv: 
         Xv, Uv = X, U
     Xvt, Uvt = torch.as_tensor(Xv, dtype=torch.float32), torch.as_tensor(Uv, dtype=torch.float32)
     opt = torch.optim.Adam(policy.parameters(), lr=s.learning_rate)
-    best, best_state, best_epoch, stale, since_decay = math.inf, None, 0, 0, 0
+    best, best_state, best_epoch, stale = math.inf, None, 0, 0
     train_hist, val_hist = [], []
     start = time.perf_counter()
     bar = None
@@ -226,15 +222,10 @@ def train_policy(lander: str, X: np.ndarray, U: np.ndarray, Xv: np.ndarray, Uv: 
             val = float(torch.mean((policy(Xvt) - Uvt) ** 2))
         val_hist.append(val)
         if val < best:
-            best, best_epoch, stale, since_decay = val, epoch, 0, 0
+            best, best_epoch, stale = val, epoch, 0
             best_state = {k: v.clone() for k, v in policy.state_dict().items()}
         else:
             stale += 1
-            since_decay += 1
-            if s.lr_decay_patience and since_decay >= s.lr_decay_patience:
-                for group in opt.param_groups:
-                    group["lr"] = max(s.min_learning_rate, group["lr"] * 0.5)
-                since_decay = 0
         if bar is not None:
             bar.update(1)
             bar.set_postfix(val_mse=f"{val:.4f}", refresh=False)
