@@ -82,6 +82,14 @@ class NeuralLyapunov(nn.Module):
             eye = torch.eye(G1.shape[1], dtype=G1.dtype, device=G1.device)
             yield torch.cat([G1.T @ G1 + self.eps * eye, G2], dim=0)
 
+    def local_quadratic(self, dtype=torch.float64) -> torch.Tensor:
+        """Q with V(x) = x^T Q x + O(|x|^4) at the target: Q = M^T M, M = W_L ... W_1 diag(s)
+        (tanh(z) = z + O(z^3), no biases). Differentiable in the weights; Q > 0."""
+        M = torch.diag(self.input_scale.to(dtype))
+        for W in self.weights():
+            M = W.to(dtype) @ M
+        return M.T @ M
+
     def value_and_derivative(self, x: torch.Tensor, xdot: torch.Tensor):
         """(V [B], V_dot [B]) for states x [B, n] and their time derivatives xdot [B, n]."""
         s = self.input_scale.to(x.dtype)
@@ -117,6 +125,42 @@ class NeuralLyapunov(nn.Module):
         net = cls(w[0], w[1:], payload["eps"])
         net.load_state_dict(payload["state_dict"])
         return net
+
+
+def closed_loop_jacobian(policy, spec: LanderSpec, create_graph: bool = False) -> torch.Tensor:
+    """A = d f(x, pi(x)) / dx at the target, float64 (the policy is unsaturated there:
+    pi(0) = u_eq lies inside the thrust bounds). Differentiable in the policy's weights
+    with ``create_graph``."""
+    x0 = torch.zeros(spec.num_states, dtype=torch.float64)
+
+    def f(x):
+        xb = x[None]
+        return torch_dynamics(spec, xb, _forward64(policy, xb))[0]
+
+    return torch.autograd.functional.jacobian(f, x0, create_graph=create_graph)
+
+
+def _forward64(policy, x: torch.Tensor) -> torch.Tensor:
+    """pi(x) evaluated in float64 without converting the module in place."""
+    from torch.func import functional_call
+
+    params = {k: v.double() for k, v in policy.named_parameters()}
+    buffers = {k: v.double() for k, v in policy.named_buffers()}
+    return functional_call(policy, {**params, **buffers}, (x,))
+
+
+def local_growth_rate(V: "NeuralLyapunov", policy, spec: LanderSpec, create_graph: bool = False) -> torch.Tensor:
+    """gamma [1/s], the least number with V_dot <= gamma V along the closed loop's
+    linearisation at the target: the largest eigenvalue of Q^(-1/2) (Q A + A^T Q) Q^(-1/2)
+    with Q = V.local_quadratic() and A = closed_loop_jacobian. gamma < 0 proves V_dot < 0
+    in a neighbourhood of the target (Lyapunov's indirect method); gamma >= 2 max Re eig(A)
+    for any Q, so a slow closed-loop mode bounds how negative it can be."""
+    A = closed_loop_jacobian(policy, spec, create_graph=create_graph)
+    Q = V.local_quadratic()
+    L = torch.linalg.cholesky(Q)
+    S = Q @ A + A.T @ Q
+    K = torch.linalg.solve_triangular(L, torch.linalg.solve_triangular(L, S, upper=False).T, upper=False)
+    return torch.linalg.eigvalsh(0.5 * (K + K.T)).max()
 
 
 def default_input_scale(spec: LanderSpec) -> np.ndarray:

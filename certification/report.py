@@ -98,6 +98,14 @@ def write_report(run_dir: Path) -> Path:
                   f"| \\|π(0) − u_eq\\| [N] (hover pin {'on' if pol.get('pin_equilibrium') else 'off'}) | {_f(pol['equilibrium_error'], '{:.3g}')} |",
                   f"| constrained training converged (paper's stopping rule) | {pol.get('constrained_converged')} after {pol.get('constrained_episodes')} episodes |",
                   ""]
+        loc = r.get("local_linearisation")
+        if loc:
+            L += ["### At the target (Lyapunov's indirect method)", "", "| | value |", "|---|---|",
+                  f"| slowest closed-loop mode, max Re eig(A) [1/s] | {_f(loc['slowest_mode'])} |",
+                  f"| NNLF local growth rate γ (V̇ ≤ γV on the linearisation) [1/s] | {_f(loc['nnlf_growth_rate'])} |",
+                  f"| best γ any quadratic form could reach, 2 max Re eig(A) [1/s] | {_f(loc['best_possible_growth_rate'])} |",
+                  f"| NNLF decreasing on a neighbourhood of the target | {'yes (γ < 0)' if loc['nnlf_locally_decreasing'] else 'no (γ ≥ 0): V̇ > 0 along some directions arbitrarily close to the target'} |",
+                  ""]
         if mc:
             L += ["### Monte Carlo", "", "| | value |", "|---|---|",
                   f"| landed | {mc['landed']} / {mc['landings']} (95 % interval {_pct(mc['landed_lower_95'])} – {_pct(mc.get('landed_upper_95'))}) |",

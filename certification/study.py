@@ -27,7 +27,8 @@ from certification.certificates import (
     xmc_support_box,
 )
 from certification.errors import PinpointError
-from certification.lyapunov import NeuralLyapunov, QuadraticLyapunov, batched_vdot
+from certification.lyapunov import (NeuralLyapunov, QuadraticLyapunov, batched_vdot, closed_loop_jacobian,
+                                    local_growth_rate)
 from certification.settings import StudySettings, to_dict
 from certification.training import (
     constrained_training,
@@ -314,6 +315,24 @@ def stage_certify(run: Run, lander: str, s: StudySettings, data: Path, log=print
     key = {"train": run.key(lander, "train.constrained"), "cert": dataclasses.asdict(cs)}
     run.stage(lander, "certify", key, ["certificates.json"], fn, log)
     run.update_report(lander, "certificates", read_json(d / "certificates.json"))
+    run.update_report(lander, "local_linearisation", local_linearisation(d))
+
+
+def local_linearisation(d: Path) -> dict:
+    """Lyapunov's indirect method at the target for the final NNLF and policy: the closed
+    loop's eigenvalues and gamma, the least rate with V_dot <= gamma V along the
+    linearisation (gamma < 0: V_dot < 0 on a neighbourhood of the target, for sure)."""
+    V = NeuralLyapunov.load(d / "nnlf.pt")
+    policy = PolicyNetwork.load(d / "policy.pt")
+    spec = policy.spec
+    with torch.no_grad():
+        A = closed_loop_jacobian(policy, spec).numpy()
+        gamma = float(local_growth_rate(V, policy, spec))
+    eig = np.linalg.eigvals(A)
+    slow = float(eig.real.max())
+    return {"closed_loop_eigenvalues_real": sorted(float(e) for e in eig.real), "slowest_mode": slow,
+            "nnlf_growth_rate": gamma, "best_possible_growth_rate": 2 * slow,
+            "nnlf_locally_decreasing": bool(gamma < 0)}
 
 
 # ----------------------------------------------------------------------------- figures

@@ -126,3 +126,33 @@ def test_constrained_training_resumes_identically(tmp_path):
     assert [e["max_vdot_val"] for e in full["episodes"]] == [e["max_vdot_val"] for e in resumed["episodes"]]
     for a, b in zip(p1.state_dict().values(), p3.state_dict().values()):
         assert torch.equal(a, b)
+
+
+def test_local_growth_rate_matches_generalised_eigenvalues():
+    """gamma = max eig of (Q A + A^T Q, Q) with Q the NNLF's quadratic part at 0 (checked
+    against its Hessian) and A the closed loop's Jacobian (checked by finite differences)."""
+    import scipy.linalg
+
+    from certification.lyapunov import closed_loop_jacobian, local_growth_rate
+    from landers.torch_twin import torch_dynamics
+
+    spec = get_spec("point-mass")
+    policy = PolicyNetwork("point-mass")
+    V = NeuralLyapunov(6, (8, 12, 16), 1e-3, default_input_scale(spec), seed=3)
+    Q = V.local_quadratic().detach().numpy()
+    H = torch.autograd.functional.hessian(lambda x: V.double()(x[None]).sum(), torch.zeros(6, dtype=torch.float64)).numpy()
+    V.float()
+    np.testing.assert_allclose(Q, H / 2, rtol=1e-5, atol=1e-8 * np.abs(Q).max())
+    A = closed_loop_jacobian(policy, spec).numpy()
+    p64 = PolicyNetwork("point-mass").double()
+    p64.load_state_dict(policy.state_dict())
+    h = 1e-6
+    for j in range(6):
+        e = torch.zeros(1, 6, dtype=torch.float64)
+        e[0, j] = h
+        fd = (torch_dynamics(spec, e, p64(e)) - torch_dynamics(spec, -e, p64(-e)))[0].detach().numpy() / (2 * h)
+        np.testing.assert_allclose(A[:, j], fd, atol=1e-6)
+    gamma = float(local_growth_rate(V, policy, spec))
+    expected = scipy.linalg.eigh(Q @ A + A.T @ Q, Q, eigvals_only=True).max()
+    assert abs(gamma - expected) < 1e-6 * max(1.0, abs(expected))
+    assert gamma >= 2 * np.linalg.eigvals(A).real.max() - 1e-9  # no Q beats the slowest mode

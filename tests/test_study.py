@@ -5,6 +5,7 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 
@@ -33,6 +34,7 @@ def test_report_has_every_section(tiny_run):
         for key in ("landings", "landed", "landed_fraction", "landed_lower_95", "fuel_gap_median_pct", "fuel_gap_p95_pct",
                     "fuel_gap_median_ci95", "fuel_gap_samples"):
             assert key in r["monte_carlo"]
+        assert np.isfinite(r["local_linearisation"]["nnlf_growth_rate"]) and len(r["local_linearisation"]["closed_loop_eigenvalues_real"]) == 6
         for key in ("quadratic_expert_best_fraction", "roa_rho", "roa_surrogate_error", "solver"):
             assert key in r["sos"]
         assert r["sos"]["roa_rho"] >= 0
