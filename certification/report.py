@@ -119,8 +119,8 @@ def write_report(run_dir: Path) -> Path:
         if sos:
             cov = sos.get("coverage", {})
             L += ["### Quadratic SOS baseline vs NNLF", "", "| | value |", "|---|---|",
-                  f"| best quadratic xᵀPx on expert test pairs (SDP, L1 relaxation) | {_pct(sos['quadratic_expert_best_fraction'])} |",
-                  f"| some quadratic certifies every sampled test pair | {sos.get('quadratic_expert_all_pairs_feasible')} |",
+                  f"| best quadratic xᵀPx (SDP, L1 relaxation, on {sos.get('quadratic_sdp_pairs', '?')} sampled test pairs): share of those pairs / of all test pairs | {_pct(sos.get('quadratic_sdp_fraction'))} / {_pct(sos['quadratic_expert_best_fraction'])} |",
+                  f"| some quadratic certifies every pair of the SDP's sample (feasibility SDP) | {sos.get('quadratic_expert_all_pairs_feasible')} |",
                   f"| ROA sublevel ρ of xᵀPx (surrogate closed loop, SOS, {sos.get('solver')}) | {_f(sos['roa_rho'])} |",
                   f"| surrogate RMS fitting error of clip(π) [N] | {_f(sos['roa_surrogate_error'])} |",
                   f"| true closed loop: samples inside the ROA with V̇ > 0 | {sos.get('roa_check_positive_vdot_true_closed_loop')} / {sos.get('roa_check_samples')} |",

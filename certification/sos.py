@@ -64,8 +64,15 @@ def best_quadratic_on_pairs(spec, X: np.ndarray, F: np.ndarray, solver: str = "c
     res = _solver(solver).Solve(prog)
     Pv = res.GetSolution(P) if res.is_success() else np.eye(n)
     frac = float(np.mean(np.einsum("ij,jk,ik->i", Xs, Pv, Fs) <= 1e-9))
-    feas_prog, _ = program(False)
+    feas_prog, Pf = program(False)
     feas = _solver(solver).Solve(feas_prog)
+    if feas.is_success():
+        # The L1 optimum can leave slacks at solver-tolerance size (counted as violations);
+        # the feasibility solution is then the better P, and both are judged the same way.
+        Pfv = feas.GetSolution(Pf)
+        frac_feas = float(np.mean(np.einsum("ij,jk,ik->i", Xs, Pfv, Fs) <= 1e-9))
+        if frac_feas > frac:
+            frac, Pv = frac_feas, Pfv
     P_phys = np.diag(d) @ Pv @ np.diag(d)
     return {
         "quadratic_expert_best_fraction": frac,

@@ -465,6 +465,8 @@ def stage_sos(run: Run, lander: str, s: StudySettings, data: Path, log=print):
     run.update_report(lander, "sos", {
         "quadratic_expert_best_fraction": out["best_quadratic"]["quadratic_expert_best_fraction_all_test_pairs"],
         "quadratic_expert_all_pairs_feasible": out["best_quadratic"]["all_pairs_feasible"],
+        "quadratic_sdp_pairs": out["best_quadratic"]["pairs"],
+        "quadratic_sdp_fraction": out["best_quadratic"]["quadratic_expert_best_fraction"],
         "roa_rho": out["roa"]["roa_rho"],
         "roa_surrogate_error": out["roa"]["roa_surrogate_error"],
         "roa_check_positive_vdot_true_closed_loop": out["roa"].get("check_positive_vdot_true_closed_loop"),

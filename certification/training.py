@@ -27,7 +27,7 @@ from typing import Optional
 import numpy as np
 import torch
 
-from certification.lyapunov import NeuralLyapunov, default_input_scale, vdot, vdot_policy
+from certification.lyapunov import NeuralLyapunov, closed_loop_jacobian, default_input_scale, vdot, vdot_policy
 from controllers.policy import PolicyNetwork, _atomic_torch_save
 from landers.spec import LanderSpec
 
@@ -79,6 +79,14 @@ class ConstrainedSettings:
     300 at 0.05, 99.990 % after 150 at 0.2 (policy test MSE 4.04, 4.03, 4.12 N^2)."""
     policy_learning_rate: float = 1e-4
     """Adam step for the policy's weights (the NNLF uses learning_rate)."""
+    hover_stability_margin: float = 0.3
+    """When > 0, adds relu(max Re eig(A) + margin) [1/s] to the loss, A the closed loop's
+    Jacobian at hover (beyond the paper; 0 gives the paper's loss). A clone can be locally
+    unstable at the target and still reach the landing tolerances: the quick rigid-body
+    clone had a mode at +0.15 1/s, +0.059 after 200 constrained episodes. With 0.3 the
+    mode went to -0.42, the closed-loop certificate on 60 landings from 50 % to 94.6 %,
+    X_MC from 99.936 % to 99.958 %, and the test MSE from 8.30 to 8.38 N^2. The
+    point-mass clone's slowest mode (-2.0) leaves the term at zero."""
     seed: int = 0
     max_minutes: float = 600.0
     """Wall-clock cap [min]; the run stops after the episode that crosses it."""
@@ -188,6 +196,9 @@ def constrained_training(V: NeuralLyapunov, policy: PolicyNetwork, spec: LanderS
             mse = torch.mean((policy.normalized_output(Xt[idx]) - (Ut[idx] - policy.u_mean) / policy.u_std) ** 2)
             r, _ = normalised_vdot(V, spec, x, policy.clipped(x))
             loss = mse + lam * penalty(r, s.margin)
+            if s.hover_stability_margin > 0:
+                A = closed_loop_jacobian(policy, spec, create_graph=True)
+                loss = loss + torch.relu(torch.linalg.eigvals(A).real.max() + s.hover_stability_margin).to(loss.dtype)
             opt.zero_grad()
             loss.backward()
             opt.step()

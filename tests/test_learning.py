@@ -156,3 +156,29 @@ def test_local_growth_rate_matches_generalised_eigenvalues():
     expected = scipy.linalg.eigh(Q @ A + A.T @ Q, Q, eigvals_only=True).max()
     assert abs(gamma - expected) < 1e-6 * max(1.0, abs(expected))
     assert gamma >= 2 * np.linalg.eigvals(A).real.max() - 1e-9  # no Q beats the slowest mode
+
+
+def test_hover_stability_term_stabilises_an_unstable_clone():
+    """A random policy is unstable at hover; the constrained stage with
+    hover_stability_margin moves its slowest mode left of -margin, without it it does not."""
+    from certification.lyapunov import closed_loop_jacobian
+
+    spec = get_spec("point-mass")
+    rng = np.random.default_rng(0)
+    X = spec.sample_initial_states(rng, 300)
+    U = np.tile(spec.hover_thrust, (300, 1))  # imitating hover alone gives no stability
+
+    def slowest(margin):
+        torch.manual_seed(1)
+        policy = PolicyNetwork("point-mass")
+        before = np.linalg.eigvals(closed_loop_jacobian(policy, spec).numpy()).real.max()
+        s = ConstrainedSettings(max_episodes=30, samples_per_episode=900, batch_size=300, validation_samples=300,
+                                policy_learning_rate=1e-2, hover_stability_margin=margin)
+        constrained_training(make_nnlf(spec, NnlfSettings(layers=(6, 8, 10))), policy, spec, X, U, X, U, s,
+                             progress=False)
+        return before, np.linalg.eigvals(closed_loop_jacobian(policy, spec).numpy()).real.max()
+
+    before, without = slowest(0.0)
+    assert before > 0 and without > 0
+    _, with_term = slowest(0.3)
+    assert with_term < -0.2
