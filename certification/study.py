@@ -142,6 +142,13 @@ def stage_data(run: Run, lander: str, s: StudySettings, workers: int, log=print,
     d = run.lander_dir(lander)
     data = Path(data_dir) if data_dir else d / "data"
     campaign = CampaignSettings(lander=lander, trajectories=s.data.trajectories, seed=s.data.seed, expert=s.data.expert)
+    _campaign_stage(run, lander, "data", "dataset", campaign, data, workers, log)
+    return data
+
+
+def _campaign_stage(run: Run, lander: str, stage: str, section: str, campaign: CampaignSettings, data: Path,
+                    workers: int, log) -> None:
+    """One cached expert campaign into ``data``, summarised in report section ``section``."""
 
     def fn():
         executor = LocalProcessExecutor(workers) if workers > 1 else SerialExecutor()
@@ -150,10 +157,8 @@ def stage_data(run: Run, lander: str, s: StudySettings, workers: int, log=print,
                                                                           "median_iterations", "completed")},
                 "failures": len(info["failures"])}
 
-    key = {"campaign": campaign.identity(), "data": str(data)}
-    rec = run.stage(lander, "data", key, [], fn, log)
-    run.update_report(lander, "dataset", rec.get("dataset", {}))
-    return data
+    rec = run.stage(lander, stage, {"campaign": campaign.identity(), "data": str(data)}, [], fn, log)
+    run.update_report(lander, section, rec.get("dataset", {}))
 
 
 def stage_terminal_data(run: Run, lander: str, s: StudySettings, workers: int, log=print) -> Optional[Path]:
@@ -167,16 +172,7 @@ def stage_terminal_data(run: Run, lander: str, s: StudySettings, workers: int, l
     campaign = CampaignSettings(lander=lander, trajectories=s.data.terminal_trajectories, seed=s.data.seed + 1,
                                 split=(4, 1, 0), expert=s.data.expert,
                                 position_scale=s.data.terminal_position_scale)
-
-    def fn():
-        executor = LocalProcessExecutor(workers) if workers > 1 else SerialExecutor()
-        info = run_campaign(data, campaign, executor=executor)
-        return {"data_dir": str(data), "dataset": {k: info[k] for k in ("splits", "median_solve_seconds",
-                                                                          "median_iterations", "completed")},
-                "failures": len(info["failures"])}
-
-    rec = run.stage(lander, "data.terminal", {"campaign": campaign.identity(), "data": str(data)}, [], fn, log)
-    run.update_report(lander, "dataset_terminal", rec.get("dataset", {}))
+    _campaign_stage(run, lander, "data.terminal", "dataset_terminal", campaign, data, workers, log)
     return data
 
 
