@@ -122,9 +122,11 @@ def preset(name: str) -> StudySettings:
         # states, 557 -> 306 iterations) with costs equal to 3e-7 relative; every solution
         # is still validated (defects, bounds, terminal error) as at the default.
         s.data.expert.tolerance = 1e-5
-        s.imitation.max_epochs = 1000
+        # Epoch and episode counts, not the wall clock, end the quick stages (the minute caps
+        # are only a safety net), so a quick run gives the same numbers on a busy machine.
+        s.imitation.max_epochs = 250
         s.imitation.batch_size = 100
-        s.imitation.max_minutes = 1.5
+        s.imitation.max_minutes = 10.0
         s.nnlf.expert_steps = 800
         s.nnlf.policy_steps = 300
         s.nnlf.batch_size = 4000
@@ -132,7 +134,7 @@ def preset(name: str) -> StudySettings:
         s.constrained.samples_per_episode = 20000
         s.constrained.batch_size = 4000
         s.constrained.validation_samples = 20000
-        s.constrained.max_minutes = 2.0
+        s.constrained.max_minutes = 10.0
         s.certificates.xmc_test_samples = 100000
         s.monte_carlo.landings = 200
         s.monte_carlo.expert_fuel_landings = 60
