@@ -321,9 +321,8 @@ def local_linearisation(d: Path) -> dict:
     V = NeuralLyapunov.load(d / "nnlf.pt")
     policy = PolicyNetwork.load(d / "policy.pt")
     spec = policy.spec
-    with torch.no_grad():
-        A = closed_loop_jacobian(policy, spec).numpy()
-        gamma = float(local_growth_rate(V, policy, spec))
+    A = closed_loop_jacobian(policy, spec).numpy()
+    gamma = float(local_growth_rate(V, policy, spec).detach())
     eig = np.linalg.eigvals(A)
     slow = float(eig.real.max())
     return {"closed_loop_eigenvalues_real": sorted(float(e) for e in eig.real), "slowest_mode": slow,

@@ -116,20 +116,12 @@ def pretrain_on_expert(V: NeuralLyapunov, spec: LanderSpec, X: np.ndarray, U: np
     torch.manual_seed(s.seed)
     gen = torch.Generator().manual_seed(s.seed + 1)
     Xt, Ut = torch.as_tensor(X, dtype=torch.float32), torch.as_tensor(U, dtype=torch.float32)
-    opt = torch.optim.Adam(V.parameters(), lr=s.learning_rate)
-    log = []
-    bar = _bar(progress, s.expert_steps, "NNLF step 1 (expert)")
-    for step in range(s.expert_steps):
+
+    def draw():
         idx = torch.randint(len(Xt), (min(s.batch_size, len(Xt)),), generator=gen)
-        r, vd = normalised_vdot(V, spec, Xt[idx], Ut[idx])
-        loss = penalty(r, s.margin)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        log.append({"step": step, "loss": float(loss), "max_vdot": float(vd.max())})
-        _tick(bar, max_vdot=f"{float(vd.max()):.2e}")
-    _close(bar)
-    return log
+        return Xt[idx], Ut[idx]
+
+    return _penalty_steps(V, spec, s, s.expert_steps, "NNLF step 1 (expert)", draw, progress)
 
 
 def pretrain_on_policy(V: NeuralLyapunov, policy: PolicyNetwork, spec: LanderSpec, s: NnlfSettings,
@@ -137,15 +129,28 @@ def pretrain_on_policy(V: NeuralLyapunov, policy: PolicyNetwork, spec: LanderSpe
     """Step 2 (eq. 17): min_phi max over X_MC of V_dot(x, clip(pi(x))), pi fixed."""
     torch.manual_seed(s.seed)
     rng = np.random.default_rng([s.seed, 17])
-    opt = torch.optim.Adam(V.parameters(), lr=s.learning_rate)
-    for p in policy.parameters():
-        p.requires_grad_(False)
-    log = []
-    bar = _bar(progress, s.policy_steps, "NNLF step 2 (X_MC, policy)")
-    for step in range(s.policy_steps):
+
+    def draw():
         x = torch.as_tensor(spec.sample_xmc(rng, s.batch_size), dtype=torch.float32)
         with torch.no_grad():
-            u = policy.clipped(x)
+            return x, policy.clipped(x)
+
+    for p in policy.parameters():
+        p.requires_grad_(False)
+    try:
+        return _penalty_steps(V, spec, s, s.policy_steps, "NNLF step 2 (X_MC, policy)", draw, progress)
+    finally:
+        for p in policy.parameters():
+            p.requires_grad_(True)
+
+
+def _penalty_steps(V, spec, s: NnlfSettings, steps: int, desc: str, draw, progress: bool) -> list:
+    """Adam on V alone: ``steps`` minimisations of the V_dot penalty on batches from draw()."""
+    opt = torch.optim.Adam(V.parameters(), lr=s.learning_rate)
+    log = []
+    bar = _bar(progress, steps, desc)
+    for step in range(steps):
+        x, u = draw()
         r, vd = normalised_vdot(V, spec, x, u)
         loss = penalty(r, s.margin)
         opt.zero_grad()
@@ -153,8 +158,6 @@ def pretrain_on_policy(V: NeuralLyapunov, policy: PolicyNetwork, spec: LanderSpe
         opt.step()
         log.append({"step": step, "loss": float(loss), "max_vdot": float(vd.max())})
         _tick(bar, max_vdot=f"{float(vd.max()):.2e}")
-    for p in policy.parameters():
-        p.requires_grad_(True)
     _close(bar)
     return log
 

@@ -84,7 +84,7 @@ def test_terminal_campaign_scales_positions_and_has_no_test_split(tmp_path):
     assert {k: len(v) for k, v in ds.splits.items()} == {"train": 4, "validation": 1, "test": 0}
     assert ds.pairs("test")[0].shape == (0, 6)
     X, _, _ = ds.pairs("train")
-    assert np.abs(X[::20, :2]).max() <= 0.1 * 20 + 1e-9  # every x0 inside the scaled box
+    assert np.all(np.abs(X[::20, :2]) <= 0.1 * spec.box_upper[:2] + 1e-9)  # every x0 inside the scaled box
 
 
 def test_cli_rejects_other_settings_and_keeps_data(tmp_path, root):
