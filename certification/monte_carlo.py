@@ -24,6 +24,7 @@ import numpy as np
 from certification.certificates import clopper_pearson_interval, phase_plot, sampled_certificate
 from certification.lyapunov import NeuralLyapunov, batched_vdot
 from certification.settings import MonteCarloSettings
+from controllers.campaign import die_with_parent
 from controllers.drake_policy import NeuralPolicyController
 from controllers.policy import PolicyNetwork
 from landers.spec import get_spec
@@ -165,7 +166,8 @@ def run_monte_carlo(policy_path: Path, nnlf_path: Path, s: MonteCarloSettings, w
     if workers > 1:
         old = os.environ.get("OMP_NUM_THREADS")
         os.environ["OMP_NUM_THREADS"] = "1"
-        with cf.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        with cf.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                                    initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
             for chunk in pool.map(_simulate_chunk, tasks):
                 results.extend(chunk)
                 if bar is not None:

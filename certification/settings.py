@@ -10,12 +10,17 @@ from certification.errors import PinpointError
 from certification.training import ConstrainedSettings, NnlfSettings
 from controllers.expert import ExpertSettings
 from controllers.policy import ImitationSettings
+from landers.spec import canonical_lander_name
 
 
 @dataclasses.dataclass
 class DataSettings:
     trajectories: int = 90
     """Expert trajectories (paper: 90,000)."""
+    trajectories_by_lander: dict = dataclasses.field(default_factory=dict)
+    """Per-lander overrides of ``trajectories``, e.g. {"rigid-body": 360}: the rigid
+    body has one symmetry image where the point mass has seven, and needs the data. A
+    config that sets ``trajectories`` without this field clears the preset's overrides."""
     seed: int = 0
     expert: ExpertSettings = dataclasses.field(default_factory=ExpertSettings)
     terminal_trajectories: int = 0
@@ -25,6 +30,11 @@ class DataSettings:
     where a clone of box-only data creeps in slowly and burns hover fuel."""
     terminal_position_scale: float = 0.1
     """Position scale of the terminal campaign's box [-]."""
+
+    def trajectories_for(self, lander: str) -> int:
+        """The box campaign's size for ``lander`` (the override, else ``trajectories``)."""
+        by = {canonical_lander_name(k): v for k, v in self.trajectories_by_lander.items()}
+        return int(by.get(canonical_lander_name(lander), self.trajectories))
 
 
 @dataclasses.dataclass
@@ -88,6 +98,8 @@ class StudySettings:
     def validate(self) -> None:
         checks = [
             ("data.trajectories", self.data.trajectories >= 3, "must be >= 3 (train, validation and test need one each)"),
+            ("data.trajectories_by_lander", isinstance(self.data.trajectories_by_lander, dict),
+             "must be a mapping from lander name to a count, e.g. {rigid-body: 360}"),
             ("data.terminal_trajectories", self.data.terminal_trajectories >= 0, "must be >= 0 (0: none)"),
             ("data.terminal_position_scale", 0 < self.data.terminal_position_scale <= 1, "must be in (0, 1]"),
             ("imitation.max_epochs", self.imitation.max_epochs >= 1, "must be >= 1"),
@@ -106,6 +118,13 @@ class StudySettings:
         for field, ok, why in checks:
             if not ok:
                 raise PinpointError(f"setting {field} {why}")
+        for lander, count in self.data.trajectories_by_lander.items():
+            try:
+                canonical_lander_name(lander)
+            except ValueError as err:
+                raise PinpointError(f"setting data.trajectories_by_lander: {err}") from None
+            if isinstance(count, bool) or not isinstance(count, int) or count < 3:
+                raise PinpointError(f"setting data.trajectories_by_lander.{lander} must be an integer >= 3, got {count!r}")
         try:
             self.data.expert.validate()
         except ValueError as err:
@@ -117,6 +136,11 @@ def preset(name: str) -> StudySettings:
     if name == "quick":
         s = StudySettings(preset="quick")
         s.data.trajectories = 180
+        # Measured on the rigid body (same seeds): 180 -> 360 trajectories took NNLF step 1
+        # on expert test pairs from 99.85 % to 99.94 % (three NNLF seeds: 99.91-99.95 %),
+        # the clone's test MSE from 6.86 to 5.10 N^2 and its median fuel gap from 22 % to
+        # 15 % before co-training. The point mass meets its targets at 180 with its 8x images.
+        s.data.trajectories_by_lander = {"rigid-body": 360}
         s.data.terminal_trajectories = 60
         # IPOPT tol 1e-5 instead of 1e-8 halves a rigid-body solve (5.6 -> 2.8 s median on 6
         # states, 557 -> 306 iterations) with costs equal to 3e-7 relative; every solution
@@ -198,6 +222,10 @@ def load_settings(preset_name: str, config: str | None = None) -> StudySettings:
         except yaml.YAMLError as err:
             raise PinpointError(f"--config {config}: not valid YAML ({str(err).splitlines()[0]})") from err
         data.pop("preset", None)
+        section = data.get("data") if isinstance(data.get("data"), dict) else {}
+        if "trajectories" in section and "trajectories_by_lander" not in section:
+            # "trajectories: N" in a config means N for every lander.
+            settings.data.trajectories_by_lander = {}
         apply_overrides(settings, data)
     settings.validate()
     return settings

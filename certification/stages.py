@@ -124,8 +124,8 @@ def estimate_seconds(s, lander: str, workers: int) -> dict:
     per_solve = {"point-mass": 1.5, "rigid-body": 4.5}[lander]  # s, median measured (benchmarks/expert.py)
     if s.data.expert.tolerance >= 1e-5:
         per_solve *= 0.5  # measured: rigid body 5.6 -> 2.8 s median at tol 1e-8 -> 1e-5
-    data = (s.data.trajectories + s.data.terminal_trajectories) * per_solve / max(workers, 1)
-    pairs = s.data.trajectories * s.data.expert.nodes * 4 / 9
+    data = (s.data.trajectories_for(lander) + s.data.terminal_trajectories) * per_solve / max(workers, 1)
+    pairs = s.data.trajectories_for(lander) * s.data.expert.nodes * 4 / 9
     aug = (1 + len(get_spec(lander).symmetries)) if s.imitation.symmetry_augmentation else 1
     bc = s.imitation.max_epochs * pairs * aug / 40000.0  # ~40k pair-steps per second at batch 100
     nnlf = (s.nnlf.expert_steps + s.nnlf.policy_steps) * s.nnlf.batch_size / 100000.0  # ~1e5 samples/s with gradients

@@ -141,7 +141,8 @@ def stage_data(run: Run, lander: str, s: StudySettings, workers: int, log=print,
     """Expert campaign into RUN/<lander>/data (or use an existing dataset folder)."""
     d = run.lander_dir(lander)
     data = Path(data_dir) if data_dir else d / "data"
-    campaign = CampaignSettings(lander=lander, trajectories=s.data.trajectories, seed=s.data.seed, expert=s.data.expert)
+    campaign = CampaignSettings(lander=lander, trajectories=s.data.trajectories_for(lander), seed=s.data.seed,
+                                expert=s.data.expert)
     _campaign_stage(run, lander, "data", "dataset", campaign, data, workers, log)
     return data
 

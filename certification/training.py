@@ -156,8 +156,9 @@ def _penalty_steps(V, spec, s: NnlfSettings, steps: int, desc: str, draw, progre
         opt.zero_grad()
         loss.backward()
         opt.step()
-        log.append({"step": step, "loss": float(loss), "max_vdot": float(vd.max())})
-        _tick(bar, max_vdot=f"{float(vd.max()):.2e}")
+        worst = float(vd.detach().max())
+        log.append({"step": step, "loss": float(loss.detach()), "max_vdot": worst})
+        _tick(bar, max_vdot=f"{worst:.2e}")
     _close(bar)
     return log
 

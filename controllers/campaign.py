@@ -11,7 +11,10 @@ Each .npz holds plain arrays only (loaded with ``allow_pickle=False``): ``x0`` [
 ``solve_seconds``, ``max_defect``, ``max_bound_violation``, ``terminal_error``, and the
 strings ``reason`` and ``guess``. A file appears atomically (written to a temporary
 name, then renamed), so a run killed at any moment leaves only whole trajectories;
-a restart with the same command solves exactly the ids that have no file.
+a restart with the same command solves exactly the ids that have no file. A rerun with
+more trajectories and otherwise equal settings extends the folder: the solved files are
+kept, the new ids are solved, and the split is recut for the new count (the manifest
+records the earlier counts under ``extended_from``).
 
 Trajectory ``i`` always starts from the same initial state (drawn from a generator
 seeded with ``[seed, i]``), and its split (train/validation/test, by trajectory) is a
@@ -28,6 +31,7 @@ import json
 import multiprocessing
 import os
 import platform
+import sys
 from pathlib import Path
 from typing import Callable, Iterable, Iterator, Optional, Protocol
 
@@ -145,6 +149,26 @@ class SerialExecutor:
             yield fn(item)
 
 
+def die_with_parent(parent_pid: int) -> None:
+    """Pool-worker initializer: on Linux, ask the kernel to send SIGTERM to this worker
+    when the process that started it dies (prctl PR_SET_PDEATHSIG), so a campaign or a
+    Monte Carlo run stopped with SIGTERM or SIGKILL leaves no orphaned solvers behind.
+    Finished trajectory files are whole either way (atomic writes). A no-op elsewhere."""
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+    import signal
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        PR_SET_PDEATHSIG = 1
+        libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+    except (OSError, AttributeError):  # pragma: no cover - no prctl in this libc
+        return
+    if os.getppid() != parent_pid:  # the parent died before prctl took effect
+        os._exit(1)
+
+
 class LocalProcessExecutor:
     """A process pool on this machine; one single-threaded solver per process."""
 
@@ -161,7 +185,8 @@ class LocalProcessExecutor:
         os.environ["OMP_NUM_THREADS"] = "1"
         try:
             ctx = multiprocessing.get_context("spawn")
-            with cf.ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx) as pool:
+            with cf.ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx, initializer=die_with_parent,
+                                    initargs=(os.getpid(),)) as pool:
                 futures = [pool.submit(fn, item) for item in items]
                 for fut in cf.as_completed(futures):
                     yield fut.result()
@@ -222,7 +247,8 @@ def _write_json_atomic(path: Path, data: dict) -> None:
 
 
 def prepare_folder(out: Path, settings: CampaignSettings) -> dict:
-    """Creates DIR or checks that an existing DIR was made with the same settings."""
+    """Creates DIR, or checks that an existing DIR was made with the same settings (a
+    larger ``trajectories`` with all else equal extends it)."""
     settings.validate()
     out = Path(out)
     manifest_path = out / "manifest.json"
@@ -235,8 +261,16 @@ def prepare_folder(out: Path, settings: CampaignSettings) -> dict:
         if manifest.get("format") != FORMAT_NAME:
             raise DatasetError(f"{out} is not a {FORMAT_NAME} folder; use another --out")
         old = manifest.get("identity", {})
-        if old != identity:
-            diffs = sorted(k for k in set(old) | set(identity) if old.get(k) != identity.get(k))
+        diffs = sorted(k for k in set(old) | set(identity) if old.get(k) != identity.get(k))
+        if diffs == ["trajectories"] and int(old["trajectories"]) < identity["trajectories"]:
+            # Growing a campaign: trajectory i's initial state depends only on (seed, i), so
+            # every solved file stays valid; the split is recut for the new count.
+            manifest["identity"] = identity
+            manifest["splits"] = split_assignment(settings.trajectories, settings.seed, settings.split)
+            manifest.setdefault("extended_from", []).append(int(old["trajectories"]))
+            _write_json_atomic(manifest_path, manifest)
+            return manifest
+        if diffs:
             raise DatasetError(
                 f"{out} was made with other settings ({', '.join(diffs)} differ); "
                 "rerun with the same settings to resume, or choose another --out"

@@ -112,3 +112,62 @@ def test_expert_json(root):
     assert data["success"] and len(data["states"]) == 40 and len(data["controls"][0]) == 3
     for key in ("cost", "t_final", "times", "iterations", "solve_seconds", "max_defect"):
         assert key in data
+
+
+def test_more_trajectories_extend_a_folder_and_keep_solved_files(tmp_path):
+    small = CampaignSettings(trajectories=3, seed=2, expert=ExpertSettings(nodes=20))
+    run_campaign(tmp_path / "d", small, progress=False)
+    files = {p.name: p.read_bytes() for p in (tmp_path / "d" / "trajectories").glob("*.npz")}
+    grown = CampaignSettings(trajectories=5, seed=2, expert=ExpertSettings(nodes=20))
+    info = run_campaign(tmp_path / "d", grown, progress=False)
+    assert info["trajectory_ids"] == list(range(5)) and info["requested"] == 5
+    for name, data in files.items():  # solved files are kept, not solved again
+        assert (tmp_path / "d" / "trajectories" / name).read_bytes() == data
+    ds = TrajectoryDataset(tmp_path / "d")
+    assert sorted(i for ids in ds.splits.values() for i in ids) == list(range(5))
+    assert ds.manifest["extended_from"] == [3]
+    with pytest.raises(ValueError, match="other settings"):  # shrinking is not extending
+        run_campaign(tmp_path / "d", small, progress=False)
+
+
+def _children(pid: int) -> set:
+    kids = set()
+    for task in Path(f"/proc/{pid}/task").glob("*"):
+        try:
+            kids |= {int(k) for k in (task / "children").read_text().split()}
+        except OSError:
+            pass
+    return kids
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/status").read_text().split("State:")[1].split()[0]
+    except (OSError, IndexError):
+        return False
+    return state != "Z"
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="uses /proc and prctl")
+def test_sigterm_leaves_no_orphaned_solver_workers(tmp_path, root):
+    env = dict(os.environ, PYTHONPATH=str(root))
+    out = tmp_path / "d"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "certification.cli", "generate", "--lander", "point-mass", "--trajectories", "12",
+         "--nodes", "30", "--workers", "2", "--out", str(out), "--quiet"],
+        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )
+    deadline = time.time() + 120
+    while time.time() < deadline and not list((out / "trajectories").glob("0*.npz") if (out / "trajectories").exists() else []):
+        time.sleep(0.05)
+    workers = _children(proc.pid)
+    assert len(workers) >= 2, "the pool's workers were not found"
+    proc.send_signal(signal.SIGTERM)
+    proc.wait(timeout=30)
+    deadline = time.time() + 20
+    while time.time() < deadline and any(_alive(w) for w in workers):
+        time.sleep(0.1)
+    assert not any(_alive(w) for w in workers), "a solver worker outlived the campaign"
+    r = _cli("generate", "--lander", "point-mass", "--trajectories", "12", "--nodes", "30", "--out", str(out), "--quiet",
+             env=env)  # the interrupted campaign resumes to completion
+    assert r.returncode == 0 and len(list((out / "trajectories").glob("0*.npz"))) == 12

@@ -82,3 +82,24 @@ def test_bad_setting_names_the_field(root, tmp_path):
     cfg.write_text("imitation:\n  learning_rat: 0.1\n")
     r = _cli(root, "run", "--lander", "point-mass", "--out", str(tmp_path / "r"), "--config", str(cfg))
     assert r.returncode == 2 and "learning_rat" in r.stderr
+
+
+def test_per_lander_trajectory_counts(tmp_path):
+    from certification.errors import PinpointError
+    from certification.settings import load_settings, preset
+
+    quick = preset("quick")
+    assert quick.data.trajectories_for("point-mass") == 180
+    assert quick.data.trajectories_for("rigid_body") == 360  # any spelling of the name
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("data:\n  trajectories: 12\n")  # one count for every lander
+    s = load_settings("quick", str(cfg))
+    assert s.data.trajectories_for("point-mass") == s.data.trajectories_for("rigid-body") == 12
+    cfg.write_text("data:\n  trajectories: 12\n  trajectories_by_lander: {rigid-body: 20}\n")
+    s = load_settings("quick", str(cfg))
+    assert (s.data.trajectories_for("point-mass"), s.data.trajectories_for("rigid-body")) == (12, 20)
+    for bad, needle in (("{moon: 20}", "unknown lander"), ("{rigid-body: 2}", "trajectories_by_lander.rigid-body"),
+                        ("[1, 2]", "trajectories_by_lander must be a mapping")):
+        cfg.write_text(f"data:\n  trajectories_by_lander: {bad}\n")
+        with pytest.raises(PinpointError, match=needle):
+            load_settings("quick", str(cfg))
