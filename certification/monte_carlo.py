@@ -116,6 +116,42 @@ def _simulate_chunk(task):
     return out
 
 
+EXPERT_FUEL_CACHE = "expert_fuel_cache.json"
+"""Per-run cache of the expert's fuel and t_f from each Monte Carlo initial state, so that
+rerunning the landings after a training change does not solve the same problems again."""
+
+
+def _fuel_key(lander: str, expert_settings, x0: np.ndarray) -> str:
+    import hashlib
+    import json
+
+    blob = json.dumps([lander, dataclasses.asdict(expert_settings)], sort_keys=True).encode()
+    return hashlib.sha256(blob + np.ascontiguousarray(x0, dtype=np.float64).tobytes()).hexdigest()[:32]
+
+
+def _read_fuel_cache(path: Optional[Path]) -> dict:
+    """{key: (fuel [N s], t_f [s])}, NaN for a failed solve; {} when absent or unreadable."""
+    import json
+
+    if path is None or not path.exists():
+        return {}
+    try:
+        nan = float("nan")
+        return {k: (nan if v[0] is None else float(v[0]), nan if v[1] is None else float(v[1]))
+                for k, v in json.loads(path.read_text()).items()}
+    except (ValueError, TypeError, IndexError, AttributeError):
+        return {}  # a damaged cache only costs the solves again
+
+
+def _write_fuel_cache(path: Path, cache: dict) -> None:
+    import json
+
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps({k: [v[0] if np.isfinite(v[0]) else None, v[1] if np.isfinite(v[1]) else None]
+                               for k, v in cache.items()}))
+    os.replace(tmp, path)
+
+
 def median_interval(values: np.ndarray, confidence: float = 0.95) -> list:
     """Distribution-free two-sided interval for the median: order statistics
     (x_(k), x_(n+1-k)) with the largest k such that P(Bin(n, 1/2) < k) <= (1 - confidence)/2.
@@ -146,17 +182,26 @@ def run_monte_carlo(policy_path: Path, nnlf_path: Path, s: MonteCarloSettings, w
     if n_expert:
         from controllers.campaign import LocalProcessExecutor, SerialExecutor, solve_task
 
+        cache_path = Path(out_dir) / EXPERT_FUEL_CACHE if out_dir is not None else None
+        cache = _read_fuel_cache(cache_path)
+        keys = [_fuel_key(spec.name, expert_settings, x0) for x0 in x0s[:n_expert]]
+        for i, k in enumerate(keys):
+            if k in cache:
+                expert_fuel[i], expert_tf[i] = cache[k]
         ex = LocalProcessExecutor(workers) if workers > 1 else SerialExecutor()
-        tasks = [(spec.name, dataclasses.asdict(expert_settings), i, x0) for i, x0 in enumerate(x0s[:n_expert])]
-        bar = _bar(progress, len(tasks), "expert fuel (same x0)")
+        tasks = [(spec.name, dataclasses.asdict(expert_settings), i, x0s[i]) for i in range(n_expert) if keys[i] not in cache]
+        bar = _bar(progress, len(tasks), "expert fuel (same x0)") if tasks else None
         for i, sol in ex.map_unordered(solve_task, tasks):
             if sol.success:
                 expert_fuel[i] = float(np.trapezoid(np.linalg.norm(sol.controls, axis=1), sol.times))
                 expert_tf[i] = sol.t_final
+            cache[keys[i]] = (float(expert_fuel[i]), float(expert_tf[i]))
             if bar is not None:
                 bar.update(1)
         if bar is not None:
             bar.close()
+        if tasks and cache_path is not None:
+            _write_fuel_cache(cache_path, cache)
     horizons = np.where(np.isfinite(expert_tf), np.maximum(s.horizon_factor * expert_tf, s.min_horizon), 3 * s.min_horizon)
     start = time.perf_counter()
     chunks = np.array_split(np.arange(s.landings), max(1, workers * 4))

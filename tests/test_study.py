@@ -62,6 +62,10 @@ def test_late_stage_change_redoes_only_that_stage(tiny_run, root, tmp_path):
     assert "simulate: running" in r.stderr and "train.nnlf: cached" in r.stderr and "data: cached" in r.stderr
     rep = json.loads((tiny_run / "report.json").read_text())
     assert rep["point-mass"]["monte_carlo"]["landings"] == 4
+    # The expert's fuel from the same initial states came from the run's cache, not new solves.
+    assert "expert fuel (same x0)" not in r.stderr
+    rows = json.loads((tiny_run / "point-mass" / "monte_carlo.json").read_text())["rows"]
+    assert all(np.isfinite(row["expert_fuel"]) for row in rows)
 
 
 @pytest.mark.parametrize("args,needle", [
