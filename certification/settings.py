@@ -148,9 +148,12 @@ def preset(name: str) -> StudySettings:
         s.data.expert.tolerance = 1e-5
         # Epoch and episode counts, not the wall clock, end the quick stages (the minute caps
         # are only a safety net), so a quick run gives the same numbers on a busy machine.
+        # The caps were 10 min; a point-mass cloning run sharing the cores with another
+        # study reached that cap after 110 of its epochs (602 s) and gave different numbers
+        # than a fresh clone that stopped by patience at epoch 144 (321 s).
         s.imitation.max_epochs = 250
         s.imitation.batch_size = 100
-        s.imitation.max_minutes = 10.0
+        s.imitation.max_minutes = 30.0
         s.nnlf.expert_steps = 800
         s.nnlf.policy_steps = 300
         s.nnlf.batch_size = 4000
@@ -158,7 +161,7 @@ def preset(name: str) -> StudySettings:
         s.constrained.samples_per_episode = 20000
         s.constrained.batch_size = 4000
         s.constrained.validation_samples = 20000
-        s.constrained.max_minutes = 10.0
+        s.constrained.max_minutes = 30.0
         s.certificates.xmc_test_samples = 100000
         s.monte_carlo.landings = 200
         s.monte_carlo.expert_fuel_landings = 60
