@@ -152,7 +152,7 @@ def test_local_growth_rate_matches_generalised_eigenvalues():
         e[0, j] = h
         fd = (torch_dynamics(spec, e, p64(e)) - torch_dynamics(spec, -e, p64(-e)))[0].detach().numpy() / (2 * h)
         np.testing.assert_allclose(A[:, j], fd, atol=1e-6)
-    gamma = float(local_growth_rate(V, policy, spec))
+    gamma = float(local_growth_rate(V, policy, spec).detach())
     expected = scipy.linalg.eigh(Q @ A + A.T @ Q, Q, eigvals_only=True).max()
     assert abs(gamma - expected) < 1e-6 * max(1.0, abs(expected))
     assert gamma >= 2 * np.linalg.eigvals(A).real.max() - 1e-9  # no Q beats the slowest mode
