@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import dataclasses
+import hashlib
+import json
 import multiprocessing
 import os
 import time
@@ -122,17 +124,12 @@ rerunning the landings after a training change does not solve the same problems 
 
 
 def _fuel_key(lander: str, expert_settings, x0: np.ndarray) -> str:
-    import hashlib
-    import json
-
     blob = json.dumps([lander, dataclasses.asdict(expert_settings)], sort_keys=True).encode()
     return hashlib.sha256(blob + np.ascontiguousarray(x0, dtype=np.float64).tobytes()).hexdigest()[:32]
 
 
 def _read_fuel_cache(path: Optional[Path]) -> dict:
     """{key: (fuel [N s], t_f [s])}, NaN for a failed solve; {} when absent or unreadable."""
-    import json
-
     if path is None or not path.exists():
         return {}
     try:
@@ -144,8 +141,6 @@ def _read_fuel_cache(path: Optional[Path]) -> dict:
 
 
 def _write_fuel_cache(path: Path, cache: dict) -> None:
-    import json
-
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps({k: [v[0] if np.isfinite(v[0]) else None, v[1] if np.isfinite(v[1]) else None]
                                for k, v in cache.items()}))

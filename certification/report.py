@@ -46,6 +46,11 @@ def _f(x, fmt="{:.4g}"):
         return "—"
 
 
+def _value_table(title: str, rows: list) -> list:
+    """Markdown lines of a report subsection holding a two-column (quantity, value) table."""
+    return [f"### {title}", "", "| | value |", "|---|---|", *(f"| {k} | {v} |" for k, v in rows), ""]
+
+
 def write_report(run_dir: Path) -> Path:
     run_dir = Path(run_dir)
     rep = json.loads((run_dir / "report.json").read_text()) if (run_dir / "report.json").exists() else {}
@@ -92,41 +97,55 @@ def write_report(run_dir: Path) -> Path:
         L.append("")
         pol = r.get("policy")
         if pol:
-            L += ["### Policy", "", "| | value |", "|---|---|",
-                  f"| open-loop test MSE after constrained training [N²] | {_f(pol['open_loop_test_mse'])} |",
-                  f"| open-loop test MSE after behavioral cloning [N²] | {_f(pol['open_loop_test_mse_pretrained'])} |",
-                  f"| \\|π(0) − u_eq\\| [N] (hover pin {'on' if pol.get('pin_equilibrium') else 'off'}) | {_f(pol['equilibrium_error'], '{:.3g}')} |",
-                  f"| constrained training converged (paper's stopping rule) | {pol.get('constrained_converged')} after {pol.get('constrained_episodes')} episodes |",
-                  ""]
+            L += _value_table("Policy", [
+                ("open-loop test MSE after constrained training [N²]", _f(pol['open_loop_test_mse'])),
+                ("open-loop test MSE after behavioral cloning [N²]", _f(pol['open_loop_test_mse_pretrained'])),
+                (f"\\|π(0) − u_eq\\| [N] (hover pin {'on' if pol.get('pin_equilibrium') else 'off'})",
+                 _f(pol['equilibrium_error'], '{:.3g}')),
+                ("constrained training converged (paper's stopping rule)",
+                 f"{pol.get('constrained_converged')} after {pol.get('constrained_episodes')} episodes"),
+            ])
         loc = r.get("local_linearisation")
         if loc:
-            L += ["### At the target (Lyapunov's indirect method)", "", "| | value |", "|---|---|",
-                  f"| slowest closed-loop mode, max Re eig(A) [1/s] | {_f(loc['slowest_mode'])} |",
-                  f"| NNLF local growth rate γ (V̇ ≤ γV on the linearisation) [1/s] | {_f(loc['nnlf_growth_rate'])} |",
-                  f"| best γ any quadratic form could reach, 2 max Re eig(A) [1/s] | {_f(loc['best_possible_growth_rate'])} |",
-                  f"| NNLF decreasing on a neighbourhood of the target | {'yes (γ < 0)' if loc['nnlf_locally_decreasing'] else 'no (γ ≥ 0): V̇ > 0 along some directions arbitrarily close to the target'} |",
-                  ""]
+            L += _value_table("At the target (Lyapunov's indirect method)", [
+                ("slowest closed-loop mode, max Re eig(A) [1/s]", _f(loc['slowest_mode'])),
+                ("NNLF local growth rate γ (V̇ ≤ γV on the linearisation) [1/s]", _f(loc['nnlf_growth_rate'])),
+                ("best γ any quadratic form could reach, 2 max Re eig(A) [1/s]", _f(loc['best_possible_growth_rate'])),
+                ("NNLF decreasing on a neighbourhood of the target",
+                 'yes (γ < 0)' if loc['nnlf_locally_decreasing']
+                 else 'no (γ ≥ 0): V̇ > 0 along some directions arbitrarily close to the target'),
+            ])
         if mc:
-            L += ["### Monte Carlo", "", "| | value |", "|---|---|",
-                  f"| landed | {mc['landed']} / {mc['landings']} (95 % interval {_pct(mc['landed_lower_95'])} – {_pct(mc.get('landed_upper_95'))}) |",
-                  f"| fuel gap to the expert, median / 95th percentile | {_f(mc['fuel_gap_median_pct'], '{:.2f}')} % / {_f(mc['fuel_gap_p95_pct'], '{:.2f}')} % |",
-                  f"| 95 % interval on the median gap (order statistics) | {_interval(mc.get('fuel_gap_median_ci95'))} |",
-                  f"| landings with an expert solve from the same x0 / with a gap | {mc.get('expert_fuel_landings', '—')} / {mc.get('fuel_gap_samples', '—')} |",
-                  f"| median time to land [s] | {_f(mc.get('time_to_land_median'))} |",
-                  f"| landed thresholds | {mc.get('thresholds')} |",
-                  f"| simulation wall time [s] | {_f(mc.get('simulation_seconds'))} |", ""]
+            L += _value_table("Monte Carlo", [
+                ("landed", f"{mc['landed']} / {mc['landings']} (95 % interval {_pct(mc['landed_lower_95'])} – "
+                           f"{_pct(mc.get('landed_upper_95'))})"),
+                ("fuel gap to the expert, median / 95th percentile",
+                 f"{_f(mc['fuel_gap_median_pct'], '{:.2f}')} % / {_f(mc['fuel_gap_p95_pct'], '{:.2f}')} %"),
+                ("95 % interval on the median gap (order statistics)", _interval(mc.get('fuel_gap_median_ci95'))),
+                ("landings with an expert solve from the same x0 / with a gap",
+                 f"{mc.get('expert_fuel_landings', '—')} / {mc.get('fuel_gap_samples', '—')}"),
+                ("median time to land [s]", _f(mc.get('time_to_land_median'))),
+                ("landed thresholds", mc.get('thresholds')),
+                ("simulation wall time [s]", _f(mc.get('simulation_seconds'))),
+            ])
         sos = r.get("sos")
         if sos:
             cov = sos.get("coverage", {})
-            L += ["### Quadratic SOS baseline vs NNLF", "", "| | value |", "|---|---|",
-                  f"| best quadratic xᵀPx (SDP, L1 relaxation, on {sos.get('quadratic_sdp_pairs', '?')} sampled test pairs): share of those pairs / of all test pairs | {_pct(sos.get('quadratic_sdp_fraction'))} / {_pct(sos['quadratic_expert_best_fraction'])} |",
-                  f"| some quadratic certifies every pair of the SDP's sample (feasibility SDP) | {sos.get('quadratic_expert_all_pairs_feasible')} |",
-                  f"| ROA sublevel ρ of xᵀPx (surrogate closed loop, SOS, {sos.get('solver')}) | {_f(sos['roa_rho'])} |",
-                  f"| surrogate RMS fitting error of clip(π) [N] | {_f(sos['roa_surrogate_error'])} |",
-                  f"| true closed loop: samples inside the ROA with V̇ > 0 | {sos.get('roa_check_positive_vdot_true_closed_loop')} / {sos.get('roa_check_samples')} |",
-                  f"| share of X_MC: inside SOS region / NNLF V̇ ≤ 0 | {_pct(cov.get('sos_share_xmc'))} / {_pct(cov.get('nnlf_share_xmc'))} |",
-                  f"| share of the initial box: inside SOS region / NNLF V̇ ≤ 0 | {_pct(cov.get('sos_share_box'))} / {_pct(cov.get('nnlf_share_box'))} |",
-                  ""]
+            L += _value_table("Quadratic SOS baseline vs NNLF", [
+                (f"best quadratic xᵀPx (SDP, L1 relaxation, on {sos.get('quadratic_sdp_pairs', '?')} sampled test pairs): "
+                 "share of those pairs / of all test pairs",
+                 f"{_pct(sos.get('quadratic_sdp_fraction'))} / {_pct(sos['quadratic_expert_best_fraction'])}"),
+                ("some quadratic certifies every pair of the SDP's sample (feasibility SDP)",
+                 sos.get('quadratic_expert_all_pairs_feasible')),
+                (f"ROA sublevel ρ of xᵀPx (surrogate closed loop, SOS, {sos.get('solver')})", _f(sos['roa_rho'])),
+                ("surrogate RMS fitting error of clip(π) [N]", _f(sos['roa_surrogate_error'])),
+                ("true closed loop: samples inside the ROA with V̇ > 0",
+                 f"{sos.get('roa_check_positive_vdot_true_closed_loop')} / {sos.get('roa_check_samples')}"),
+                ("share of X_MC: inside SOS region / NNLF V̇ ≤ 0",
+                 f"{_pct(cov.get('sos_share_xmc'))} / {_pct(cov.get('nnlf_share_xmc'))}"),
+                ("share of the initial box: inside SOS region / NNLF V̇ ≤ 0",
+                 f"{_pct(cov.get('sos_share_box'))} / {_pct(cov.get('nnlf_share_box'))}"),
+            ])
         ds = r.get("dataset")
         if ds:
             L += ["### Dataset", "", "| split | trajectories | pairs |", "|---|---|---|"]
