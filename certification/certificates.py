@@ -91,8 +91,9 @@ def adversarial_search(candidate, policy, spec, starts: np.ndarray, lower: np.nd
     for _ in range(steps):
         vd = vdot_policy(cand, pol, x)
         m = int(torch.argmax(vd))
-        if float(vd[m]) > best_val:
-            best_val, best_x = float(vd[m]), x[m].detach().numpy().copy()
+        worst = float(vd[m].detach())
+        if worst > best_val:
+            best_val, best_x = worst, x[m].detach().numpy().copy()
         (g,) = torch.autograd.grad(vd.sum(), x)
         with torch.no_grad():
             x += step_size * width * torch.sign(g)

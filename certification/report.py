@@ -97,9 +97,16 @@ def write_report(run_dir: Path) -> Path:
         L.append("")
         pol = r.get("policy")
         if pol:
-            L += _value_table("Policy", [
+            rows = [
                 ("open-loop test MSE after constrained training [N²]", _f(pol['open_loop_test_mse'])),
                 ("open-loop test MSE after behavioral cloning [N²]", _f(pol['open_loop_test_mse_pretrained'])),
+            ]
+            if pol.get("open_loop_test_mse_refined") is not None:
+                rows.append((f"open-loop test MSE after the closed-loop refinement ({pol['closed_loop_refinement_steps']} "
+                             "rollout steps) [N²]", _f(pol['open_loop_test_mse_refined'])))
+            if pol.get("constrained_rollout_weight"):
+                rows.append(("weight of the rollout loss in the co-training", _f(pol['constrained_rollout_weight'], '{:g}')))
+            L += _value_table("Policy", rows + [
                 (f"\\|π(0) − u_eq\\| [N] (hover pin {'on' if pol.get('pin_equilibrium') else 'off'})",
                  _f(pol['equilibrium_error'], '{:.3g}')),
                 ("constrained training converged (paper's stopping rule)",

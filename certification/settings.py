@@ -8,6 +8,7 @@ from pathlib import Path
 
 from certification.errors import PinpointError
 from certification.training import ConstrainedSettings, NnlfSettings
+from controllers.closed_loop import ClosedLoopSettings
 from controllers.expert import ExpertSettings
 from controllers.policy import ImitationSettings
 from landers.spec import canonical_lander_name
@@ -89,6 +90,7 @@ class StudySettings:
     preset: str = "quick"
     data: DataSettings = dataclasses.field(default_factory=DataSettings)
     imitation: ImitationSettings = dataclasses.field(default_factory=ImitationSettings)
+    closed_loop: ClosedLoopSettings = dataclasses.field(default_factory=ClosedLoopSettings)
     nnlf: NnlfSettings = dataclasses.field(default_factory=NnlfSettings)
     constrained: ConstrainedSettings = dataclasses.field(default_factory=ConstrainedSettings)
     certificates: CertificateSettings = dataclasses.field(default_factory=CertificateSettings)
@@ -107,6 +109,8 @@ class StudySettings:
             ("imitation.learning_rate", self.imitation.learning_rate > 0, "must be > 0"),
             ("nnlf.batch_size", self.nnlf.batch_size >= 1, "must be >= 1"),
             ("constrained.batch_size", self.constrained.batch_size >= 1, "must be >= 1"),
+            ("constrained.rollout_weight", self.constrained.rollout_weight >= 0, "must be >= 0 (0: the paper's loss)"),
+            ("constrained.rollout_batch_size", self.constrained.rollout_batch_size >= 1, "must be >= 1"),
             ("constrained.samples_per_episode", self.constrained.samples_per_episode >= self.constrained.batch_size,
              "must be >= constrained.batch_size"),
             ("certificates.xmc_test_samples", self.certificates.xmc_test_samples >= 1, "must be >= 1"),
@@ -129,6 +133,10 @@ class StudySettings:
             self.data.expert.validate()
         except ValueError as err:
             raise PinpointError(f"setting data.expert: {err}") from err
+        try:
+            self.closed_loop.validate()
+        except ValueError as err:
+            raise PinpointError(f"setting {err}") from err
 
 
 def preset(name: str) -> StudySettings:
@@ -162,6 +170,14 @@ def preset(name: str) -> StudySettings:
         s.constrained.batch_size = 4000
         s.constrained.validation_samples = 20000
         s.constrained.max_minutes = 30.0
+        # Closed-loop refinement (controllers.closed_loop), measured on the rigid body with
+        # the quick data (60 landings, one thread): median fuel gap 15.3 % after cloning ->
+        # 2.8 % after 600 rollout steps; after co-training 21.5 % without the rollout term,
+        # 1.9 % at weight 1 (X_MC 99.895 %, below the 99.9 % target) and 2.2 % at weight 0.5
+        # (X_MC 99.928 %). The point mass at weight 1: gap 1.77 -> 2.34 %, X_MC 99.991 ->
+        # 99.984 %, closed-loop certificate 70.7 -> 79.2 %.
+        s.closed_loop.steps = 600
+        s.constrained.rollout_weight = 0.5
         s.certificates.xmc_test_samples = 100000
         s.monte_carlo.landings = 200
         s.monte_carlo.expert_fuel_landings = 60

@@ -130,9 +130,17 @@ def estimate_seconds(s, lander: str, workers: int) -> dict:
     bc = s.imitation.max_epochs * pairs * aug / 40000.0  # ~40k pair-steps per second at batch 100
     nnlf = (s.nnlf.expert_steps + s.nnlf.policy_steps) * s.nnlf.batch_size / 100000.0  # ~1e5 samples/s with gradients
     con = s.constrained.max_episodes * s.constrained.samples_per_episode * 2 / 100000.0
+    # Rollouts with gradients: ~850 per second on 2 cores at 0.04 s RK4 steps (measured,
+    # rigid body, about 2.3 s to go on average).
+    rollouts_per_second = 850.0 * s.closed_loop.time_step / 0.04
+    refine = s.closed_loop.steps * s.closed_loop.batch_size / rollouts_per_second
+    if s.constrained.rollout_weight > 0:
+        steps = s.constrained.max_episodes * -(-s.constrained.samples_per_episode // s.constrained.batch_size)
+        con += steps * s.constrained.rollout_batch_size / rollouts_per_second
     cert = s.certificates.xmc_test_samples / 400000.0 + 20
     mc = s.monte_carlo.landings * 0.02 + min(s.monte_carlo.expert_fuel_landings, s.monte_carlo.landings) * per_solve / max(workers, 1)
-    return {"data": data, "train.imitation": min(bc, 60 * s.imitation.max_minutes), "train.nnlf": nnlf,
+    return {"data": data, "train.imitation": min(bc, 60 * s.imitation.max_minutes),
+            "train.closed_loop": min(refine, 60 * s.imitation.max_minutes), "train.nnlf": nnlf,
             "train.constrained": min(con, 60 * s.constrained.max_minutes), "certify": cert, "simulate": mc, "sos": 30}
 
 

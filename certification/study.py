@@ -45,6 +45,7 @@ from controllers.campaign import (
     run_campaign,
     software_versions,
 )
+from controllers.closed_loop import ExpertStarts, RolloutObjective, refine_policy
 from controllers.policy import PolicyNetwork, policy_mse, train_policy
 from landers.spec import canonical_lander_name, get_spec
 
@@ -226,29 +227,61 @@ def stage_train(run: Run, lander: str, s: StudySettings, data: Path, log=print, 
         bc_key["terminal"] = terminal_key
     rec = run.stage(lander, "train.imitation", bc_key, ["policy_pretrained.pt"], fn_bc, log)
 
+    # Closed-loop refinement (controllers.closed_loop): starts on the expert's train and
+    # validation trajectories, the terminal campaign's included.
+    cl = s.closed_loop
+    refine = cl.steps > 0
+    uses_rollout = refine or s.constrained.rollout_weight > 0
+    starts = val_starts = None
+    if uses_rollout:
+        train_recs = [ds.trajectory(i) for i in ds.splits["train"]]
+        val_recs = [ds.trajectory(i) for i in ds.splits["validation"]]
+        if terminal is not None:
+            train_recs += [tds.trajectory(i) for i in tds.splits["train"]]
+            val_recs += [tds.trajectory(i) for i in tds.splits["validation"]]
+        starts = ExpertStarts(spec, train_recs, s.imitation.symmetry_augmentation)
+        has_val = any(r is not None and r["success"] for r in val_recs)
+        val_starts = ExpertStarts(spec, val_recs, s.imitation.symmetry_augmentation) if has_val else None
+    start_policy = "policy_pretrained.pt"
+    upstream = rec["key"]
+    if refine:
+        def fn_refine():
+            res = refine_policy(PolicyNetwork.load(d / "policy_pretrained.pt"), starts, val_starts, X, U, cl,
+                                max_minutes=s.imitation.max_minutes)
+            res.policy.save(d / "policy_refined.pt", {"best_step": res.best_step})
+            write_json(d / "refine_log.json", {"log": res.log, "best_step": res.best_step, "seconds": res.seconds})
+            return {"best_step": res.best_step}
+
+        ref_rec = run.stage(lander, "train.closed_loop", {"bc": rec["key"], "closed_loop": dataclasses.asdict(cl)},
+                            ["policy_refined.pt"], fn_refine, log)
+        start_policy, upstream = "policy_refined.pt", ref_rec["key"]
+
     def fn_nnlf():
         V = make_nnlf(spec, s.nnlf)
         log1 = pretrain_on_expert(V, spec, X, U, s.nnlf)
         V.save(d / "nnlf_step1.pt")
-        policy = PolicyNetwork.load(d / "policy_pretrained.pt")
+        policy = PolicyNetwork.load(d / start_policy)
         log2 = pretrain_on_policy(V, policy, spec, s.nnlf)
         V.save(d / "nnlf_step2.pt")
         write_json(d / "nnlf_log.json", {"step1": log1, "step2": log2})
         return {}
 
-    nnlf_key = {"bc": rec["key"], "nnlf": dataclasses.asdict(s.nnlf)}
+    nnlf_key = {"bc": upstream, "nnlf": dataclasses.asdict(s.nnlf)}
     rec2 = run.stage(lander, "train.nnlf", nnlf_key, ["nnlf_step1.pt", "nnlf_step2.pt"], fn_nnlf, log)
 
     def fn_con():
-        policy = PolicyNetwork.load(d / "policy_pretrained.pt")
+        policy = PolicyNetwork.load(d / start_policy)
         V = NeuralLyapunov.load(d / "nnlf_step2.pt")
-        out = constrained_training(V, policy, spec, X, U, Xv, Uv, s.constrained, checkpoint=ck)
+        objective = RolloutObjective(spec, starts, cl) if s.constrained.rollout_weight > 0 else None
+        out = constrained_training(V, policy, spec, X, U, Xv, Uv, s.constrained, checkpoint=ck, rollout=objective)
         policy.save(d / "policy.pt", {"converged": out["converged"]})
         V.save(d / "nnlf.pt")
         write_json(d / "constrained_log.json", out)
         return {"converged": out["converged"], "episodes": len(out["episodes"])}
 
     con_key = {"nnlf": rec2["key"], "constrained": dataclasses.asdict(s.constrained)}
+    if s.constrained.rollout_weight > 0:  # absent when unused, so earlier runs stay cached
+        con_key["closed_loop"] = dataclasses.asdict(cl)
     # The checkpoint's name carries the settings hash, so an interrupted run resumes only
     # into the same problem; checkpoints of other settings are left alone until done.
     ck = d / f"constrained_checkpoint_{_hash(con_key)}.pt"
@@ -260,13 +293,16 @@ def stage_train(run: Run, lander: str, s: StudySettings, data: Path, log=print, 
     run.update_report(lander, "policy", {
         "open_loop_test_mse": policy_mse(post, Xt, Ut),
         "open_loop_test_mse_pretrained": policy_mse(pre, Xt, Ut),
+        "open_loop_test_mse_refined": policy_mse(PolicyNetwork.load(d / start_policy), Xt, Ut) if refine else None,
+        "closed_loop_refinement_steps": int(cl.steps),
+        "constrained_rollout_weight": float(s.constrained.rollout_weight),
         "equilibrium_error": post.equilibrium_error(),
         "pin_equilibrium": post.pin_equilibrium,
         "test_pairs": int(len(Xt)),
         "constrained_converged": bool(con_rec.get("converged", False)),
         "constrained_episodes": int(con_rec.get("episodes", 0)),
     })
-    _training_figures(d, spec)
+    _training_figures(d, spec, refined=refine)
     return con_rec
 
 
@@ -332,7 +368,7 @@ def local_linearisation(d: Path) -> dict:
 
 
 # ----------------------------------------------------------------------------- figures
-def _training_figures(d: Path, spec) -> None:
+def _training_figures(d: Path, spec, refined: bool = False) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -343,7 +379,8 @@ def _training_figures(d: Path, spec) -> None:
     bc = read_json(d / "bc_log.json", {})
     nn = read_json(d / "nnlf_log.json", {})
     con = read_json(d / "constrained_log.json", {})
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    ref = read_json(d / "refine_log.json", {}) if refined else {}
+    fig, axes = plt.subplots(1, 4 if ref else 3, figsize=(17 if ref else 13, 3.6))
     if bc:
         axes[0].semilogy(bc["train_loss"], label="train (normalised)")
         axes[0].semilogy(bc["validation_loss"], label="validation [N²]")
@@ -364,10 +401,22 @@ def _training_figures(d: Path, spec) -> None:
         ax.plot([e["max_vdot_val"] for e in ep], label="max V̇ (validation X_MC)")
         ax.plot([e["lambda"] for e in ep], label="λ")
         ax.plot([e["mse_val"] for e in ep], label="imitation MSE_val [N²]")
+        if "rollout_terminal" in ep[0]:
+            ax.plot([e["rollout_terminal"] for e in ep], label="rollout terminal term (batch)")
         ax.axhline(0, color="k", lw=0.5)
         ax.set_yscale("symlog", linthresh=1e-3)
         ax.set_xlabel("episode")
         ax.set_title("constrained maximin")
+        ax.legend(fontsize=8)
+    if ref:
+        ax = axes[3]
+        steps = [e["step"] for e in ref["log"]]
+        ax.plot(steps, [e["terminal"] for e in ref["log"]], "o-", label="terminal term")
+        ax.plot(steps, [e["fuel_excess"] for e in ref["log"]], "s-", label="fuel excess (relative)")
+        ax.plot(steps, [e["mse_normalised"] for e in ref["log"]], "^-", label="imitation MSE (normalised)")
+        ax.axvline(ref["best_step"], color="k", lw=0.5, ls="--", label="kept")
+        ax.set_xlabel("Adam step")
+        ax.set_title("closed-loop refinement (validation starts)")
         ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(figs / "training_curves.png", dpi=110)

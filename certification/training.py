@@ -87,6 +87,14 @@ class ConstrainedSettings:
     mode went to -0.42, the closed-loop certificate on 60 landings from 50 % to 94.6 %,
     X_MC from 99.936 % to 99.958 %, and the test MSE from 8.30 to 8.38 N^2. The
     point-mass clone's slowest mode (-2.0) leaves the term at zero."""
+    rollout_weight: float = 0.0
+    """Weight of the closed-loop rollout loss (controllers.closed_loop) in the policy's
+    loss (beyond the paper; 0 gives the paper's loss). The Lyapunov penalty alone pulls
+    a refined policy back: on the quick rigid body the median fuel gap went from 2.8 %
+    after the refinement to 21.5 % after 200 episodes without the term, 1.9 % at weight
+    1 and 2.2 % at 0.5; X_MC 99.895 % at 1, 99.928 % at 0.5 (README)."""
+    rollout_batch_size: int = 128
+    """Rollouts per step when rollout_weight > 0."""
     seed: int = 0
     max_minutes: float = 600.0
     """Wall-clock cap [min]; the run stops after the episode that crosses it."""
@@ -166,11 +174,17 @@ def _penalty_steps(V, spec, s: NnlfSettings, steps: int, desc: str, draw, progre
 def constrained_training(V: NeuralLyapunov, policy: PolicyNetwork, spec: LanderSpec,
                          X: np.ndarray, U: np.ndarray, Xv: np.ndarray, Uv: np.ndarray,
                          s: ConstrainedSettings, checkpoint: Optional[Path] = None,
-                         progress: bool = True) -> dict:
+                         progress: bool = True, rollout=None) -> dict:
     """Maximin co-training; resumable from ``checkpoint`` (written after every episode).
+
+    ``rollout``: a controllers.closed_loop.RolloutObjective, required when
+    ``s.rollout_weight > 0``; its loss joins the policy's imitation term.
 
     Returns {"episodes": [...log...], "converged": bool, "lambda": float}.
     """
+    if s.rollout_weight > 0 and rollout is None:
+        raise ValueError("constrained.rollout_weight > 0 needs the rollout objective (expert starts); "
+                         "pass rollout= or set rollout_weight to 0")
     torch.manual_seed(s.seed)
     opt = torch.optim.Adam([
         {"params": list(policy.parameters()), "lr": s.policy_learning_rate},
@@ -200,6 +214,9 @@ def constrained_training(V: NeuralLyapunov, policy: PolicyNetwork, spec: LanderS
             mse = torch.mean((policy.normalized_output(Xt[idx]) - (Ut[idx] - policy.u_mean) / policy.u_std) ** 2)
             r, _ = normalised_vdot(V, spec, x, policy.clipped(x))
             loss = mse + lam * penalty(r, s.margin)
+            if s.rollout_weight > 0:
+                roll, terminal, excess = rollout.sampled_loss(policy, s.rollout_batch_size, gen)
+                loss = loss + s.rollout_weight * roll
             if s.hover_stability_margin > 0:
                 A = closed_loop_jacobian(policy, spec, create_graph=True)
                 loss = loss + torch.relu(torch.linalg.eigvals(A).real.max() + s.hover_stability_margin).to(loss.dtype)
@@ -216,8 +233,11 @@ def constrained_training(V: NeuralLyapunov, policy: PolicyNetwork, spec: LanderS
         good = max_vd < 0 and (mse_val < s.mse_threshold or math.isnan(mse_val))
         state["good"] = state["good"] + 1 if good else 0
         state["converged"] = state["good"] >= s.stop_after
-        state["log"].append({"episode": ep, "lambda": lam, "max_vdot_val": max_vd, "max_r_val": max_r, "fraction_val": frac,
-                             "mse_val": mse_val, "seconds": time.perf_counter() - start})
+        entry = {"episode": ep, "lambda": lam, "max_vdot_val": max_vd, "max_r_val": max_r, "fraction_val": frac,
+                 "mse_val": mse_val, "seconds": time.perf_counter() - start}
+        if s.rollout_weight > 0:  # the episode's last training batch
+            entry["rollout_terminal"], entry["rollout_fuel_excess"] = float(terminal.detach()), float(excess.detach())
+        state["log"].append(entry)
         state["episode"] = ep + 1
         if checkpoint is not None:
             _atomic_torch_save({"policy": policy.state_dict(), "nnlf": V.state_dict(),

@@ -31,6 +31,7 @@ def test_report_has_every_section(tiny_run):
             assert 0 <= c["fraction"] <= 1 and c["total"] > 0 and c["lower_bound_95"] <= c["fraction"]
             assert c["distribution"] and "worst_vdot" in c and c["level"] in ("I", "II", "none")
         assert r["policy"]["equilibrium_error"] < 1e-9
+        assert np.isfinite(r["policy"]["open_loop_test_mse_refined"]) and r["policy"]["constrained_rollout_weight"] == 1.0
         for key in ("landings", "landed", "landed_fraction", "landed_lower_95", "fuel_gap_median_pct", "fuel_gap_p95_pct",
                     "fuel_gap_median_ci95", "fuel_gap_samples"):
             assert key in r["monte_carlo"]

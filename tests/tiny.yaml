@@ -7,6 +7,12 @@ data:
 imitation:
   max_epochs: 30
   batch_size: 50
+closed_loop:
+  steps: 10
+  batch_size: 16
+  imitation_batch_size: 100
+  validation_every: 5
+  validation_rollouts: 64
 nnlf:
   layers: [20, 30, 40]
   expert_steps: 40
@@ -17,6 +23,8 @@ constrained:
   samples_per_episode: 1000
   batch_size: 500
   validation_samples: 1000
+  rollout_weight: 1.0
+  rollout_batch_size: 8
 certificates:
   xmc_test_samples: 5000
   adversarial_steps: 10

@@ -1,0 +1,248 @@
+"""Closed-loop refinement of the clone by differentiable rollouts (beyond the paper).
+
+Behavioral cloning fits pi(x) to the expert's controls pair by pair. The fuel the clone
+burns in a landing depends on where its own closed loop goes instead, and a small
+error repeated along the way adds up: the quick rigid-body clone reached the target's
+tolerances about 0.4 s after the expert's t_f, hovering (about 10 N) meanwhile, for a
+median fuel gap of 15 % after cloning and 24 % after the co-training.
+
+The objective here closes the loop. From a state x_k on an expert training trajectory,
+with time to go tau_k = t_f - t_k and fuel to go F_k, roll the saturated policy forward
+with the torch twin of the dynamics (RK4) for tau_k and penalise
+
+    log(1 + |D x(tau_k)|^2)  +  fuel_weight * (F_pi - F_k) / max(F_k, 1 N s),
+
+where D scales each state by a landing tolerance (0.1 m, 0.1 m/s, 5 deg, 0.2 rad/s by
+default): the first term asks to land on the expert's schedule, the second not to buy
+that with fuel. The log keeps far-off rollouts from dominating the batch. Gradients flow
+through every RK4 step into the policy's weights.
+
+Used twice in a study: :func:`refine_policy` between cloning and the NNLF pretraining
+(loss = imitation MSE + rollout loss), and, with ``ConstrainedSettings.rollout_weight``,
+as a third term of the co-training's loss, because the Lyapunov penalty alone undoes
+most of the refinement (measured in the README).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from typing import Optional, Sequence
+
+import numpy as np
+import torch
+
+from controllers.policy import PolicyNetwork
+from landers.spec import LanderSpec
+from landers.torch_twin import torch_dynamics
+
+
+@dataclasses.dataclass
+class ClosedLoopSettings:
+    """The rollout objective and the refinement stage after cloning."""
+
+    steps: int = 0
+    """Adam steps of the refinement after cloning (0: no refinement, the paper's pipeline)."""
+    learning_rate: float = 3e-4
+    """Adam step size for the policy's weights."""
+    batch_size: int = 256
+    """Rollouts per step."""
+    imitation_batch_size: int = 1000
+    """Expert pairs per step for the imitation MSE that keeps the clone near the expert."""
+    time_step: float = 0.04
+    """RK4 step of the rollouts [s]."""
+    fuel_weight: float = 0.1
+    """Weight of the relative fuel excess (F_pi - F_k) / F_k [-]."""
+    position_scale: float = 0.1
+    """D for the position states [m] (the Monte Carlo's landed tolerance)."""
+    velocity_scale: float = 0.1
+    """D for the velocity states [m/s]."""
+    angle_scale: float = 0.0873
+    """D for the tilt [rad] (5 deg)."""
+    rate_scale: float = 0.2
+    """D for the tilt rate [rad/s]."""
+    validation_every: int = 50
+    """Evaluate the rollout loss on the validation starts every this many steps; the best
+    evaluation's weights are kept."""
+    validation_rollouts: int = 1024
+    """Validation starts (a fixed, seeded draw from the validation trajectories)."""
+    seed: int = 0
+
+    def validate(self) -> None:
+        checks = [
+            ("steps", self.steps >= 0, "must be >= 0 (0 turns the refinement off)"),
+            ("learning_rate", self.learning_rate > 0, "must be > 0"),
+            ("batch_size", self.batch_size >= 1, "must be >= 1"),
+            ("imitation_batch_size", self.imitation_batch_size >= 1, "must be >= 1"),
+            ("time_step", 0 < self.time_step <= 0.5, "must be in (0, 0.5] s"),
+            ("fuel_weight", self.fuel_weight >= 0, "must be >= 0"),
+            ("validation_every", self.validation_every >= 1, "must be >= 1"),
+            ("validation_rollouts", self.validation_rollouts >= 1, "must be >= 1"),
+        ]
+        for name in ("position_scale", "velocity_scale", "angle_scale", "rate_scale"):
+            checks.append((name, getattr(self, name) > 0, "must be > 0"))
+        for name, ok, why in checks:
+            if not ok:
+                raise ValueError(f"closed_loop.{name} {why}, got {getattr(self, name)!r}")
+
+
+def state_scale(spec: LanderSpec, s: ClosedLoopSettings) -> np.ndarray:
+    """1 / tolerance per state, chosen by the state's unit."""
+    by_unit = {"m": s.position_scale, "m/s": s.velocity_scale, "rad": s.angle_scale, "rad/s": s.rate_scale}
+    try:
+        return np.array([1.0 / by_unit[u] for u in spec.state_units])
+    except KeyError as err:
+        raise ValueError(f"{spec.name}: no closed-loop scale for state unit {err.args[0]!r}") from None
+
+
+class ExpertStarts:
+    """States on expert trajectories with their time to go [s] and fuel to go [N s].
+
+    Built from dataset records (dicts with times, states, controls, success); the lander's
+    symmetry images are added (time and fuel to go are invariant under them). The final
+    node of each trajectory is left out (nothing to go)."""
+
+    def __init__(self, spec: LanderSpec, records: Sequence[dict], symmetry_images: bool = True):
+        xs, tau, fuel = [], [], []
+        for r in records:
+            if r is None or not r["success"]:
+                continue
+            t, S, C = np.asarray(r["times"]), np.asarray(r["states"]), np.asarray(r["controls"])
+            n = np.linalg.norm(C, axis=1)
+            seg = 0.5 * (n[1:] + n[:-1]) * np.diff(t)
+            to_go = np.concatenate([np.cumsum(seg[::-1])[::-1], [0.0]])
+            xs.append(S[:-1])
+            tau.append(t[-1] - t[:-1])
+            fuel.append(to_go[:-1])
+        if not xs:
+            raise ValueError(f"{spec.name}: no successful expert trajectories to start rollouts from")
+        X, T, F = np.concatenate(xs), np.concatenate(tau), np.concatenate(fuel)
+        if symmetry_images and spec.symmetries:
+            Ximg, _ = spec.symmetry_images(X, np.zeros((len(X), spec.num_controls)))
+            reps = len(Ximg) // len(X)
+            X, T, F = Ximg, np.tile(T, reps), np.tile(F, reps)
+        self.spec = spec
+        self.x = torch.as_tensor(X, dtype=torch.float32)
+        self.time_to_go = torch.as_tensor(T, dtype=torch.float32)
+        self.fuel_to_go = torch.as_tensor(F, dtype=torch.float32)
+
+    def __len__(self) -> int:
+        return len(self.x)
+
+    def draw(self, count: int, generator: torch.Generator):
+        i = torch.randint(len(self.x), (count,), generator=generator)
+        return self.x[i], self.time_to_go[i], self.fuel_to_go[i]
+
+
+def rollout(policy: PolicyNetwork, spec: LanderSpec, x0: torch.Tensor, horizon: torch.Tensor, dt: float):
+    """RK4 rollouts of the saturated policy, each to its own horizon [s] (rounded to a
+    multiple of dt). Returns (x(horizon) [B, n_x], fuel integral of |u| [B] in N s)."""
+    lo = torch.as_tensor(spec.control_lower, dtype=x0.dtype)
+    hi = torch.as_tensor(spec.control_upper, dtype=x0.dtype)
+    n = torch.round(horizon / dt).long().clamp_min(1)
+    x, x_end = x0, x0
+    fuel = torch.zeros(len(x0), dtype=x0.dtype)
+
+    def f(z):
+        u = torch.maximum(torch.minimum(policy(z), hi), lo)
+        return torch_dynamics(spec, z, u), u
+
+    for k in range(int(n.max())):
+        active = (k < n).to(x0.dtype)
+        k1, u1 = f(x)
+        k2, u2 = f(x + 0.5 * dt * k1)
+        k3, u3 = f(x + 0.5 * dt * k2)
+        k4, u4 = f(x + dt * k3)
+        x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        # The fuel integral rides along as a seventh RK4 state.
+        fuel = fuel + active * dt / 6 * (u1.norm(dim=1) + 2 * u2.norm(dim=1) + 2 * u3.norm(dim=1) + u4.norm(dim=1))
+        x_end = torch.where((k + 1 == n)[:, None], x, x_end)
+    return x_end, fuel
+
+
+class RolloutObjective:
+    """The closed-loop loss on draws from ``starts`` (see the module docstring)."""
+
+    def __init__(self, spec: LanderSpec, starts: ExpertStarts, settings: ClosedLoopSettings):
+        settings.validate()
+        self.spec, self.starts, self.s = spec, starts, settings
+        self.scale = torch.as_tensor(state_scale(spec, settings), dtype=torch.float32)
+
+    def loss(self, policy: PolicyNetwork, x0, time_to_go, fuel_to_go):
+        """(loss, terminal term, relative fuel excess), all scalars."""
+        x_end, fuel = rollout(policy, self.spec, x0, time_to_go, self.s.time_step)
+        terminal = torch.log1p(((x_end * self.scale) ** 2).sum(dim=1)).mean()
+        excess = ((fuel - fuel_to_go) / fuel_to_go.clamp_min(1.0)).mean()
+        return terminal + self.s.fuel_weight * excess, terminal, excess
+
+    def sampled_loss(self, policy: PolicyNetwork, count: int, generator: torch.Generator):
+        return self.loss(policy, *self.starts.draw(count, generator))
+
+
+@dataclasses.dataclass
+class RefinementResult:
+    policy: PolicyNetwork
+    log: list
+    """{step, loss, terminal, fuel_excess, mse} every validation_every steps, validation values."""
+    best_step: int
+    seconds: float
+
+
+def refine_policy(policy: PolicyNetwork, train: ExpertStarts, validation: Optional[ExpertStarts],
+                  X: np.ndarray, U: np.ndarray, s: ClosedLoopSettings, progress: bool = True,
+                  max_minutes: float = math.inf) -> RefinementResult:
+    """Adam on normalised imitation MSE + rollout loss, from the clone's weights.
+
+    ``validation`` (None: the training starts) gives a fixed draw of starts whose rollout
+    loss picks the weights that are kept; step 0 (the clone itself) is a candidate, so
+    the refinement never returns a policy that is worse on it."""
+    s.validate()
+    spec = policy.spec
+    torch.manual_seed(s.seed)
+    gen = torch.Generator().manual_seed(s.seed)
+    objective = RolloutObjective(spec, train, s)
+    val = validation if validation is not None else train
+    x_val = val.draw(s.validation_rollouts, torch.Generator().manual_seed(s.seed + 7))
+    Xt, Ut = torch.as_tensor(X, dtype=torch.float32), torch.as_tensor(U, dtype=torch.float32)
+    opt = torch.optim.Adam(policy.parameters(), lr=s.learning_rate)
+
+    def evaluate(step):
+        with torch.no_grad():
+            loss, term, excess = objective.loss(policy, *x_val)
+            mse = torch.mean((policy.normalized_output(Xt) - (Ut - policy.u_mean) / policy.u_std) ** 2)
+        return {"step": step, "loss": float(loss), "terminal": float(term), "fuel_excess": float(excess),
+                "mse_normalised": float(mse)}
+
+    log = [evaluate(0)]
+    best, best_step = log[0]["loss"], 0
+    best_state = {k: v.clone() for k, v in policy.state_dict().items()}
+    start = time.perf_counter()
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=s.steps, desc="closed-loop refinement", unit="step")
+    for step in range(1, s.steps + 1):
+        j = torch.randint(len(Xt), (min(s.imitation_batch_size, len(Xt)),), generator=gen)
+        mse = torch.mean((policy.normalized_output(Xt[j]) - (Ut[j] - policy.u_mean) / policy.u_std) ** 2)
+        roll, _, _ = objective.sampled_loss(policy, s.batch_size, gen)
+        loss = mse + roll
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if step % s.validation_every == 0 or step == s.steps:
+            log.append(evaluate(step))
+            if log[-1]["loss"] < best:
+                best, best_step = log[-1]["loss"], step
+                best_state = {k: v.clone() for k, v in policy.state_dict().items()}
+            if bar is not None:
+                bar.set_postfix(val_rollout=f"{log[-1]['loss']:.3f}", refresh=False)
+        if bar is not None:
+            bar.update(1)
+        if (time.perf_counter() - start) > 60 * max_minutes:
+            break
+    if bar is not None:
+        bar.close()
+    policy.load_state_dict(best_state)
+    return RefinementResult(policy, log, best_step, time.perf_counter() - start)

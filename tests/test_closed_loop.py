@@ -1,0 +1,99 @@
+"""The closed-loop refinement: expert starts, the differentiable rollout, and training on it."""
+
+import numpy as np
+import pytest
+import torch
+
+from certification.monte_carlo import ClosedLoopSimulator
+from certification.training import ConstrainedSettings, constrained_training, make_nnlf, NnlfSettings
+from controllers.closed_loop import ClosedLoopSettings, ExpertStarts, RolloutObjective, refine_policy, rollout, state_scale
+from controllers.expert import ExpertSettings, FuelOptimalExpert
+from controllers.policy import ImitationSettings, train_policy
+from landers import get_spec
+
+
+def test_starts_carry_time_and_fuel_to_go():
+    spec = get_spec("rigid-body")
+    t = np.linspace(0.0, 2.0, 5)
+    u = np.tile([12.0, 5.0], (5, 1))  # |u| = 13 N throughout
+    rec = {"times": t, "states": np.arange(30.0).reshape(5, 6), "controls": u, "success": True}
+    st = ExpertStarts(spec, [rec, {**rec, "success": False}], symmetry_images=True)
+    assert len(st) == 2 * 4  # the final node has nothing to go; one mirror image
+    np.testing.assert_allclose(st.time_to_go[:4].numpy(), [2.0, 1.5, 1.0, 0.5])
+    np.testing.assert_allclose(st.fuel_to_go[:4].numpy(), 13.0 * np.array([2.0, 1.5, 1.0, 0.5]), rtol=1e-6)
+    np.testing.assert_allclose(st.x[4:].numpy(), st.x[:4].numpy() * np.array(spec.symmetries[0].state_sign))
+    np.testing.assert_allclose(state_scale(spec, ClosedLoopSettings()), [10, 10, 1 / 0.0873, 10, 10, 5])
+
+
+@pytest.mark.parametrize("name", ["point-mass", "rigid-body"])
+def test_rollout_matches_drake_simulator(name):
+    """The torch rollout (RK4, saturated policy) lands where Drake's Simulator does."""
+    from tests.test_learning import _policy
+
+    pol = _policy(name, seed=1).double()
+    spec = get_spec(name)
+    x0 = spec.sample_initial_states(np.random.default_rng(3), 3) * 0.2
+    horizon = np.array([0.5, 0.8, 1.0])
+    x_end, fuel = rollout(pol, spec, torch.as_tensor(x0), torch.as_tensor(horizon), dt=0.005)
+    sim = ClosedLoopSimulator(pol.float())
+    for i in range(3):
+        t, X, U = sim.simulate(x0[i], horizon[i])
+        np.testing.assert_allclose(x_end[i].detach().numpy(), X[-1], atol=2e-3)
+        drake_fuel = np.trapezoid(np.linalg.norm(U, axis=1), t)
+        assert abs(float(fuel[i]) - drake_fuel) < 0.02 * drake_fuel
+
+
+@pytest.fixture(scope="module")
+def tiny_clone():
+    """A point-mass clone of four expert trajectories (seconds)."""
+    spec = get_spec("point-mass")
+    rng = np.random.default_rng(5)
+    recs = []
+    expert = FuelOptimalExpert("point-mass", ExpertSettings(nodes=30))
+    for x0 in spec.sample_initial_states(rng, 4):
+        sol = expert.solve(x0)
+        assert sol.success
+        recs.append({"times": sol.times, "states": sol.states, "controls": sol.controls, "success": True})
+    X = np.concatenate([r["states"] for r in recs])
+    U = np.concatenate([r["controls"] for r in recs])
+    res = train_policy("point-mass", X, U, X, U, ImitationSettings(hidden=(32, 32), max_epochs=60, batch_size=20),
+                       progress=False)
+    return spec, recs, X, U, res.policy
+
+
+def test_refinement_lowers_the_rollout_loss(tiny_clone):
+    spec, recs, X, U, clone = tiny_clone
+    starts = ExpertStarts(spec, recs)
+    s = ClosedLoopSettings(steps=100, batch_size=64, imitation_batch_size=100, validation_every=20,
+                           validation_rollouts=256, learning_rate=1e-3)
+    policy = type(clone)("point-mass", clone.hidden, pin_equilibrium=True)
+    policy.load_state_dict(clone.state_dict())
+    res = refine_policy(policy, starts, None, X, U, s, progress=False)
+    first, kept = res.log[0]["loss"], min(e["loss"] for e in res.log)
+    # measured: 0.73 of the first loss; 0.93 when the rollout passes no gradient
+    assert res.best_step > 0 and kept < 0.85 * first, res.log
+    # the kept weights are the best logged ones, and they are what the policy now holds
+    with torch.no_grad():
+        again = RolloutObjective(spec, starts, s).loss(
+            res.policy, *starts.draw(s.validation_rollouts, torch.Generator().manual_seed(s.seed + 7)))[0]
+    assert float(again) == pytest.approx(kept, rel=1e-5)
+    assert res.policy.equilibrium_error() < 1e-6  # the hover pin survives the refinement
+
+
+def test_constrained_rollout_term_needs_its_objective_and_runs(tiny_clone):
+    spec, recs, X, U, clone = tiny_clone
+    V = make_nnlf(spec, NnlfSettings(layers=(16, 16, 16)))
+    s = ConstrainedSettings(max_episodes=2, samples_per_episode=400, batch_size=200, validation_samples=400,
+                            rollout_weight=1.0, rollout_batch_size=16)
+    with pytest.raises(ValueError, match="rollout_weight"):
+        constrained_training(V, clone, spec, X, U, X, U, s, progress=False)
+    objective = RolloutObjective(spec, ExpertStarts(spec, recs), ClosedLoopSettings())
+    out = constrained_training(V, clone, spec, X, U, X, U, s, progress=False, rollout=objective)
+    assert len(out["episodes"]) == 2 and np.isfinite(out["episodes"][-1]["rollout_terminal"])
+
+
+def test_bad_closed_loop_setting_names_the_field():
+    with pytest.raises(ValueError, match="closed_loop.time_step"):
+        ClosedLoopSettings(time_step=0).validate()
+    with pytest.raises(ValueError, match="closed_loop.steps"):
+        ClosedLoopSettings(steps=-1).validate()
