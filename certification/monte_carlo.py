@@ -12,6 +12,7 @@ stays inside those tolerances; fuel is the integral of |u| up to that time.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import copy
 import dataclasses
 import hashlib
 import json
@@ -299,7 +300,7 @@ def torch_rollout(policy: PolicyNetwork, x0s: np.ndarray, horizon: float, dt: fl
     from landers.torch_twin import torch_dynamics
 
     spec = policy.spec
-    p = policy.to(torch.float64)
+    p = copy.deepcopy(policy).to(torch.float64)
     x = torch.as_tensor(x0s, dtype=torch.float64)
     with torch.no_grad():
         for _ in range(int(round(horizon / dt))):
@@ -309,5 +310,4 @@ def torch_rollout(policy: PolicyNetwork, x0s: np.ndarray, horizon: float, dt: fl
             k3 = f(x + 0.5 * dt * k2)
             k4 = f(x + dt * k3)
             x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-    policy.to(torch.float32)
     return x.numpy()

@@ -11,6 +11,7 @@ Files are written with ``torch.save`` of plain tensors and numbers, and read wit
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import os
@@ -79,7 +80,7 @@ class PolicyNetwork(nn.Module):
 
     def equilibrium_error(self) -> float:
         """|pi(0) - u_eq| (inf-norm, N), evaluated in float64."""
-        p = self.to(torch.float64)
+        p = copy.deepcopy(self).to(torch.float64)
         with torch.no_grad():
             u0 = p(torch.zeros(1, self.spec.num_states, dtype=torch.float64))[0]
         return float((u0 - p.u_eq).abs().max())
@@ -94,7 +95,7 @@ class PolicyNetwork(nn.Module):
         um, us = self.u_mean.double().cpu().numpy(), self.u_std.double().cpu().numpy()
         if self.pin_equilibrium:
             with torch.no_grad():
-                net64 = self.net.to(torch.float64)
+                net64 = copy.deepcopy(self.net).to(torch.float64)  # Module.to works in place
                 y0 = net64(torch.as_tensor(-xm / xs)[None])[0].numpy()
             bs[-1] = bs[-1] - y0 + (self.u_eq.double().cpu().numpy() - um) / us
         bs[0] = bs[0] - Ws[0] @ (xm / xs)
@@ -241,8 +242,7 @@ def policy_mse(policy: PolicyNetwork, X: np.ndarray, U: np.ndarray) -> float:
     """Open-loop test error: mean over pairs and axes of (pi(x) - u*)^2 [N^2]."""
     if len(X) == 0:
         return float("nan")
-    p = policy.to(torch.float64)
+    p = copy.deepcopy(policy).to(torch.float64)
     with torch.no_grad():
         out = p(torch.as_tensor(X, dtype=torch.float64)).numpy()
-    policy.to(torch.float32)
     return float(np.mean((out - U) ** 2))

@@ -36,6 +36,22 @@ def test_hover_pin_and_drake_controller_equal_torch(name):
     np.testing.assert_allclose(np.array(got), ref, atol=1e-9, rtol=0)
 
 
+def test_exports_leave_the_torch_policy_as_it_was():
+    """Drake export, the hover check and the test MSE must not convert the module in place
+    (nn.Module.to does): a float32 policy stays float32 and gives the same outputs."""
+    from controllers.policy import policy_mse
+
+    x = torch.randn(5, 6)
+    for use in (make_policy_controller, lambda p: p.equilibrium_error(),
+                lambda p: policy_mse(p, x.numpy().astype(float), np.zeros((5, 2)))):
+        for dtype in (torch.float32, torch.float64):
+            p = _policy("rigid-body").to(dtype)
+            before = p(x.to(dtype))
+            use(p)
+            assert all(t.dtype == dtype for t in [*p.parameters(), *p.buffers()])
+            assert torch.equal(p(x.to(dtype)), before)
+
+
 def test_policy_files_round_trip_and_refuse_code(tmp_path):
     p = _policy()
     p.save(tmp_path / "p.pt")
