@@ -140,7 +140,7 @@ def estimate_seconds(s, lander: str, workers: int) -> dict:
     cert = s.certificates.xmc_test_samples / 400000.0 + 20
     mc = s.monte_carlo.landings * 0.02 + min(s.monte_carlo.expert_fuel_landings, s.monte_carlo.landings) * per_solve / max(workers, 1)
     return {"data": data, "train.imitation": min(bc, 60 * s.imitation.max_minutes),
-            "train.closed_loop": min(refine, 60 * s.imitation.max_minutes), "train.nnlf": nnlf,
+            "train.closed_loop": min(refine, 60 * s.closed_loop.max_minutes), "train.nnlf": nnlf,
             "train.constrained": min(con, 60 * s.constrained.max_minutes), "certify": cert, "simulate": mc, "sos": 30}
 
 

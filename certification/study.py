@@ -10,6 +10,7 @@ after it; an interrupted stage resumes from its own checkpoints where it has the
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import os
@@ -228,26 +229,25 @@ def stage_train(run: Run, lander: str, s: StudySettings, data: Path, log=print, 
     rec = run.stage(lander, "train.imitation", bc_key, ["policy_pretrained.pt"], fn_bc, log)
 
     # Closed-loop refinement (controllers.closed_loop): starts on the expert's train and
-    # validation trajectories, the terminal campaign's included.
+    # validation trajectories, the terminal campaign's included; read only when a stage runs.
     cl = s.closed_loop
     refine = cl.steps > 0
-    uses_rollout = refine or s.constrained.rollout_weight > 0
-    starts = val_starts = None
-    if uses_rollout:
-        train_recs = [ds.trajectory(i) for i in ds.splits["train"]]
-        val_recs = [ds.trajectory(i) for i in ds.splits["validation"]]
+
+    @functools.cache
+    def starts(split: str) -> Optional[ExpertStarts]:
+        recs = [ds.trajectory(i) for i in ds.splits[split]]
         if terminal is not None:
-            train_recs += [tds.trajectory(i) for i in tds.splits["train"]]
-            val_recs += [tds.trajectory(i) for i in tds.splits["validation"]]
-        starts = ExpertStarts(spec, train_recs, s.imitation.symmetry_augmentation)
-        has_val = any(r is not None and r["success"] for r in val_recs)
-        val_starts = ExpertStarts(spec, val_recs, s.imitation.symmetry_augmentation) if has_val else None
+            recs += [tds.trajectory(i) for i in tds.splits[split]]
+        if not any(r is not None and r["success"] for r in recs):
+            return None
+        return ExpertStarts(spec, recs, s.imitation.symmetry_augmentation)
+
     start_policy = "policy_pretrained.pt"
     upstream = rec["key"]
     if refine:
         def fn_refine():
-            res = refine_policy(PolicyNetwork.load(d / "policy_pretrained.pt"), starts, val_starts, X, U, cl,
-                                max_minutes=s.imitation.max_minutes)
+            res = refine_policy(PolicyNetwork.load(d / "policy_pretrained.pt"), starts("train"), starts("validation"),
+                                X, U, cl)
             res.policy.save(d / "policy_refined.pt", {"best_step": res.best_step})
             write_json(d / "refine_log.json", {"log": res.log, "best_step": res.best_step, "seconds": res.seconds})
             return {"best_step": res.best_step}
@@ -272,7 +272,7 @@ def stage_train(run: Run, lander: str, s: StudySettings, data: Path, log=print, 
     def fn_con():
         policy = PolicyNetwork.load(d / start_policy)
         V = NeuralLyapunov.load(d / "nnlf_step2.pt")
-        objective = RolloutObjective(spec, starts, cl) if s.constrained.rollout_weight > 0 else None
+        objective = RolloutObjective(spec, starts("train"), cl) if s.constrained.rollout_weight > 0 else None
         out = constrained_training(V, policy, spec, X, U, Xv, Uv, s.constrained, checkpoint=ck, rollout=objective)
         policy.save(d / "policy.pt", {"converged": out["converged"]})
         V.save(d / "nnlf.pt")

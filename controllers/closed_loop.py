@@ -26,7 +26,6 @@ most of the refinement (measured in the README).
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 from typing import Optional, Sequence
 
@@ -68,6 +67,9 @@ class ClosedLoopSettings:
     validation_rollouts: int = 1024
     """Validation starts (a fixed, seeded draw from the validation trajectories)."""
     seed: int = 0
+    max_minutes: float = 30.0
+    """Wall-clock cap on the refinement [min] (a safety net: the step count ends it); the
+    best validated weights so far are kept."""
 
     def validate(self) -> None:
         checks = [
@@ -79,6 +81,7 @@ class ClosedLoopSettings:
             ("fuel_weight", self.fuel_weight >= 0, "must be >= 0"),
             ("validation_every", self.validation_every >= 1, "must be >= 1"),
             ("validation_rollouts", self.validation_rollouts >= 1, "must be >= 1"),
+            ("max_minutes", self.max_minutes > 0, "must be > 0"),
         ]
         for name in ("position_scale", "velocity_scale", "angle_scale", "rate_scale"):
             checks.append((name, getattr(self, name) > 0, "must be > 0"))
@@ -190,8 +193,7 @@ class RefinementResult:
 
 
 def refine_policy(policy: PolicyNetwork, train: ExpertStarts, validation: Optional[ExpertStarts],
-                  X: np.ndarray, U: np.ndarray, s: ClosedLoopSettings, progress: bool = True,
-                  max_minutes: float = math.inf) -> RefinementResult:
+                  X: np.ndarray, U: np.ndarray, s: ClosedLoopSettings, progress: bool = True) -> RefinementResult:
     """Adam on normalised imitation MSE + rollout loss, from the clone's weights.
 
     ``validation`` (None: the training starts) gives a fixed draw of starts whose rollout
@@ -240,7 +242,7 @@ def refine_policy(policy: PolicyNetwork, train: ExpertStarts, validation: Option
                 bar.set_postfix(val_rollout=f"{log[-1]['loss']:.3f}", refresh=False)
         if bar is not None:
             bar.update(1)
-        if (time.perf_counter() - start) > 60 * max_minutes:
+        if (time.perf_counter() - start) > 60 * s.max_minutes:
             break
     if bar is not None:
         bar.close()
