@@ -34,11 +34,12 @@ def test_rollout_matches_drake_simulator(name):
     spec = get_spec(name)
     x0 = spec.sample_initial_states(np.random.default_rng(3), 3) * 0.2
     horizon = np.array([0.5, 0.8, 1.0])
-    x_end, fuel = rollout(pol, spec, torch.as_tensor(x0), torch.as_tensor(horizon), dt=0.005)
+    with torch.no_grad():
+        x_end, fuel = rollout(pol, spec, torch.as_tensor(x0), torch.as_tensor(horizon), dt=0.005)
     sim = ClosedLoopSimulator(pol.float())
     for i in range(3):
         t, X, U = sim.simulate(x0[i], horizon[i])
-        np.testing.assert_allclose(x_end[i].detach().numpy(), X[-1], atol=2e-3)
+        np.testing.assert_allclose(x_end[i].numpy(), X[-1], atol=2e-3)
         drake_fuel = np.trapezoid(np.linalg.norm(U, axis=1), t)
         assert abs(float(fuel[i]) - drake_fuel) < 0.02 * drake_fuel
 
