@@ -187,7 +187,8 @@ class RolloutObjective:
 class RefinementResult:
     policy: PolicyNetwork
     log: list
-    """{step, loss, terminal, fuel_excess, mse} every validation_every steps, validation values."""
+    """{step, loss, terminal, fuel_excess, mse_normalised} on the validation starts (the
+    MSE on the training pairs), at step 0 and every validation_every steps."""
     best_step: int
     seconds: float
 
@@ -198,7 +199,7 @@ def refine_policy(policy: PolicyNetwork, train: ExpertStarts, validation: Option
 
     ``validation`` (None: the training starts) gives a fixed draw of starts whose rollout
     loss picks the weights that are kept; step 0 (the clone itself) is a candidate, so
-    the refinement never returns a policy that is worse on it."""
+    the refinement never returns a policy with a higher loss on that draw than the clone."""
     s.validate()
     spec = policy.spec
     torch.manual_seed(s.seed)
