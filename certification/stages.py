@@ -130,8 +130,8 @@ def estimate_seconds(s, lander: str, workers: int) -> dict:
     bc = s.imitation.max_epochs * pairs * aug / 40000.0  # ~40k pair-steps per second at batch 100
     nnlf = (s.nnlf.expert_steps + s.nnlf.policy_steps) * s.nnlf.batch_size / 100000.0  # ~1e5 samples/s with gradients
     con = s.constrained.max_episodes * s.constrained.samples_per_episode * 2 / 100000.0
-    # Rollouts with gradients: ~850 per second on 2 cores at 0.04 s RK4 steps (measured,
-    # rigid body, about 2.3 s to go on average).
+    # Rollouts with gradients: ~850 per second on 2 cores at 0.04 s RK4 steps (fresh-clone
+    # refinement stages: 720/s rigid body, 950/s point mass, imitation batches included).
     rollouts_per_second = 850.0 * s.closed_loop.time_step / 0.04
     refine = s.closed_loop.steps * s.closed_loop.batch_size / rollouts_per_second
     if s.constrained.rollout_weight > 0:
