@@ -172,9 +172,9 @@ def preset(name: str) -> StudySettings:
         s.constrained.max_minutes = 30.0
         # Closed-loop refinement (controllers.closed_loop), measured on the rigid body with
         # the quick data (60 landings, one thread): median fuel gap 15.3 % after cloning ->
-        # 2.8 % after 600 rollout steps; after co-training 21.5 % without the rollout term,
-        # 1.9 % at weight 1 (X_MC 99.895 %, below the 99.9 % target) and 2.2 % at weight 0.5
-        # (X_MC 99.928 %). The point mass at weight 1: gap 1.77 -> 2.34 %, X_MC 99.991 ->
+        # 3.5 % after 600 rollout steps; after co-training 21.5 % without the rollout term
+        # (an experiment script), 1.9 % at weight 1 (X_MC 99.895 %, below the 99.9 %
+        # target) and 2.2 % at weight 0.5 (X_MC 99.928 %). The point mass at weight 1: gap 1.77 -> 2.34 %, X_MC 99.991 ->
         # 99.984 %, closed-loop certificate 70.7 -> 79.2 %.
         s.closed_loop.steps = 600
         s.constrained.rollout_weight = 0.5

@@ -91,8 +91,9 @@ class ConstrainedSettings:
     """Weight of the closed-loop rollout loss (controllers.closed_loop) in the policy's
     loss (beyond the paper; 0 gives the paper's loss). The Lyapunov penalty alone pulls
     a refined policy back: on the quick rigid body the median fuel gap went from 2.8 %
-    after the refinement to 21.5 % after 200 episodes without the term, 1.9 % at weight
-    1 and 2.2 % at 0.5; X_MC 99.895 % at 1, 99.928 % at 0.5 (README)."""
+    after the refinement to 21.5 % after 200 episodes without the term (an experiment
+    script); the pipeline with the term gave 1.9 % at weight 1 and 2.2 % at 0.5, X_MC
+    99.895 % at 1 and 99.928 % at 0.5 (README)."""
     rollout_batch_size: int = 128
     """Rollouts per step when rollout_weight > 0."""
     seed: int = 0
