@@ -20,7 +20,6 @@ import torch
 from certification.monte_carlo import ClosedLoopSimulator
 from controllers.closed_loop import rollout
 from controllers.policy import PolicyNetwork
-from landers.spec import get_spec
 from throughput import timeit as median_time  # benchmarks/throughput.py: median of reps after a warm-up
 
 

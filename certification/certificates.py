@@ -8,7 +8,6 @@ whole domain) is never claimed from samples.
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Optional
 
 import numpy as np

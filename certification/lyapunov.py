@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from landers.spec import LanderSpec, get_spec
+from landers.spec import LanderSpec
 from landers.torch_twin import torch_dynamics
 
 NNLF_FORMAT = "pinpoint-nnlf-v1"

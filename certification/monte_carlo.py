@@ -11,13 +11,10 @@ stays inside those tolerances; fuel is the integral of |u| up to that time.
 
 from __future__ import annotations
 
-import concurrent.futures as cf
 import copy
 import dataclasses
 import hashlib
 import json
-import multiprocessing
-import os
 import time
 from pathlib import Path
 from typing import Optional
@@ -27,10 +24,9 @@ import numpy as np
 from certification.certificates import clopper_pearson_interval, phase_plot, sampled_certificate
 from certification.lyapunov import NeuralLyapunov, batched_vdot
 from certification.settings import MonteCarloSettings
-from controllers.campaign import die_with_parent
+from controllers.campaign import single_thread_process_pool, write_json_atomic
 from controllers.drake_policy import NeuralPolicyController
 from controllers.policy import PolicyNetwork
-from landers.spec import get_spec
 from landers.systems import make_lander
 
 LOG_PERIOD = 0.02  # s, logging period of the state and thrust
@@ -142,10 +138,8 @@ def _read_fuel_cache(path: Optional[Path]) -> dict:
 
 
 def _write_fuel_cache(path: Path, cache: dict) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps({k: [v[0] if np.isfinite(v[0]) else None, v[1] if np.isfinite(v[1]) else None]
-                               for k, v in cache.items()}))
-    os.replace(tmp, path)
+    write_json_atomic(path, {k: [v[0] if np.isfinite(v[0]) else None, v[1] if np.isfinite(v[1]) else None]
+                             for k, v in cache.items()})
 
 
 def median_interval(values: np.ndarray, confidence: float = 0.95) -> list:
@@ -205,18 +199,11 @@ def run_monte_carlo(policy_path: Path, nnlf_path: Path, s: MonteCarloSettings, w
     results = []
     bar = _bar(progress, s.landings, "closed-loop landings")
     if workers > 1:
-        old = os.environ.get("OMP_NUM_THREADS")
-        os.environ["OMP_NUM_THREADS"] = "1"
-        with cf.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
-                                    initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
+        with single_thread_process_pool(workers) as pool:
             for chunk in pool.map(_simulate_chunk, tasks):
                 results.extend(chunk)
                 if bar is not None:
                     bar.update(len(chunk))
-        if old is None:
-            os.environ.pop("OMP_NUM_THREADS", None)
-        else:
-            os.environ["OMP_NUM_THREADS"] = old
     else:
         for task in tasks:
             chunk = _simulate_chunk(task)

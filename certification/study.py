@@ -13,7 +13,6 @@ import dataclasses
 import functools
 import hashlib
 import json
-import os
 import time
 from pathlib import Path
 from typing import Callable, Optional
@@ -45,10 +44,11 @@ from controllers.campaign import (
     TrajectoryDataset,
     run_campaign,
     software_versions,
+    write_json_atomic,
 )
 from controllers.closed_loop import ExpertStarts, RolloutObjective, refine_policy
 from controllers.policy import PolicyNetwork, policy_mse, train_policy
-from landers.spec import canonical_lander_name, get_spec
+from landers.spec import canonical_lander_name
 
 STAGES = ("data", "train", "certify", "simulate", "sos")
 
@@ -58,10 +58,7 @@ def _hash(obj) -> str:
 
 
 def write_json(path: Path, data) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=True, default=_json_default))
-    os.replace(tmp, path)
+    write_json_atomic(path, data, default=_json_default)
 
 
 def _json_default(o):

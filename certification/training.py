@@ -27,7 +27,7 @@ from typing import Optional
 import numpy as np
 import torch
 
-from certification.lyapunov import NeuralLyapunov, closed_loop_jacobian, default_input_scale, vdot, vdot_policy
+from certification.lyapunov import NeuralLyapunov, closed_loop_jacobian, default_input_scale
 from controllers.policy import PolicyNetwork, _atomic_torch_save
 from landers.spec import LanderSpec
 
@@ -212,7 +212,7 @@ def constrained_training(V: NeuralLyapunov, policy: PolicyNetwork, spec: LanderS
         for i in range(0, len(xmc), s.batch_size):
             x = xmc[i:i + s.batch_size]
             idx = torch.randint(len(Xt), (min(s.batch_size, len(Xt)),), generator=gen)
-            mse = torch.mean((policy.normalized_output(Xt[idx]) - (Ut[idx] - policy.u_mean) / policy.u_std) ** 2)
+            mse = policy.imitation_loss(Xt[idx], Ut[idx])
             r, _ = normalised_vdot(V, spec, x, policy.clipped(x))
             loss = mse + lam * penalty(r, s.margin)
             if s.rollout_weight > 0:

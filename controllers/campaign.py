@@ -25,6 +25,7 @@ same data.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import dataclasses
 import datetime
 import json
@@ -169,6 +170,25 @@ def die_with_parent(parent_pid: int) -> None:
         os._exit(1)
 
 
+@contextlib.contextmanager
+def single_thread_process_pool(workers: int):
+    """A spawn ProcessPoolExecutor whose workers run one OpenMP thread each (they inherit
+    OMP_NUM_THREADS=1, restored here afterwards) and die with this process
+    (:func:`die_with_parent`). One thread each keeps SPRAL deterministic and stops K
+    workers from oversubscribing the cores."""
+    old = os.environ.get("OMP_NUM_THREADS")
+    os.environ["OMP_NUM_THREADS"] = "1"
+    try:
+        with cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                                    initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
+            yield pool
+    finally:
+        if old is None:
+            os.environ.pop("OMP_NUM_THREADS", None)
+        else:
+            os.environ["OMP_NUM_THREADS"] = old
+
+
 class LocalProcessExecutor:
     """A process pool on this machine; one single-threaded solver per process."""
 
@@ -179,22 +199,10 @@ class LocalProcessExecutor:
 
     def map_unordered(self, fn, items):
         items = list(items)
-        # Child processes inherit this; one OpenMP thread each keeps SPRAL deterministic
-        # and stops K workers from oversubscribing the cores.
-        old = os.environ.get("OMP_NUM_THREADS")
-        os.environ["OMP_NUM_THREADS"] = "1"
-        try:
-            ctx = multiprocessing.get_context("spawn")
-            with cf.ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx, initializer=die_with_parent,
-                                    initargs=(os.getpid(),)) as pool:
-                futures = [pool.submit(fn, item) for item in items]
-                for fut in cf.as_completed(futures):
-                    yield fut.result()
-        finally:
-            if old is None:
-                os.environ.pop("OMP_NUM_THREADS", None)
-            else:
-                os.environ["OMP_NUM_THREADS"] = old
+        with single_thread_process_pool(self.workers) as pool:
+            futures = [pool.submit(fn, item) for item in items]
+            for fut in cf.as_completed(futures):
+                yield fut.result()
 
 
 _WORKER_EXPERTS: dict = {}
@@ -240,9 +248,13 @@ def read_trajectory(path: Path) -> dict:
         return {k: (z[k].item() if z[k].ndim == 0 else z[k]) for k in z.files}
 
 
-def _write_json_atomic(path: Path, data: dict) -> None:
+def write_json_atomic(path: Path, data, default=None) -> None:
+    """Writes JSON to a temporary name, then renames it: readers see the old file or the
+    new one, never half of one. ``default`` as in json.dumps."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=True))
+    tmp.write_text(json.dumps(data, indent=2, sort_keys=True, default=default))
     os.replace(tmp, path)
 
 
@@ -268,7 +280,7 @@ def prepare_folder(out: Path, settings: CampaignSettings) -> dict:
             manifest["identity"] = identity
             manifest["splits"] = split_assignment(settings.trajectories, settings.seed, settings.split)
             manifest.setdefault("extended_from", []).append(int(old["trajectories"]))
-            _write_json_atomic(manifest_path, manifest)
+            write_json_atomic(manifest_path, manifest)
             return manifest
         if diffs:
             raise DatasetError(
@@ -290,7 +302,7 @@ def prepare_folder(out: Path, settings: CampaignSettings) -> dict:
         "controls first-order hold; cost trapezoid of sqrt(u.u + eps)",
         "initial_states": get_spec(settings.lander).box_description(),
     }
-    _write_json_atomic(manifest_path, manifest)
+    write_json_atomic(manifest_path, manifest)
     return manifest
 
 

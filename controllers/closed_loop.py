@@ -213,7 +213,7 @@ def refine_policy(policy: PolicyNetwork, train: ExpertStarts, validation: Option
     def evaluate(step):
         with torch.no_grad():
             loss, term, excess = objective.loss(policy, *x_val)
-            mse = torch.mean((policy.normalized_output(Xt) - (Ut - policy.u_mean) / policy.u_std) ** 2)
+            mse = policy.imitation_loss(Xt, Ut)
         return {"step": step, "loss": float(loss), "terminal": float(term), "fuel_excess": float(excess),
                 "mse_normalised": float(mse)}
 
@@ -228,7 +228,7 @@ def refine_policy(policy: PolicyNetwork, train: ExpertStarts, validation: Option
         bar = tqdm(total=s.steps, desc="closed-loop refinement", unit="step")
     for step in range(1, s.steps + 1):
         j = torch.randint(len(Xt), (min(s.imitation_batch_size, len(Xt)),), generator=gen)
-        mse = torch.mean((policy.normalized_output(Xt[j]) - (Ut[j] - policy.u_mean) / policy.u_std) ** 2)
+        mse = policy.imitation_loss(Xt[j], Ut[j])
         roll, _, _ = objective.sampled_loss(policy, s.batch_size, gen)
         loss = mse + roll
         opt.zero_grad()

@@ -68,6 +68,11 @@ class PolicyNetwork(nn.Module):
             y = y - y0 + ((self.u_eq - self.u_mean) / self.u_std)[None]
         return y
 
+    def imitation_loss(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """Mean squared error to the expert's controls u [N] in normalised output units
+        (what cloning, the refinement and the co-training minimise)."""
+        return torch.mean((self.normalized_output(x) - (u - self.u_mean) / self.u_std) ** 2)
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.normalized_output(x) * self.u_std + self.u_mean
 
@@ -213,7 +218,7 @@ def train_policy(lander: str, X: np.ndarray, U: np.ndarray, Xv: np.ndarray, Uv: 
         total = 0.0
         for i in range(0, len(Xt), s.batch_size):
             idx = perm[i:i + s.batch_size]
-            loss = torch.mean((policy.normalized_output(Xt[idx]) - (Ut[idx] - policy.u_mean) / policy.u_std) ** 2)
+            loss = policy.imitation_loss(Xt[idx], Ut[idx])
             opt.zero_grad()
             loss.backward()
             opt.step()
