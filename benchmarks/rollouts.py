@@ -1,4 +1,4 @@
-"""Throughput of the closed-loop refinement's differentiable rollouts (controllers.closed_loop).
+"""Throughput of the closed-loop refinement's differentiable rollouts (controllers.refinement).
 
 A trained policy (a run's policy file), B rollouts from the initial-condition box to
 horizons drawn uniformly in [0.5, 4] s (the quick rigid-body expert's time to go spans
@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from certification.monte_carlo import ClosedLoopSimulator
-from controllers.closed_loop import rollout
+from controllers.refinement import rollout
 from controllers.policy import PolicyNetwork
 from throughput import timeit as median_time  # benchmarks/throughput.py: median of reps after a warm-up
 

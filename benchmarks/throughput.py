@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 from certification.lyapunov import NeuralLyapunov, default_input_scale
-from certification.training import normalised_vdot
+from certification.nnlf_training import normalised_vdot
 from controllers.policy import PolicyNetwork
 from landers.spec import get_spec
 

@@ -16,6 +16,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from controllers.files import atomic_torch_save, safe_torch_load
+from controllers.policy import in_dtype
 from landers.spec import LanderSpec
 from landers.torch_twin import torch_dynamics
 
@@ -108,9 +110,7 @@ class NeuralLyapunov(nn.Module):
         return (h * h).sum(-1)
 
     def save(self, path: Path, extra: Optional[dict] = None) -> None:
-        from controllers.policy import _atomic_torch_save
-
-        _atomic_torch_save({
+        atomic_torch_save({
             "format": NNLF_FORMAT, "widths": self.widths, "eps": self.eps,
             "state_dict": {k: v.detach().cpu() for k, v in self.state_dict().items()},
             "extra": extra or {},
@@ -118,9 +118,7 @@ class NeuralLyapunov(nn.Module):
 
     @classmethod
     def load(cls, path: Path) -> "NeuralLyapunov":
-        from controllers.policy import _safe_torch_load
-
-        payload = _safe_torch_load(path, NNLF_FORMAT)
+        payload = safe_torch_load(path, NNLF_FORMAT)
         w = payload["widths"]
         net = cls(w[0], w[1:], payload["eps"])
         net.load_state_dict(payload["state_dict"])
@@ -180,16 +178,21 @@ def vdot_policy(candidate: nn.Module, policy, x: torch.Tensor) -> torch.Tensor:
 
 def batched_vdot(candidate, spec, X: np.ndarray, U: Optional[np.ndarray] = None, policy=None,
                  batch: int = 65536, dtype=torch.float64) -> np.ndarray:
-    """V_dot over a large array in batches, float64 by default, no gradients."""
-    cand = candidate.to(dtype)
-    pol = policy.to(dtype) if policy is not None else None
+    """V_dot over a large array in batches, float64 by default, no gradients; the
+    candidate and the policy are evaluated on copies in ``dtype`` (the modules keep theirs).
+
+    Args:
+        candidate: a Lyapunov candidate (value_and_derivative).
+        spec: the lander.
+        X: states [P, n_x]; U: their controls [P, n_u] (N), or None with ``policy``.
+        policy: u = clip(pi(x)) when given.
+    """
+    cand = in_dtype(candidate, dtype)
+    pol = in_dtype(policy, dtype) if policy is not None else None
     out = []
     with torch.no_grad():
         for i in range(0, len(X), batch):
             x = torch.as_tensor(X[i:i + batch], dtype=dtype)
             u = pol.clipped(x) if pol is not None else torch.as_tensor(U[i:i + batch], dtype=dtype)
             out.append(vdot(cand, spec, x, u).numpy())
-    candidate.to(torch.float32)
-    if policy is not None:
-        policy.to(torch.float32)
     return np.concatenate(out) if out else np.zeros(0)

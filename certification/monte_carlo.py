@@ -3,33 +3,74 @@
 Diagram per landing: lander (Drake LeafSystem) <- NeuralPolicyController (C++
 MultilayerPerceptron + Saturation), with VectorLogSinks on "state" and "thrust".
 All initial states come from one seeded generator. A landing counts as *landed* when,
-at the end of the horizon, |position| < position_tolerance, |velocity| <
-velocity_tolerance and (rigid body) |phi| < tilt_tolerance, and |phi| never exceeded
-the 50 deg limit. The time to land is the first logged time after which the state
-stays inside those tolerances; fuel is the integral of |u| up to that time.
+at the end of the horizon, the state is inside the landing tolerances
+(:class:`landers.spec.LandingTolerances`) and |phi| never exceeded the tilt limit. The
+time to land is the first logged time after which the state stays inside those
+tolerances; fuel is the integral of |u| up to that time.
 """
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import hashlib
 import json
+import os
 import time
 from pathlib import Path
 from typing import Optional
 
 import numpy as np
 
-from certification.certificates import clopper_pearson_interval, phase_plot, sampled_certificate
+from certification.certificates import clopper_pearson_interval, sampled_certificate
 from certification.lyapunov import NeuralLyapunov, batched_vdot
-from certification.settings import MonteCarloSettings
-from controllers.campaign import single_thread_process_pool, write_json_atomic
 from controllers.drake_policy import NeuralPolicyController
-from controllers.policy import PolicyNetwork
+from controllers.files import write_json_atomic
+from controllers.parallel import local_executor
+from controllers.policy import PolicyNetwork, in_dtype
+from controllers.training_loop import progress_bar
+from landers.errors import raise_first_bad
+from landers.spec import LandingTolerances
 from landers.systems import make_lander
 
 LOG_PERIOD = 0.02  # s, logging period of the state and thrust
+
+
+@dataclasses.dataclass
+class MonteCarloSettings:
+    """Closed-loop landings from the initial-condition box (YAML section ``monte_carlo``)."""
+
+    landings: int = 200
+    """Closed-loop landings from the initial-condition box (paper: 1,000)."""
+    seed: int = 2024
+    horizon_factor: float = 3.0
+    """Simulate up to horizon_factor x the expert's t_f (at least min_horizon) [-]."""
+    min_horizon: float = 10.0
+    """Shortest simulated horizon [s]."""
+    position_tolerance: float = 0.1
+    """Landed: final |position| below this [m] ..."""
+    velocity_tolerance: float = 0.1
+    """... and final |velocity| below this [m/s] ..."""
+    tilt_tolerance: float = 0.0873
+    """... and (rigid body) final |phi| below this [rad] (5 deg), never beyond the 50 deg limit."""
+    expert_fuel_landings: int = 1000
+    """Solve the expert from the initial states of the first this-many landings for the
+    fuel gap (0: none). The rest still count for the landed fraction and the closed-loop
+    certificate; the report gives the gap's sample size and a 95 % interval on its median."""
+
+    def validate(self) -> None:
+        raise_first_bad("monte_carlo", self, [
+            ("landings", self.landings >= 1, "must be >= 1"),
+            ("horizon_factor", self.horizon_factor > 0, "must be > 0"),
+            ("min_horizon", self.min_horizon > 0, "must be > 0 s"),
+            ("position_tolerance", self.position_tolerance > 0, "must be > 0 m"),
+            ("velocity_tolerance", self.velocity_tolerance > 0, "must be > 0 m/s"),
+            ("tilt_tolerance", self.tilt_tolerance > 0, "must be > 0 rad"),
+            ("expert_fuel_landings", self.expert_fuel_landings >= 0, "must be >= 0 (0 skips the fuel gap)"),
+        ])
+
+    def tolerances(self) -> LandingTolerances:
+        """The landing tolerances these settings judge a landing by."""
+        return LandingTolerances(self.position_tolerance, self.velocity_tolerance, self.tilt_tolerance)
 
 
 def build_closed_loop(policy: PolicyNetwork):
@@ -47,6 +88,7 @@ def build_closed_loop(policy: PolicyNetwork):
     state_log.set_name("state_logger")
     thrust_log.set_name("thrust_logger")
     diagram = builder.Build()
+    diagram.set_name("closed_loop")
     return diagram, lander, controller, state_log, thrust_log
 
 
@@ -63,6 +105,7 @@ class ClosedLoopSimulator:
         self.controller.set_weights(self.context)
 
     def simulate(self, x0: np.ndarray, horizon: float):
+        """(times [T] s, states [T, n_x], thrust [T, n_u] N) of one landing from x0."""
         ctx = self.context
         ctx.SetTime(0.0)
         self.lander.GetMyMutableContextFromRoot(ctx).SetContinuousState(x0)
@@ -75,16 +118,14 @@ class ClosedLoopSimulator:
         return slog.sample_times().copy(), slog.data().T.copy(), ulog.data().T.copy()
 
 
-def evaluate_landing(spec, s: MonteCarloSettings, t, X, U) -> dict:
-    n_pos = 3 if spec.name == "point-mass" else 2
-    pos = np.linalg.norm(X[:, :n_pos], axis=1)
-    vel = np.linalg.norm(X[:, 3:3 + n_pos], axis=1)
-    inside = (pos < s.position_tolerance) & (vel < s.velocity_tolerance)
+def evaluate_landing(spec, tolerances: LandingTolerances, t, X, U) -> dict:
+    """Landed, time to land [s], fuel to land [N s] and the final errors of one logged landing."""
+    pos = np.linalg.norm(X[:, list(spec.position_indices)], axis=1)
+    vel = np.linalg.norm(X[:, list(spec.velocity_indices)], axis=1)
+    inside = tolerances.inside(spec, X)
     max_tilt = 0.0
     if spec.tilt_index is not None:
-        tilt = np.abs(X[:, spec.tilt_index])
-        inside &= tilt < s.tilt_tolerance
-        max_tilt = float(tilt.max())
+        max_tilt = float(np.abs(X[:, spec.tilt_index]).max())
     landed = bool(inside[-1]) and (spec.tilt_index is None or max_tilt <= spec.tilt_limit)
     if landed:
         outside = np.nonzero(~inside)[0]
@@ -102,17 +143,18 @@ _WORKER = {}
 
 
 def _simulate_chunk(task):
-    policy_path, x0s, horizons, s_dict = task
-    key = policy_path
-    if key not in _WORKER:
-        _WORKER[key] = ClosedLoopSimulator(PolicyNetwork.load(policy_path))
-    sim = _WORKER[key]
-    s = MonteCarloSettings(**s_dict)
+    """Worker entry point: (chunk index, policy file, x0s, horizons, tolerances dict) ->
+    (chunk index, [(row, t, X, U), ...])."""
+    index, policy_path, x0s, horizons, tol = task
+    if policy_path not in _WORKER:
+        _WORKER[policy_path] = ClosedLoopSimulator(PolicyNetwork.load(policy_path))
+    sim = _WORKER[policy_path]
+    tolerances = LandingTolerances(**tol)
     out = []
     for x0, h in zip(x0s, horizons):
         t, X, U = sim.simulate(x0, h)
-        out.append((evaluate_landing(sim.spec, s, t, X, U), t, X, U))
-    return out
+        out.append((evaluate_landing(sim.spec, tolerances, t, X, U), t, X, U))
+    return index, out
 
 
 EXPERT_FUEL_CACHE = "expert_fuel_cache.json"
@@ -125,16 +167,21 @@ def _fuel_key(lander: str, expert_settings, x0: np.ndarray) -> str:
     return hashlib.sha256(blob + np.ascontiguousarray(x0, dtype=np.float64).tobytes()).hexdigest()[:32]
 
 
-def _read_fuel_cache(path: Optional[Path]) -> dict:
-    """{key: (fuel [N s], t_f [s])}, NaN for a failed solve; {} when absent or unreadable."""
+def read_fuel_cache(path: Optional[Path]) -> tuple[dict, str]:
+    """({key: (fuel [N s], t_f [s])}, status). NaN stands for a failed solve. The status
+    is "none", "read", or, for a damaged file, what was done with it: it is moved to
+    ``<name>.damaged`` and the solves are made again."""
     if path is None or not path.exists():
-        return {}
+        return {}, "none"
     try:
         nan = float("nan")
-        return {k: (nan if v[0] is None else float(v[0]), nan if v[1] is None else float(v[1]))
-                for k, v in json.loads(path.read_text()).items()}
-    except (ValueError, TypeError, IndexError, AttributeError):
-        return {}  # a damaged cache only costs the solves again
+        cache = {k: (nan if v[0] is None else float(v[0]), nan if v[1] is None else float(v[1]))
+                 for k, v in json.loads(path.read_text()).items()}
+        return cache, "read"
+    except (ValueError, TypeError, IndexError, AttributeError, KeyError) as err:
+        damaged = path.with_name(path.name + ".damaged")
+        os.replace(path, damaged)
+        return {}, f"damaged ({type(err).__name__}); moved to {damaged.name}, the expert solves were made again"
 
 
 def _write_fuel_cache(path: Path, cache: dict) -> None:
@@ -159,59 +206,82 @@ def median_interval(values: np.ndarray, confidence: float = 0.95) -> list:
     return [float(x[k - 1]), float(x[n - k])]
 
 
+@dataclasses.dataclass
+class MonteCarloResult:
+    """What :func:`run_monte_carlo` returns (the first three are written to JSON)."""
+
+    summary: dict
+    certificate: dict
+    """NNLF V_dot <= 0 on the logged states; the sampling unit is the landing."""
+    rows: list
+    """One dict per landing, in the order of the initial states."""
+    histories: list
+    """(times, states, thrust) per landing, for figures."""
+    states: np.ndarray
+    """All logged states [S, n_x] and ..."""
+    vdot: np.ndarray
+    """... the NNLF's V_dot at each of them."""
+
+
+def _expert_fuel(spec, x0s: np.ndarray, count: int, expert_settings, workers: int, cache_path: Optional[Path],
+                 progress: bool):
+    """(fuel [N s], t_f [s], cache status): the expert solved from the first ``count``
+    initial states (NaN elsewhere and for failed solves), through the run's cache."""
+    from controllers.campaign import solve_task
+
+    fuel = np.full(len(x0s), np.nan)
+    t_final = np.full(len(x0s), np.nan)
+    if count == 0:
+        return fuel, t_final, "unused"
+    cache, status = read_fuel_cache(cache_path)
+    keys = [_fuel_key(spec.name, expert_settings, x0) for x0 in x0s[:count]]
+    for i, k in enumerate(keys):
+        if k in cache:
+            fuel[i], t_final[i] = cache[k]
+    tasks = [(spec.name, dataclasses.asdict(expert_settings), i, x0s[i]) for i in range(count) if keys[i] not in cache]
+    with progress_bar(len(tasks), "expert fuel (same x0)", progress and bool(tasks)) as bar:
+        for i, sol in local_executor(workers).map_unordered(solve_task, tasks):
+            if sol.success:
+                fuel[i] = float(np.trapezoid(np.linalg.norm(sol.controls, axis=1), sol.times))
+                t_final[i] = sol.t_final
+            cache[keys[i]] = (float(fuel[i]), float(t_final[i]))
+            bar.update(1)
+    if tasks and cache_path is not None:
+        _write_fuel_cache(cache_path, cache)
+    return fuel, t_final, status
+
+
 def run_monte_carlo(policy_path: Path, nnlf_path: Path, s: MonteCarloSettings, workers: int = 1,
-                    expert_settings=None, out_dir: Optional[Path] = None, progress: bool = True) -> dict:
-    """Simulates ``s.landings`` closed-loop landings; returns the aggregate and per-landing rows."""
+                    expert_settings=None, cache_dir: Optional[Path] = None, progress: bool = True) -> MonteCarloResult:
+    """Simulates ``s.landings`` closed-loop landings.
+
+    Args:
+        policy_path, nnlf_path: the model files.
+        s: MonteCarloSettings.
+        workers: processes for the landings and the expert solves.
+        expert_settings: the expert's ExpertSettings, for the fuel gap.
+        cache_dir: folder of the expert fuel cache (None: no cache).
+    """
+    s.validate()
     policy = PolicyNetwork.load(policy_path)
     spec = policy.spec
     rng = np.random.default_rng(s.seed)
     x0s = spec.sample_initial_states(rng, s.landings)
-    expert_fuel = np.full(s.landings, np.nan)
-    expert_tf = np.full(s.landings, np.nan)
     n_expert = min(s.expert_fuel_landings, s.landings)
-    if n_expert:
-        from controllers.campaign import LocalProcessExecutor, SerialExecutor, solve_task
-
-        cache_path = Path(out_dir) / EXPERT_FUEL_CACHE if out_dir is not None else None
-        cache = _read_fuel_cache(cache_path)
-        keys = [_fuel_key(spec.name, expert_settings, x0) for x0 in x0s[:n_expert]]
-        for i, k in enumerate(keys):
-            if k in cache:
-                expert_fuel[i], expert_tf[i] = cache[k]
-        ex = LocalProcessExecutor(workers) if workers > 1 else SerialExecutor()
-        tasks = [(spec.name, dataclasses.asdict(expert_settings), i, x0s[i]) for i in range(n_expert) if keys[i] not in cache]
-        bar = _bar(progress, len(tasks), "expert fuel (same x0)") if tasks else None
-        for i, sol in ex.map_unordered(solve_task, tasks):
-            if sol.success:
-                expert_fuel[i] = float(np.trapezoid(np.linalg.norm(sol.controls, axis=1), sol.times))
-                expert_tf[i] = sol.t_final
-            cache[keys[i]] = (float(expert_fuel[i]), float(expert_tf[i]))
-            if bar is not None:
-                bar.update(1)
-        if bar is not None:
-            bar.close()
-        if tasks and cache_path is not None:
-            _write_fuel_cache(cache_path, cache)
+    cache_path = Path(cache_dir) / EXPERT_FUEL_CACHE if cache_dir is not None else None
+    expert_fuel, expert_tf, cache_status = _expert_fuel(spec, x0s, n_expert, expert_settings, workers, cache_path,
+                                                        progress)
     horizons = np.where(np.isfinite(expert_tf), np.maximum(s.horizon_factor * expert_tf, s.min_horizon), 3 * s.min_horizon)
     start = time.perf_counter()
-    chunks = np.array_split(np.arange(s.landings), max(1, workers * 4))
-    tasks = [(str(policy_path), x0s[c], horizons[c], dataclasses.asdict(s)) for c in chunks if len(c)]
-    results = []
-    bar = _bar(progress, s.landings, "closed-loop landings")
-    if workers > 1:
-        with single_thread_process_pool(workers) as pool:
-            for chunk in pool.map(_simulate_chunk, tasks):
-                results.extend(chunk)
-                if bar is not None:
-                    bar.update(len(chunk))
-    else:
-        for task in tasks:
-            chunk = _simulate_chunk(task)
-            results.extend(chunk)
-            if bar is not None:
-                bar.update(len(chunk))
-    if bar is not None:
-        bar.close()
+    chunks = [c for c in np.array_split(np.arange(s.landings), max(1, workers * 4)) if len(c)]
+    tol = dataclasses.asdict(s.tolerances())
+    tasks = [(k, str(policy_path), x0s[c], horizons[c], tol) for k, c in enumerate(chunks)]
+    by_chunk = {}
+    with progress_bar(s.landings, "closed-loop landings", progress) as bar:
+        for k, chunk in local_executor(workers).map_unordered(_simulate_chunk, tasks):
+            by_chunk[k] = chunk
+            bar.update(len(chunk))
+    results = [r for k in range(len(chunks)) for r in by_chunk[k]]  # in the order of x0s
     sim_seconds = time.perf_counter() - start
     rows = [r[0] for r in results]
     for i, row in enumerate(rows):
@@ -222,12 +292,14 @@ def run_monte_carlo(policy_path: Path, nnlf_path: Path, s: MonteCarloSettings, w
     landed = sum(r["landed"] for r in rows)
     lo, hi = clopper_pearson_interval(landed, s.landings)
     gaps = np.array([r["fuel_gap_pct"] for r in rows if np.isfinite(r["fuel_gap_pct"])])
-    # V_dot of the NNLF along the simulated states (the paper's closed-loop certificate).
+    # V_dot of the NNLF along the simulated states (the paper's closed-loop certificate);
+    # the landings are the independent draws.
     V = NeuralLyapunov.load(nnlf_path)
     Xall = np.concatenate([r[2] for r in results])
+    landing_of_state = np.concatenate([np.full(len(r[2]), i) for i, r in enumerate(results)])
     vd = batched_vdot(V, spec, Xall, policy=policy)
     cert = sampled_certificate(vd, f"states logged every {LOG_PERIOD} s along {s.landings} closed-loop landings "
-                               f"from the initial-condition box", 0.999)
+                               f"from the initial-condition box", 0.999, trajectory_ids=landing_of_state)
     summary = {
         "landings": s.landings, "landed": int(landed), "landed_fraction": landed / s.landings,
         "landed_lower_95": lo, "landed_upper_95": hi,
@@ -236,48 +308,15 @@ def run_monte_carlo(policy_path: Path, nnlf_path: Path, s: MonteCarloSettings, w
         "fuel_gap_median_ci95": median_interval(gaps),
         "fuel_gap_samples": int(len(gaps)),
         "expert_fuel_landings": int(n_expert),
+        "expert_fuel_failed": int(np.sum(~np.isfinite(expert_fuel[:n_expert]))),
+        "expert_fuel_cache": cache_status,
         "time_to_land_median": float(np.nanmedian([r["time_to_land"] for r in rows])) if landed else float("nan"),
         "max_tilt": float(max(r["max_tilt"] for r in rows)),
         "simulation_seconds": sim_seconds,
         "thresholds": {"position": s.position_tolerance, "velocity": s.velocity_tolerance,
                        "tilt": s.tilt_tolerance if spec.tilt_index is not None else None},
     }
-    if out_dir is not None:
-        figs = Path(out_dir) / "figures"
-        figs.mkdir(parents=True, exist_ok=True)
-        _history_figure(figs / "monte_carlo_histories.png", spec, results)
-        phase_plot(figs / "vdot_nnlf_closed_loop.png", spec, Xall, vd, "NNLF on simulated closed-loop states")
-    return {"summary": summary, "certificate": cert, "rows": rows}
-
-
-def _history_figure(path, spec, results, max_lines=200):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(2, 3, figsize=(13, 6), sharex=True)
-    for row, t, X, _ in results[:max_lines]:
-        color = "tab:blue" if row["landed"] else "tab:red"
-        for j in range(6):
-            axes.flat[j].plot(t, X[:, j], color=color, lw=0.5, alpha=0.4)
-    for j, ax in enumerate(axes.flat):
-        ax.set_title(f"{spec.state_names[j]} [{spec.state_units[j]}]", fontsize=9)
-        ax.axhline(0, color="k", lw=0.5)
-    for ax in axes[1]:
-        ax.set_xlabel("t [s]")
-    fig.suptitle("Closed-loop Monte Carlo (Drake Simulator, MultilayerPerceptron policy); red: not landed", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-
-
-def _bar(progress, total, desc):
-    if not progress:
-        return None
-    from tqdm.auto import tqdm
-
-    return tqdm(total=total, desc=desc)
+    return MonteCarloResult(summary, cert, rows, [(r[1], r[2], r[3]) for r in results], Xall, vd)
 
 
 def torch_rollout(policy: PolicyNetwork, x0s: np.ndarray, horizon: float, dt: float = 0.002) -> np.ndarray:
@@ -287,7 +326,7 @@ def torch_rollout(policy: PolicyNetwork, x0s: np.ndarray, horizon: float, dt: fl
     from landers.torch_twin import torch_dynamics
 
     spec = policy.spec
-    p = copy.deepcopy(policy).to(torch.float64)
+    p = in_dtype(policy, torch.float64)
     x = torch.as_tensor(x0s, dtype=torch.float64)
     with torch.no_grad():
         for _ in range(int(round(horizon / dt))):

@@ -1,5 +1,11 @@
 """Quadratic baselines with Drake's solvers: best quadratic on expert pairs (SDP) and a
-region-of-attraction certificate of a polynomial surrogate of the closed loop (SOS).
+region of attraction of a polynomial *surrogate* of the closed loop (SOS).
+
+The SOS region holds for the surrogate only, not for the true closed loop (the policy
+network, its saturation and the exact dynamics): the surrogate's fit error is not in the
+program. It is reported as "surrogate only, not a certificate of the true loop", with the
+sampled count of true-loop states inside it where V_dot > 0. The sound regions of the
+true loop, the quadratics' included, come from :mod:`certification.verification`.
 
 Only open-source solvers (SCS, Clarabel) are used. The ROA program is kept small: the
 surrogate policy is a least-squares polynomial of clip(pi) around hover (degree 1 by
@@ -10,14 +16,47 @@ single SOS feasibility program (multiplier degree 2).
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import time
 
 import numpy as np
 import pydrake.symbolic as sym
-from pydrake.solvers import ClarabelSolver, MathematicalProgram, ScsSolver
+import torch
+from pydrake.solvers import ClarabelSolver, MathematicalProgram, ScsSolver, SolutionResult
 
 from certification.lyapunov import QuadraticLyapunov, batched_vdot
+from controllers.policy import in_dtype
+from landers.errors import raise_first_bad
+from landers.torch_twin import torch_dynamics
+
+SURROGATE_CAVEAT = "surrogate only, not a certificate of the true loop"
+
+
+@dataclasses.dataclass
+class SosSettings:
+    """The quadratic SDP/SOS baselines (YAML section ``sos``)."""
+
+    solver: str = "scs"
+    """Open-source conic solver for the SDPs: scs or clarabel (Mosek is never used)."""
+    surrogate_degree: int = 1
+    """Degree of the least-squares polynomial surrogate of the policy around hover."""
+    surrogate_radius: float = 0.5
+    """Half-width of the fit box, as a fraction of the initial-condition box [-]."""
+    multiplier_degree: int = 2
+    """Degree of the S-procedure multiplier in the ROA program."""
+    check_samples: int = 200000
+    """True-loop samples inside the SOS region checked for V_dot > 0."""
+
+    def validate(self) -> None:
+        raise_first_bad("sos", self, [
+            ("solver", self.solver in ("scs", "clarabel"), "must be 'scs' or 'clarabel'"),
+            ("surrogate_degree", self.surrogate_degree >= 1, "must be >= 1"),
+            ("surrogate_radius", 0 < self.surrogate_radius <= 1, "must be in (0, 1]"),
+            ("multiplier_degree", self.multiplier_degree >= 0 and self.multiplier_degree % 2 == 0,
+             "must be an even degree >= 0"),
+            ("check_samples", self.check_samples >= 1, "must be >= 1"),
+        ])
 
 
 def _solver(name: str):
@@ -28,7 +67,10 @@ def best_quadratic_on_pairs(spec, X: np.ndarray, F: np.ndarray, solver: str = "c
     """SDP over P: min sum_i t_i s.t. 2 x_i^T P f_i <= t_i, t_i >= 0, P >= I, trace P <= n * 100.
 
     Then: the share of pairs with x^T P f <= 0, and whether some P >= I satisfies all
-    pairs (feasibility SDP; the solver's infeasibility status is the evidence).
+    pairs (feasibility SDP). ``all_pairs_feasible`` is True when the solver found such a
+    P, False only when it reported the program infeasible, and None when it failed
+    otherwise (the status says how). When the relaxation SDP fails, ``best_P`` is None
+    and ``quadratic_expert_best_fraction`` NaN: no quadratic is reported as the best.
     """
     if len(X) > max_pairs:
         sel = np.random.default_rng(0).choice(len(X), max_pairs, replace=False)
@@ -62,8 +104,10 @@ def best_quadratic_on_pairs(spec, X: np.ndarray, F: np.ndarray, solver: str = "c
     start = time.perf_counter()
     prog, P = program(True)
     res = _solver(solver).Solve(prog)
-    Pv = res.GetSolution(P) if res.is_success() else np.eye(n)
-    frac = float(np.mean(np.einsum("ij,jk,ik->i", Xs, Pv, Fs) <= 1e-9))
+    Pv, frac = None, float("nan")
+    if res.is_success():
+        Pv = res.GetSolution(P)
+        frac = float(np.mean(np.einsum("ij,jk,ik->i", Xs, Pv, Fs) <= 1e-9))
     feas_prog, Pf = program(False)
     feas = _solver(solver).Solve(feas_prog)
     if feas.is_success():
@@ -71,15 +115,17 @@ def best_quadratic_on_pairs(spec, X: np.ndarray, F: np.ndarray, solver: str = "c
         # the feasibility solution is then the better P, and both are judged the same way.
         Pfv = feas.GetSolution(Pf)
         frac_feas = float(np.mean(np.einsum("ij,jk,ik->i", Xs, Pfv, Fs) <= 1e-9))
-        if frac_feas > frac:
+        if Pv is None or frac_feas > frac:
             frac, Pv = frac_feas, Pfv
-    P_phys = np.diag(d) @ Pv @ np.diag(d)
+    feasible = True if feas.is_success() else (
+        False if feas.get_solution_result() == SolutionResult.kInfeasibleConstraints else None)
     return {
         "quadratic_expert_best_fraction": frac,
-        "best_P": P_phys.tolist(),
+        "best_P": None if Pv is None else (np.diag(d) @ Pv @ np.diag(d)).tolist(),
         "pairs": int(len(Xs)),
         "relaxation_status": str(res.get_solution_result()),
-        "all_pairs_feasible": bool(feas.is_success()),
+        "relaxation_solved": bool(res.is_success()),
+        "all_pairs_feasible": feasible,
         "all_pairs_status": str(feas.get_solution_result()),
         "seconds": time.perf_counter() - start,
         "solver": solver,
@@ -108,21 +154,17 @@ def _monomial_values(X, degree):
 def fit_policy_surrogate(policy, spec, degree: int, radius: float, samples: int = 20000, seed: int = 0):
     """Least-squares polynomial of clip(pi(x)) on the box radius * (box half-widths),
     constrained through u_eq at 0. Returns (coefficients [basis, n_u], rms error, max error)."""
-    import torch
-
     half = radius * np.maximum(np.abs(spec.box_lower), np.abs(spec.box_upper))
     rng = np.random.default_rng(seed)
     X = rng.uniform(-half, half, size=(samples, spec.num_states))
-    p = policy.to(torch.float64)
+    p = in_dtype(policy, torch.float64)
     with torch.no_grad():
         U = p.clipped(torch.as_tensor(X)).numpy()
-    policy.to(torch.float32)
     Phi = _monomial_values(X, degree)[:, 1:]
     C, *_ = np.linalg.lstsq(Phi, U - spec.hover_thrust, rcond=None)
     Xv = rng.uniform(-half, half, size=(samples, spec.num_states))
     with torch.no_grad():
-        Uv = policy.to(torch.float64).clipped(torch.as_tensor(Xv)).numpy()
-    policy.to(torch.float32)
+        Uv = p.clipped(torch.as_tensor(Xv)).numpy()
     err = _monomial_values(Xv, degree)[:, 1:] @ C + spec.hover_thrust - Uv
     return C, float(np.sqrt(np.mean(err ** 2))), float(np.abs(err).max()), half
 
@@ -148,7 +190,11 @@ def _poly_closed_loop(spec, x, C, degree):
 def roa_certificate(policy, spec, degree: int = 1, radius: float = 0.5, multiplier_degree: int = 2,
                     solver: str = "scs", bisections: int = 12, check_samples: int = 200000) -> dict:
     """Largest rho with {x^T P x <= rho} certified for the surrogate closed loop (SOS),
-    inside the box where the surrogate was fitted; cross-checked by sampling."""
+    inside the box where the surrogate was fitted; cross-checked by sampling the true loop.
+
+    The result holds for the surrogate only (``caveat``). A bisection step where the
+    solver neither solved nor proved infeasibility counts as "not certified" and is
+    counted in ``solver_failures`` with its status."""
     from scipy.linalg import solve_continuous_lyapunov
 
     start = time.perf_counter()
@@ -164,7 +210,9 @@ def roa_certificate(policy, spec, degree: int = 1, radius: float = 0.5, multipli
     eig = np.linalg.eigvals(A)
     if eig.real.max() >= 0:
         return {"roa_rho": 0.0, "reason": f"surrogate linearisation not Hurwitz (max Re = {eig.real.max():.3g})",
-                "roa_surrogate_error": rms, "roa_surrogate_max_error": max_err, "solver": solver}
+                "roa_surrogate_error": rms, "roa_surrogate_max_error": max_err, "solver": solver,
+                "caveat": SURROGATE_CAVEAT, "check_samples": 0, "check_positive_vdot_true_closed_loop": 0,
+                "solver_failures": [], "seconds": time.perf_counter() - start}
     P = solve_continuous_lyapunov(A.T, -np.eye(n))
     P = 0.5 * (P + P.T)
     V = x @ P @ x
@@ -172,6 +220,8 @@ def roa_certificate(policy, spec, degree: int = 1, radius: float = 0.5, multipli
     # {V <= rho} must stay inside the fit box: rho <= half_i^2 / (P^-1)_ii.
     Pinv = np.linalg.inv(P)
     rho_box = float(np.min(half ** 2 / np.diag(Pinv)))
+
+    failures = []
 
     def feasible(rho):
         prog = MathematicalProgram()
@@ -181,6 +231,10 @@ def roa_certificate(policy, spec, degree: int = 1, radius: float = 0.5, multipli
         expr = -Vdot - lam.ToExpression() * (rho - V) - eps * (x @ x)
         prog.AddSosConstraint(expr)
         res = _solver(solver).Solve(prog)
+        status = res.get_solution_result()
+        if not res.is_success() and status not in (SolutionResult.kInfeasibleConstraints,
+                                                   SolutionResult.kDualInfeasible):
+            failures.append({"rho": float(rho), "status": str(status)})
         return res.is_success()
 
     lo, hi = 0.0, rho_box
@@ -199,8 +253,9 @@ def roa_certificate(policy, spec, degree: int = 1, radius: float = 0.5, multipli
     if rho <= 0:
         return {"roa_rho": 0.0, "roa_rho_box_limit": rho_box, "P": P.tolist(), "roa_surrogate_error": rms,
                 "roa_surrogate_max_error": max_err, "surrogate_degree": degree, "solver": solver,
-                "reason": "no positive rho certified", "check_samples": 0,
-                "check_positive_vdot_true_closed_loop": 0, "seconds": time.perf_counter() - start}
+                "reason": "no positive rho certified", "check_samples": 0, "caveat": SURROGATE_CAVEAT,
+                "check_positive_vdot_true_closed_loop": 0, "solver_failures": failures,
+                "seconds": time.perf_counter() - start}
     L = np.linalg.cholesky(Pinv * rho)
     z = rng.normal(size=(check_samples, n))
     z = z / np.linalg.norm(z, axis=1, keepdims=True) * rng.uniform(0, 1, (check_samples, 1)) ** (1 / n)
@@ -209,9 +264,6 @@ def roa_certificate(policy, spec, degree: int = 1, radius: float = 0.5, multipli
     vd_true = batched_vdot(q, spec, Xs, policy=policy) if rho > 0 else np.zeros(0)
     Phi = _monomial_values(Xs, degree)[:, 1:]
     U_hat = Phi @ C + spec.hover_thrust
-    from landers.torch_twin import torch_dynamics
-    import torch
-
     with torch.no_grad():
         F_hat = torch_dynamics(spec, torch.as_tensor(Xs), torch.as_tensor(U_hat)).numpy()
     vd_sur = 2 * np.einsum("ij,jk,ik->i", Xs, P, F_hat)
@@ -228,6 +280,8 @@ def roa_certificate(policy, spec, degree: int = 1, radius: float = 0.5, multipli
         "check_samples": int(len(Xs)),
         "check_positive_vdot_surrogate": int(np.sum(vd_sur > 0)),
         "check_positive_vdot_true_closed_loop": int(np.sum(vd_true > 0)),
+        "caveat": SURROGATE_CAVEAT,
+        "solver_failures": failures,
         "seconds": time.perf_counter() - start,
     }
 

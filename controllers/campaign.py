@@ -7,11 +7,15 @@ On-disk format (``pinpoint-dataset`` version 1), one folder:
 
 Each .npz holds plain arrays only (loaded with ``allow_pickle=False``): ``x0`` [6],
 ``times`` [N], ``states`` [N, 6], ``controls`` [N, n_u], and scalars ``success``,
-``cost``, ``t_final``, ``iterations``, ``total_iterations``, ``attempts``,
-``solve_seconds``, ``max_defect``, ``max_bound_violation``, ``terminal_error``, and the
-strings ``reason`` and ``guess``. A file appears atomically (written to a temporary
-name, then renamed), so a run killed at any moment leaves only whole trajectories;
-a restart with the same command solves exactly the ids that have no file. A rerun with
+``cost``, ``t_final``, ``iterations`` (-1: unknown), ``total_iterations``, ``attempts``,
+``solve_seconds``, ``max_defect``, ``max_bound_violation``, ``terminal_error``, the
+strings ``reason`` and ``guess``, and (version 2) ``checksum``, the SHA-256 of all the
+other members (:func:`controllers.files.array_checksum`), checked on every read. A
+file appears atomically (written to a temporary name, then renamed), so a run killed at
+any moment leaves only whole trajectories; a restart with the same command solves
+exactly the ids that have no file. A damaged file (truncated, bad copy, wrong
+checksum) is named by ``pinpoint dataset info`` (exit 2); a resumed campaign moves it
+to ``DIR/damaged/`` and solves that id again. A rerun with
 more trajectories and otherwise equal settings extends the folder: the solved files are
 kept, the new ids are solved, and the split is recut for the new count (the manifest
 records the earlier counts under ``extended_from``).
@@ -24,30 +28,39 @@ same data.
 
 from __future__ import annotations
 
-import concurrent.futures as cf
-import contextlib
 import dataclasses
 import datetime
 import json
-import multiprocessing
 import os
-import platform
-import sys
+import zipfile
 from pathlib import Path
-from typing import Callable, Iterable, Iterator, Optional, Protocol
+from typing import Optional
 
 import numpy as np
 
 from controllers.expert import ExpertSettings, ExpertSolution, FuelOptimalExpert
+from controllers.files import LOCK_NAME, FolderLock, array_checksum, software_versions, write_json_atomic
+from controllers.parallel import Executor, SerialExecutor
+from controllers.training_loop import progress_bar
+from landers.errors import InputError
 from landers.spec import canonical_lander_name, get_spec
 
 FORMAT_NAME = "pinpoint-dataset"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 SPLITS = ("train", "validation", "test")
 
 
-class DatasetError(ValueError):
+class DatasetError(InputError):
     """A dataset folder that cannot be used as asked (the message says why and how to fix)."""
+
+
+class DamagedTrajectoryError(DatasetError):
+    """A trajectory file that cannot be read back as written."""
+
+    def __init__(self, path: Path, why: str):
+        self.path = Path(path)
+        super().__init__(f"damaged trajectory file {self.path} ({why}); rerun 'pinpoint generate' with the same "
+                         "settings to move it aside and solve it again")
 
 
 @dataclasses.dataclass
@@ -71,11 +84,11 @@ class CampaignSettings:
     def validate(self) -> None:
         canonical_lander_name(self.lander)
         if not (0 < self.position_scale <= 1):
-            raise ValueError(f"position_scale must be in (0, 1], got {self.position_scale}")
+            raise InputError(f"position_scale must be in (0, 1], got {self.position_scale}")
         if int(self.trajectories) != self.trajectories or self.trajectories < 1:
-            raise ValueError(f"trajectories must be a positive integer, got {self.trajectories}")
+            raise InputError(f"trajectories must be a positive integer, got {self.trajectories}")
         if len(self.split) != 3 or min(self.split) < 0 or sum(self.split) <= 0:
-            raise ValueError(f"split must be three non-negative proportions, got {self.split}")
+            raise InputError(f"split must be three non-negative proportions, got {self.split}")
         self.expert.validate()
 
     def identity(self) -> dict:
@@ -97,10 +110,10 @@ class CampaignSettings:
 def initial_state(settings: CampaignSettings, trajectory_id: int) -> np.ndarray:
     """The initial state of trajectory ``trajectory_id`` (independent of scheduling)."""
     rng = np.random.default_rng([int(settings.seed), int(trajectory_id)])
-    x0 = get_spec(settings.lander).sample_initial_states(rng, 1)[0]
+    spec = get_spec(settings.lander)
+    x0 = spec.sample_initial_states(rng, 1)[0]
     if settings.position_scale != 1.0:
-        n_pos = 3 if canonical_lander_name(settings.lander) == "point-mass" else 2
-        x0[:n_pos] *= settings.position_scale  # the box is symmetric about the target
+        x0 = spec.scaled_positions(x0, settings.position_scale)
     return x0
 
 
@@ -111,98 +124,6 @@ def split_assignment(trajectories: int, seed: int, split=(4, 1, 4)) -> dict:
     cuts = np.round(np.cumsum(w) * trajectories).astype(int)
     parts = np.split(perm, cuts[:-1])
     return {name: sorted(int(i) for i in part) for name, part in zip(SPLITS, parts)}
-
-
-def software_versions() -> dict:
-    import pydrake
-
-    versions = {"python": platform.python_version(), "numpy": np.__version__}
-    try:
-        from importlib.metadata import version
-
-        versions["drake"] = version("drake")
-    except Exception:  # pragma: no cover - drake built from source
-        versions["drake"] = getattr(pydrake, "__version__", "unknown")
-    try:
-        import torch
-
-        versions["torch"] = torch.__version__
-    except ImportError:  # pragma: no cover
-        pass
-    return versions
-
-
-# ----------------------------------------------------------------------------- executors
-class Executor(Protocol):
-    """Runs ``fn`` over ``items`` and yields results as they finish (any order).
-
-    A distributed engine (Ray, Dask, a batch queue) plugs in by implementing this; the
-    solve code (:func:`solve_task`) and the writer do not change.
-    """
-
-    def map_unordered(self, fn: Callable, items: Iterable) -> Iterator:
-        ...
-
-
-class SerialExecutor:
-    def map_unordered(self, fn, items):
-        for item in items:
-            yield fn(item)
-
-
-def die_with_parent(parent_pid: int) -> None:
-    """Pool-worker initializer: on Linux, ask the kernel to send SIGTERM to this worker
-    when the process that started it dies (prctl PR_SET_PDEATHSIG), so a campaign or a
-    Monte Carlo run stopped with SIGTERM or SIGKILL leaves no orphaned solvers behind.
-    Finished trajectory files are whole either way (atomic writes). A no-op elsewhere."""
-    if not sys.platform.startswith("linux"):
-        return
-    import ctypes
-    import signal
-
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        PR_SET_PDEATHSIG = 1
-        libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
-    except (OSError, AttributeError):  # pragma: no cover - no prctl in this libc
-        return
-    if os.getppid() != parent_pid:  # the parent died before prctl took effect
-        os._exit(1)
-
-
-@contextlib.contextmanager
-def single_thread_process_pool(workers: int):
-    """A spawn ProcessPoolExecutor whose workers run one OpenMP thread each (they inherit
-    OMP_NUM_THREADS=1, restored here afterwards) and die with this process
-    (:func:`die_with_parent`). One thread each keeps SPRAL deterministic and stops K
-    workers from oversubscribing the cores."""
-    old = os.environ.get("OMP_NUM_THREADS")
-    os.environ["OMP_NUM_THREADS"] = "1"
-    try:
-        with cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                                    initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
-            yield pool
-    finally:
-        if old is None:
-            os.environ.pop("OMP_NUM_THREADS", None)
-        else:
-            os.environ["OMP_NUM_THREADS"] = old
-
-
-class LocalProcessExecutor:
-    """A process pool on this machine; one single-threaded solver per process."""
-
-    def __init__(self, workers: int):
-        if workers < 1:
-            raise ValueError(f"workers must be >= 1, got {workers}")
-        self.workers = workers
-
-    def map_unordered(self, fn, items):
-        items = list(items)
-        with single_thread_process_pool(self.workers) as pool:
-            futures = [pool.submit(fn, item) for item in items]
-            for fut in cf.as_completed(futures):
-                yield fut.result()
 
 
 _WORKER_EXPERTS: dict = {}
@@ -225,37 +146,63 @@ def _trajectory_path(root: Path, trajectory_id: int) -> Path:
 
 
 def write_trajectory(root: Path, trajectory_id: int, sol: ExpertSolution) -> None:
-    """Atomic write of one trajectory file."""
+    """Atomic write of one trajectory file, with the checksum of its arrays."""
     path = _trajectory_path(root, trajectory_id)
     tmp = path.with_name(path.stem + ".tmp.npz")
+    arrays = dict(
+        x0=sol.x0, times=sol.times, states=sol.states, controls=sol.controls,
+        success=np.bool_(sol.success), cost=np.float64(sol.cost), t_final=np.float64(sol.t_final),
+        iterations=np.int64(sol.iterations), total_iterations=np.int64(sol.total_iterations),
+        attempts=np.int64(sol.attempts), solve_seconds=np.float64(sol.solve_seconds),
+        max_defect=np.float64(sol.max_defect), max_bound_violation=np.float64(sol.max_bound_violation),
+        terminal_error=np.float64(sol.terminal_error), reason=np.str_(sol.reason), guess=np.str_(sol.guess),
+    )
+    arrays = {k: np.asarray(v) for k, v in arrays.items()}
     with open(tmp, "wb") as f:
-        np.savez(
-            f,
-            x0=sol.x0, times=sol.times, states=sol.states, controls=sol.controls,
-            success=np.bool_(sol.success), cost=np.float64(sol.cost), t_final=np.float64(sol.t_final),
-            iterations=np.int64(sol.iterations), total_iterations=np.int64(sol.total_iterations),
-            attempts=np.int64(sol.attempts), solve_seconds=np.float64(sol.solve_seconds),
-            max_defect=np.float64(sol.max_defect), max_bound_violation=np.float64(sol.max_bound_violation),
-            terminal_error=np.float64(sol.terminal_error), reason=np.str_(sol.reason), guess=np.str_(sol.guess),
-        )
+        np.savez(f, checksum=np.str_(array_checksum(arrays)), **arrays)
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
 
 
 def read_trajectory(path: Path) -> dict:
-    with np.load(path, allow_pickle=False) as z:
-        return {k: (z[k].item() if z[k].ndim == 0 else z[k]) for k in z.files}
+    """The arrays of one trajectory file (scalars as Python values).
+
+    Raises DamagedTrajectoryError when the file cannot be read whole or its arrays do not
+    match the checksum recorded when it was written (files of format version 1 carry none)."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError) as err:
+        raise DamagedTrajectoryError(path, f"{type(err).__name__}: {str(err)[:80]}") from None
+    recorded = arrays.pop("checksum", None)
+    if recorded is not None and str(recorded) != array_checksum(arrays):
+        raise DamagedTrajectoryError(path, "its arrays do not match the checksum written with them")
+    missing = {"x0", "times", "states", "controls", "success"} - set(arrays)
+    if missing:
+        raise DamagedTrajectoryError(path, f"missing {', '.join(sorted(missing))}")
+    return {k: (v.item() if v.ndim == 0 else v) for k, v in arrays.items()}
 
 
-def write_json_atomic(path: Path, data, default=None) -> None:
-    """Writes JSON to a temporary name, then renames it: readers see the old file or the
-    new one, never half of one. ``default`` as in json.dumps."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=True, default=default))
-    os.replace(tmp, path)
+def move_aside_damaged(root: Path) -> list[int]:
+    """Moves every damaged trajectory file of ``root`` into ``root/damaged/`` (a numbered
+    name when one is there already); returns their ids, which then count as unsolved."""
+    root = Path(root)
+    moved = []
+    for path in sorted((root / "trajectories").glob("[0-9]*.npz")):
+        if not path.stem.isdigit():
+            continue
+        try:
+            read_trajectory(path)
+        except DamagedTrajectoryError:
+            target_dir = root / "damaged"
+            target_dir.mkdir(exist_ok=True)
+            target, k = target_dir / path.name, 1
+            while target.exists():
+                target, k = target_dir / f"{path.name}.{k}", k + 1
+            os.replace(path, target)
+            moved.append(int(path.stem))
+    return moved
 
 
 def prepare_folder(out: Path, settings: CampaignSettings) -> dict:
@@ -288,7 +235,7 @@ def prepare_folder(out: Path, settings: CampaignSettings) -> dict:
                 "rerun with the same settings to resume, or choose another --out"
             )
         return manifest
-    if out.exists() and any(out.iterdir()):
+    if out.exists() and any(f.name != LOCK_NAME for f in out.iterdir()):
         raise DatasetError(f"{out} exists and is not a Pinpoint dataset; choose an empty or new --out")
     (out / "trajectories").mkdir(parents=True, exist_ok=True)
     manifest = {
@@ -314,33 +261,38 @@ def run_campaign(
 ) -> dict:
     """Solves every trajectory id without a file in ``out``; returns ``dataset_info``.
 
-    Safe to kill at any moment and to rerun with the same arguments.
+    Safe to kill at any moment and to rerun with the same arguments. A second campaign on
+    the same folder while this one runs stops with an InputError naming this one.
     """
     out = Path(out)
+    if out.exists() and not (out / "manifest.json").exists() and any(f.name != LOCK_NAME for f in out.iterdir()):
+        raise DatasetError(f"{out} exists and is not a Pinpoint dataset; choose an empty or new --out")
+    with FolderLock(out, f"expert campaign ({settings.lander})"):
+        return _run_campaign_locked(out, settings, executor, progress)
+
+
+def _run_campaign_locked(out: Path, settings: CampaignSettings, executor, progress: bool) -> dict:
     prepare_folder(out, settings)
     for stale in (out / "trajectories").glob("*.tmp.npz"):
         stale.unlink()  # a write cut off by a kill; that id is solved again
+    healed = move_aside_damaged(out)
     done = {int(p.stem) for p in (out / "trajectories").glob("[0-9]*.npz") if p.stem.isdigit()}
     todo = [i for i in range(settings.trajectories) if i not in done]
     spec = get_spec(settings.lander)
     expert_dict = dataclasses.asdict(settings.expert)
     tasks = [(spec.name, expert_dict, i, initial_state(settings, i)) for i in todo]
     executor = executor or SerialExecutor()
-    bar = None
-    if progress and tasks:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=settings.trajectories, initial=len(done), desc=f"expert {spec.name}", unit="traj")
     failures = 0
-    for trajectory_id, sol in executor.map_unordered(solve_task, tasks):
-        write_trajectory(out, trajectory_id, sol)
-        failures += not sol.success
-        if bar is not None:
+    with progress_bar(settings.trajectories, f"expert {spec.name}", progress and bool(tasks), initial=len(done),
+                      unit="traj") as bar:
+        for trajectory_id, sol in executor.map_unordered(solve_task, tasks):
+            write_trajectory(out, trajectory_id, sol)
+            failures += not sol.success
             bar.update(1)
             bar.set_postfix(failed=failures, refresh=False)
-    if bar is not None:
-        bar.close()
-    return dataset_info(out)
+    info = dataset_info(out)
+    info["damaged_resolved"] = healed
+    return info
 
 
 # ----------------------------------------------------------------------------- reading
@@ -355,7 +307,10 @@ class TrajectoryDataset:
                 f"no dataset at {self.root} (missing manifest.json); create one with "
                 "'pinpoint generate --out DIR'"
             )
-        self.manifest = json.loads(manifest_path.read_text())
+        try:
+            self.manifest = json.loads(manifest_path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:
+            raise DatasetError(f"{manifest_path} is damaged (not valid JSON: {err})") from None
         if self.manifest.get("format") != FORMAT_NAME:
             raise DatasetError(f"{self.root} is not a {FORMAT_NAME} folder")
         self.identity = self.manifest["identity"]
@@ -367,11 +322,34 @@ class TrajectoryDataset:
         return read_trajectory(path) if path.exists() else None
 
     def records(self) -> dict:
-        out = {}
+        """{id: record} of every trajectory file. Raises DatasetError naming every damaged
+        file when there are any."""
+        out, damaged = {}, []
         for p in sorted((self.root / "trajectories").glob("[0-9]*.npz")):
             if p.stem.isdigit():
-                out[int(p.stem)] = read_trajectory(p)
+                try:
+                    out[int(p.stem)] = read_trajectory(p)
+                except DamagedTrajectoryError as err:
+                    damaged.append(err.path.name)
+        if damaged:
+            raise DatasetError(f"{self.root}: {len(damaged)} damaged trajectory file(s): {', '.join(damaged[:20])}"
+                               f"{' ...' if len(damaged) > 20 else ''}; rerun 'pinpoint generate' with the same "
+                               "settings to move them aside and solve them again")
         return out
+
+    def split_status(self, split: str) -> dict:
+        """How the trajectories of a split stand: requested, solved, failed (the expert
+        found no validated solution), missing (no file yet)."""
+        solved = failed = missing = 0
+        for i in self.splits[split]:
+            rec = self.trajectory(i)
+            if rec is None:
+                missing += 1
+            elif rec["success"]:
+                solved += 1
+            else:
+                failed += 1
+        return {"requested": len(self.splits[split]), "solved": solved, "failed": failed, "missing": missing}
 
     def pairs(self, split: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(states [P, 6], controls [P, n_u], trajectory ids [P]) of the successful
@@ -410,6 +388,7 @@ def dataset_info(root: Path) -> dict:
         if not r["success"]
     ]
     solved = [r for r in recs.values() if r["success"]]
+    known = [r["iterations"] for r in solved if r["iterations"] >= 0]
     return {
         "lander": ds.identity["lander"],
         "requested": ds.identity["trajectories"],
@@ -419,6 +398,7 @@ def dataset_info(root: Path) -> dict:
         "failures": failures,
         "trajectory_ids": sorted(recs),
         "median_solve_seconds": float(np.median([r["solve_seconds"] for r in solved])) if solved else None,
-        "median_iterations": float(np.median([r["iterations"] for r in solved])) if solved else None,
+        "median_iterations": float(np.median(known)) if known else None,
+        "iterations_unknown": len(solved) - len(known),
         "median_cost": float(np.median([r["cost"] for r in solved])) if solved else None,
     }

@@ -36,6 +36,7 @@ from pydrake.solvers import (
     SolverOptions,
 )
 
+from landers.errors import InputError, raise_first_bad
 from landers.spec import LanderSpec, get_spec
 from landers.systems import make_lander
 
@@ -67,20 +68,21 @@ class ExpertSettings:
     t_final_grid: int = 7
     """Fixed-t_f SOCP evaluations in the coarse initial-guess search (0 disables)."""
 
-    def validate(self) -> None:
-        def bad(field, why):
-            raise ValueError(f"ExpertSettings.{field} {why}")
-
-        if int(self.nodes) != self.nodes or self.nodes < 5:
-            bad("nodes", f"must be an integer >= 5, got {self.nodes}")
-        if not (self.smoothing > 0 and math.isfinite(self.smoothing)):
-            bad("smoothing", f"must be a finite eps > 0 N^2, got {self.smoothing}")
-        if not (0 < self.t_final_min < self.t_final_max and math.isfinite(self.t_final_max)):
-            bad("t_final_min/t_final_max", f"need 0 < min < max, got {self.t_final_min}, {self.t_final_max}")
-        if not self.tolerance > 0:
-            bad("tolerance", "must be > 0")
-        if self.attempts < 1:
-            bad("attempts", "must be >= 1")
+    def validate(self, section: str = "expert") -> None:
+        """Raises InputError naming the first bad field as ``section.field``."""
+        raise_first_bad(section, self, [
+            ("nodes", int(self.nodes) == self.nodes and self.nodes >= 5, "must be an integer >= 5"),
+            ("smoothing", self.smoothing > 0 and math.isfinite(self.smoothing), "must be a finite eps > 0 N^2"),
+            ("t_final_min", 0 < self.t_final_min < self.t_final_max, "must be > 0 s and below t_final_max"),
+            ("t_final_max", math.isfinite(self.t_final_max), "must be finite [s]"),
+            ("tolerance", self.tolerance > 0, "must be > 0"),
+            ("max_iterations", self.max_iterations >= 1, "must be >= 1"),
+            ("attempts", self.attempts >= 1, "must be >= 1"),
+            ("defect_tolerance", self.defect_tolerance > 0, "must be > 0"),
+            ("bound_tolerance", self.bound_tolerance >= 0, "must be >= 0"),
+            ("terminal_tolerance", self.terminal_tolerance >= 0, "must be >= 0"),
+            ("t_final_grid", self.t_final_grid >= 0, "must be >= 0 (0 disables the SOCP search)"),
+        ])
 
 
 @dataclasses.dataclass
@@ -96,8 +98,8 @@ class ExpertSolution:
     times: np.ndarray  # [N] s
     states: np.ndarray  # [N, 6]
     controls: np.ndarray  # [N, n_u]
-    iterations: int  # IPOPT iterations of the accepted (or last) attempt
-    total_iterations: int  # over all attempts
+    iterations: int  # IPOPT iterations of the accepted (or last) attempt; -1: unknown (IPOPT's log unreadable)
+    total_iterations: int  # over all attempts whose count is known
     attempts: int
     solve_seconds: float  # wall time of the whole solve, guesses included
     max_defect: float
@@ -272,42 +274,63 @@ def _affine_model(expert):
 
 
 def _socp_guess(expert, x0):
+    """(t_f, X, U) from the fixed-t_f SOCP searched over t_f, or None.
+
+    Affine dynamics (the point mass) give the SOCP exactly. A lander with attitude gets
+    the SOCP of its translational part, a point mass driven by a thrust vector T, with
+    the tilt limit as a cone on T's direction; the attitude then follows T."""
     spec, s = expert.spec, expert.settings
     t_min, t_max = max(s.t_final_min, 0.5), min(s.t_final_max, 40.0)
-    if spec.name == "point-mass":
+    try:
         A, B, c = _affine_model(expert)
-        socp = FixedTimeSocp(A, B, c, x0, s.nodes, s.smoothing, spec.control_lower, spec.control_upper)
-        best = socp.best_final_time(t_min, t_max, grid=s.t_final_grid)
-        if best is None:
-            return None
-        _, tf, X, U = best
-        return tf, X, U
-    # Rigid body: a planar point mass [x, y, vx, vy] with thrust vector T = (T_x, T_y);
-    # 10 % of axial thrust and 20 % of tilt are left in reserve for attitude control.
+    except ValueError:
+        return None if spec.attitude is None else _attitude_following_guess(expert, x0, t_min, t_max)
+    socp = FixedTimeSocp(A, B, c, x0, s.nodes, s.smoothing, spec.control_lower, spec.control_upper)
+    best = socp.best_final_time(t_min, t_max, grid=s.t_final_grid)
+    if best is None:
+        return None
+    _, tf, X, U = best
+    return tf, X, U
+
+
+def _attitude_following_guess(expert, x0, t_min, t_max):
+    """The translational SOCP (position and velocity states of ``spec``) with 10 % of the
+    axial thrust and 20 % of the tilt left in reserve for attitude control; the tilt is
+    set along the thrust vector and the lateral thrust from the tilt's second derivative."""
+    spec, s, att = expert.spec, expert.settings, expert.spec.attitude
     p = spec.parameters
-    A = np.zeros((4, 4))
-    A[0, 2] = A[1, 3] = 1.0
-    B = np.zeros((4, 2))
-    B[2, 0] = B[3, 1] = 1.0 / p.mass
-    c = np.array([0.0, 0.0, 0.0, -p.gravity])
-    z0 = x0[[0, 1, 3, 4]]
-    socp = FixedTimeSocp(A, B, c, z0, s.nodes, s.smoothing, norm_max=0.9 * spec.control_upper[0],
-                         cone=(0, 1, math.tan(0.8 * spec.tilt_limit)))
+    pos, vel = list(spec.position_indices), list(spec.velocity_indices)
+    k = len(pos)
+    A = np.zeros((2 * k, 2 * k))
+    A[:k, k:] = np.eye(k)
+    B = np.zeros((2 * k, k))
+    B[k:, :] = np.eye(k) / p.mass
+    c = np.zeros(2 * k)
+    c[-1] = -p.gravity  # the last translational axis is up
+    z0 = x0[pos + vel]
+    axial_max = spec.control_upper[att.axial_control_index]
+    socp = FixedTimeSocp(A, B, c, z0, s.nodes, s.smoothing, norm_max=0.9 * axial_max,
+                         cone=(0, k - 1, math.tan(0.8 * spec.tilt_limit)))
     best = socp.best_final_time(t_min, t_max, grid=s.t_final_grid)
     if best is None:
         return None
     _, tf, Z, T = best
     n = s.nodes
     t = np.linspace(0.0, tf, n)
-    # Attitude along the thrust (body axis y_b = [-sin phi, cos phi] for u1).
-    phi = np.arctan2(-T[:, 0], np.maximum(T[:, 1], 1e-6))
-    phi[0], phi[-1] = x0[2], 0.0
+    # Body axis along the axial thrust: [-sin phi, cos phi] in the (lateral, up) plane.
+    phi = np.arctan2(-T[:, 0], np.maximum(T[:, -1], 1e-6))
+    phi[0], phi[-1] = x0[spec.tilt_index], 0.0
     omega = np.gradient(phi, t)
-    omega[0], omega[-1] = x0[5], 0.0
-    X = np.column_stack([Z[:, 0], Z[:, 1], phi, Z[:, 2], Z[:, 3], omega])
-    u1 = np.clip(np.linalg.norm(T, axis=1), spec.control_lower[0], spec.control_upper[0])
-    u2 = np.clip(p.inertia / p.moment_arm * np.gradient(omega, t), spec.control_lower[1], spec.control_upper[1])
-    return tf, X, np.column_stack([u1, u2])
+    omega[0], omega[-1] = x0[att.rate_index], 0.0
+    X = np.zeros((n, spec.num_states))
+    X[:, pos + vel] = Z
+    X[:, spec.tilt_index] = phi
+    X[:, att.rate_index] = omega
+    U = np.zeros((n, spec.num_controls))
+    a, l = att.axial_control_index, att.lateral_control_index
+    U[:, a] = np.clip(np.linalg.norm(T, axis=1), spec.control_lower[a], spec.control_upper[a])
+    U[:, l] = np.clip(np.gradient(omega, t) / att.rate_gain, spec.control_lower[l], spec.control_upper[l])
+    return tf, X, U
 
 
 def _linear_guess(spec, x0, tf, nodes):
@@ -349,8 +372,8 @@ class FuelOptimalExpert:
         X = prog.NewContinuousVariables(n, spec.num_states, "x")
         U = prog.NewContinuousVariables(n, spec.num_controls, "u")
         # One step variable per interval, chained equal. A single shared h would be a
-        # dense column in the KKT matrix; SPRAL's ordering then fills the factor
-        # completely (measured: 0.4 s per factorization at N = 100 versus ~1 ms).
+        # dense column in the KKT matrix, and SPRAL's ordering then fills the factor
+        # completely (README, "Expert").
         H = prog.NewContinuousVariables(n - 1, "h")
         prog.AddBoundingBoxConstraint(
             s.t_final_min / (n - 1) * np.ones(n - 1), s.t_final_max / (n - 1) * np.ones(n - 1), H
@@ -381,11 +404,11 @@ class FuelOptimalExpert:
         spec, s, n = self.spec, self.settings, self.settings.nodes
         x0 = np.asarray(x0, dtype=float).reshape(-1)
         if x0.shape != (spec.num_states,):
-            raise ValueError(f"x0 must have {spec.num_states} entries for {spec.name}, got {x0.size}")
+            raise InputError(f"x0 must have {spec.num_states} entries for {spec.name}, got {x0.size}")
         if not np.all(np.isfinite(x0)):
-            raise ValueError(f"x0 must be finite, got {x0.tolist()}")
+            raise InputError(f"x0 must be finite, got {x0.tolist()}")
         if spec.tilt_index is not None and abs(x0[spec.tilt_index]) > spec.tilt_limit:
-            raise ValueError(
+            raise InputError(
                 f"x0 tilt |{x0[spec.tilt_index]:.4f}| rad exceeds the limit {spec.tilt_limit:.4f} rad"
             )
         start = time.perf_counter()
@@ -413,7 +436,7 @@ class FuelOptimalExpert:
             finally:
                 if os.path.exists(log_path):
                     os.remove(log_path)
-            total_iters += iters
+            total_iters += max(iters, 0)  # an unknown count (-1) is not summed
             Xs, Us, hs = result.GetSolution(X), result.GetSolution(U), float(np.mean(result.GetSolution(h)))
             times = np.arange(n) * hs
             defect, viol, term = validate_solution(spec, Xs, Us, hs, s)
@@ -452,8 +475,8 @@ def _ipopt_options(solver, s: ExpertSettings, warm: bool = False):
     options.SetOption(sid, "dual_inf_tol", 1.0)
     options.SetOption(sid, "compl_inf_tol", 1e-4)
     options.SetOption(sid, "max_iter", int(s.max_iterations))
-    # SPRAL's default MC64-style scaling and supernode amalgamation cost ~5x per
-    # iteration on these banded KKT systems (measured 33 ms -> 7 ms per iteration).
+    # SPRAL's default MC64-style scaling and supernode amalgamation make each iteration
+    # several times slower on these banded KKT systems.
     options.SetOption(sid, "spral_scaling", "none")
     options.SetOption(sid, "spral_nemin", 8)
     if warm:
@@ -469,6 +492,7 @@ def _ipopt_options(solver, s: ExpertSettings, warm: bool = False):
 
 
 def _read_iterations(path: str) -> int:
+    """IPOPT's iteration count from its output file; -1 when the file holds none."""
     try:
         with open(path) as f:
             for line in f:

@@ -5,8 +5,9 @@ as functions over scalar-like elements; the Drake LeafSystems (float, AutoDiffXd
 Expression) and the torch twin both call those functions.
 """
 
+from landers.errors import InputError
 from landers.parameters import PointMassParameters, RigidBodyParameters
-from landers.spec import LanderSpec, get_spec, LANDER_NAMES, canonical_lander_name
+from landers.spec import LanderSpec, LandingTolerances, get_spec, LANDER_NAMES, canonical_lander_name
 from landers.systems import (
     PointMassLander,
     PointMassLander_,
@@ -17,6 +18,8 @@ from landers.systems import (
 from landers.torch_twin import torch_dynamics
 
 __all__ = [
+    "InputError",
+    "LandingTolerances",
     "PointMassParameters",
     "RigidBodyParameters",
     "LanderSpec",

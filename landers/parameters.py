@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 
+from landers.errors import InputError
+
 
 @dataclasses.dataclass
 class PointMassParameters:
@@ -19,9 +21,9 @@ class PointMassParameters:
 
     def validate(self) -> None:
         if not self.mass > 0:
-            raise ValueError(f"PointMassParameters.mass must be > 0 kg, got {self.mass}")
+            raise InputError(f"PointMassParameters.mass must be > 0 kg, got {self.mass}")
         if not self.gravity >= 0:
-            raise ValueError(f"PointMassParameters.gravity must be >= 0, got {self.gravity}")
+            raise InputError(f"PointMassParameters.gravity must be >= 0, got {self.gravity}")
 
 
 @dataclasses.dataclass
@@ -46,6 +48,6 @@ class RigidBodyParameters:
         for name in ("mass", "inertia", "moment_arm"):
             value = getattr(self, name)
             if not value > 0:
-                raise ValueError(f"RigidBodyParameters.{name} must be > 0, got {value}")
+                raise InputError(f"RigidBodyParameters.{name} must be > 0, got {value}")
         if not self.gravity >= 0:
-            raise ValueError(f"RigidBodyParameters.gravity must be >= 0, got {self.gravity}")
+            raise InputError(f"RigidBodyParameters.gravity must be >= 0, got {self.gravity}")

@@ -1,4 +1,5 @@
-"""Lander specs: names, bounds, equilibrium, initial-condition boxes, X_MC."""
+"""Lander specs: names, bounds, equilibrium, initial-condition boxes, X_MC, symmetries,
+and the landing tolerances that every later stage judges a landing by."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ from typing import Callable
 import numpy as np
 
 from landers.dynamics import point_mass_derivatives, rigid_body_derivatives
+from landers.errors import InputError
 from landers.parameters import PointMassParameters, RigidBodyParameters
 
 LANDER_NAMES = ("point-mass", "rigid-body")
@@ -43,10 +45,62 @@ def canonical_lander_name(name: str) -> str:
     aliases = {"pointmass": "point-mass", "rigidbody": "rigid-body"}
     key = aliases.get(key, key)
     if key not in LANDER_NAMES:
-        raise ValueError(
+        raise InputError(
             f"unknown lander {name!r}: choose one of {', '.join(LANDER_NAMES)}"
         )
     return key
+
+
+@dataclasses.dataclass(frozen=True)
+class Attitude:
+    """What a lander with attitude (the planar rigid body) adds to LanderSpec.tilt_index:
+    where the tilt rate is in the state, and which thruster is axial (along the body axis)
+    and which lateral."""
+
+    rate_index: int
+    axial_control_index: int
+    lateral_control_index: int
+    rate_gain: float
+    """Angular acceleration per newton of lateral thrust, r / J [rad/s^2/N]."""
+
+
+@dataclasses.dataclass
+class LandingTolerances:
+    """When a lander has landed: |position| < position [m], |velocity| < velocity [m/s]
+    (Euclidean norms over the translational axes) and, with attitude, |tilt| < tilt [rad].
+    The Monte Carlo judges landings by these; the verifier proves its inner set lies in them."""
+
+    position: float = 0.1
+    velocity: float = 0.1
+    tilt: float = 0.0873
+
+    def validate(self) -> None:
+        for name in ("position", "velocity", "tilt"):
+            if not getattr(self, name) > 0:
+                raise InputError(f"landing tolerance {name} must be > 0, got {getattr(self, name)!r}")
+
+    def inside(self, spec: "LanderSpec", X: np.ndarray) -> np.ndarray:
+        """Boolean mask of the states X [..., n_x] inside the tolerances."""
+        X = np.asarray(X)
+        pos = np.linalg.norm(X[..., list(spec.position_indices)], axis=-1)
+        vel = np.linalg.norm(X[..., list(spec.velocity_indices)], axis=-1)
+        ok = (pos < self.position) & (vel < self.velocity)
+        if spec.tilt_index is not None:
+            ok &= np.abs(X[..., spec.tilt_index]) < self.tilt
+        return ok
+
+    def inscribed_box(self, spec: "LanderSpec") -> tuple[np.ndarray, np.ndarray]:
+        """The largest centred box (lower, upper) whose every state is inside the
+        tolerances: each of the k position axes within position / sqrt(k), likewise for
+        velocity, the tilt within tilt; other states (the tilt rate) unbounded."""
+        hi = np.full(spec.num_states, np.inf)
+        hi[list(spec.position_indices)] = self.position / np.sqrt(len(spec.position_indices))
+        hi[list(spec.velocity_indices)] = self.velocity / np.sqrt(len(spec.velocity_indices))
+        if spec.tilt_index is not None:
+            hi[spec.tilt_index] = self.tilt
+        # Strictly inside: the tolerances are strict inequalities.
+        hi = np.nextafter(hi, 0.0)
+        return -hi, hi
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,6 +126,9 @@ class LanderSpec:
     parameters: object
     derivatives: Callable  # landers.dynamics function (state, thrust, params, math)
     phase_plane: tuple[int, int]  # state indices for the V_dot-sign phase plot
+    position_indices: tuple[int, ...]  # translational position states [m]
+    velocity_indices: tuple[int, ...]  # translational velocity states [m/s]
+    attitude: Attitude | None = None  # the rigid body's attitude (None: a point mass)
     symmetries: tuple = ()  # Symmetry maps other than the identity (see Symmetry)
 
     @property
@@ -110,6 +167,12 @@ class LanderSpec:
             us.append(g.controls(U))
         return np.concatenate(xs), np.concatenate(us)
 
+    def scaled_positions(self, x: np.ndarray, factor: float) -> np.ndarray:
+        """x with its position states times ``factor`` (the box is symmetric about the target)."""
+        x = np.array(x, dtype=float)
+        x[..., list(self.position_indices)] *= factor
+        return x
+
     def clip_controls(self, u: np.ndarray) -> np.ndarray:
         return np.clip(u, self.control_lower, self.control_upper)
 
@@ -131,7 +194,7 @@ class LanderSpec:
 
 
 def point_mass_spec(params: PointMassParameters | None = None) -> LanderSpec:
-    """Point mass: box and X_MC from the authors' code (DOMAIN.md)."""
+    """Point mass: bounds, box and X_MC from the authors' public code (rakmo97/StabilityAnalysis)."""
     p = params or PointMassParameters()
     p.validate()
     return LanderSpec(
@@ -151,6 +214,8 @@ def point_mass_spec(params: PointMassParameters | None = None) -> LanderSpec:
         parameters=p,
         derivatives=point_mass_derivatives,
         phase_plane=(2, 5),
+        position_indices=(0, 1, 2),
+        velocity_indices=(3, 4, 5),
         symmetries=_point_mass_symmetries(),
     )
 
@@ -198,6 +263,10 @@ def rigid_body_spec(params: RigidBodyParameters | None = None) -> LanderSpec:
         parameters=p,
         derivatives=rigid_body_derivatives,
         phase_plane=(2, 5),
+        position_indices=(0, 1),
+        velocity_indices=(3, 4),
+        attitude=Attitude(rate_index=5, axial_control_index=0, lateral_control_index=1,
+                          rate_gain=p.moment_arm / p.inertia),
         symmetries=(Symmetry("mirror x", (0, 1, 2, 3, 4, 5), (-1, 1, -1, -1, 1, -1), (0, 1), (1, -1)),),
     )
 
@@ -207,8 +276,8 @@ def get_spec(lander: str, params: object | None = None) -> LanderSpec:
     name = canonical_lander_name(lander)
     if name == "point-mass":
         if params is not None and not isinstance(params, PointMassParameters):
-            raise TypeError("point-mass needs PointMassParameters")
+            raise InputError("point-mass needs PointMassParameters")
         return point_mass_spec(params)
     if params is not None and not isinstance(params, RigidBodyParameters):
-        raise TypeError("rigid-body needs RigidBodyParameters")
+        raise InputError("rigid-body needs RigidBodyParameters")
     return rigid_body_spec(params)

@@ -16,14 +16,14 @@ ARGS = ["--lander", "point-mass", "--trajectories", "6", "--nodes", "30", "--see
 
 
 def _cli(*args, **kw):
-    return subprocess.run([sys.executable, "-m", "certification.cli", *args], capture_output=True, text=True, **kw)
+    return subprocess.run([sys.executable, "-m", "pinpoint", *args], capture_output=True, text=True, **kw)
 
 
 def test_sigkill_then_resume_equals_uninterrupted(tmp_path, root):
     env = dict(os.environ, PYTHONPATH=str(root))
     killed = tmp_path / "killed"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "certification.cli", "generate", *ARGS, "--out", str(killed), "--quiet"],
+        [sys.executable, "-m", "pinpoint", "generate", *ARGS, "--out", str(killed), "--quiet"],
         env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )
     deadline = time.time() + 120
@@ -153,7 +153,7 @@ def test_sigterm_leaves_no_orphaned_solver_workers(tmp_path, root):
     env = dict(os.environ, PYTHONPATH=str(root))
     out = tmp_path / "d"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "certification.cli", "generate", "--lander", "point-mass", "--trajectories", "12",
+        [sys.executable, "-m", "pinpoint", "generate", "--lander", "point-mass", "--trajectories", "12",
          "--nodes", "30", "--workers", "2", "--out", str(out), "--quiet"],
         env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )

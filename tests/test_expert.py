@@ -50,11 +50,13 @@ def test_point_mass_matches_global_socp_optimum(solutions):
 
 
 def test_bad_settings_name_the_field():
-    with pytest.raises(ValueError, match="ExpertSettings.nodes"):
+    from landers.errors import InputError
+
+    with pytest.raises(InputError, match="expert.nodes"):
         FuelOptimalExpert("point-mass", ExpertSettings(nodes=2))
-    with pytest.raises(ValueError, match="x0 must have 6"):
+    with pytest.raises(InputError, match="x0 must have 6"):
         FuelOptimalExpert("point-mass").solve([1, 2, 3])
-    with pytest.raises(ValueError, match="tilt"):
+    with pytest.raises(InputError, match="tilt"):
         FuelOptimalExpert("rigid-body").solve([0, 10, 1.2, 0, 0, 0])
 
 

@@ -6,7 +6,7 @@ import torch
 
 from certification.certificates import clopper_pearson_lower, sampled_certificate
 from certification.lyapunov import NeuralLyapunov, QuadraticLyapunov, default_input_scale, vdot
-from certification.training import ConstrainedSettings, constrained_training, make_nnlf, NnlfSettings
+from certification.nnlf_training import ConstrainedSettings, constrained_training, make_nnlf, NnlfSettings
 from controllers.drake_policy import make_policy_controller
 from controllers.policy import PolicyNetwork
 from landers import get_spec, make_lander, torch_dynamics
@@ -39,7 +39,7 @@ def test_hover_pin_and_drake_controller_equal_torch(name):
 def test_exports_leave_the_torch_policy_as_it_was():
     """Drake export, the hover check and the test MSE must not convert the module in place
     (nn.Module.to does): a float32 policy stays float32 and gives the same outputs."""
-    from controllers.policy import policy_mse
+    from controllers.cloning import policy_mse
 
     x = torch.randn(5, 6)
     for use in (make_policy_controller, lambda p: p.equilibrium_error(),

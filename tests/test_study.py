@@ -11,7 +11,7 @@ import pytest
 
 def _cli(root, *args):
     env = dict(os.environ, PYTHONPATH=str(root), MPLBACKEND="Agg")
-    return subprocess.run([sys.executable, "-m", "certification.cli", *args], capture_output=True, text=True, env=env)
+    return subprocess.run([sys.executable, "-m", "pinpoint", *args], capture_output=True, text=True, env=env)
 
 
 @pytest.fixture(scope="module")
@@ -90,8 +90,8 @@ def test_bad_setting_names_the_field(root, tmp_path):
 
 
 def test_per_lander_trajectory_counts(tmp_path):
-    from certification.errors import PinpointError
-    from certification.settings import load_settings, preset
+    from landers.errors import InputError as PinpointError
+    from pinpoint.settings import load_settings, preset
 
     quick = preset("quick")
     assert quick.data.trajectories_for("point-mass") == 180
@@ -104,7 +104,7 @@ def test_per_lander_trajectory_counts(tmp_path):
     s = load_settings("quick", str(cfg))
     assert (s.data.trajectories_for("point-mass"), s.data.trajectories_for("rigid-body")) == (12, 20)
     for bad, needle in (("{moon: 20}", "unknown lander"), ("{rigid-body: 2}", "trajectories_by_lander.rigid-body"),
-                        ("[1, 2]", "trajectories_by_lander must be a mapping")):
+                        ("[1, 2]", "data.trajectories_by_lander. must be dict")):
         cfg.write_text(f"data:\n  trajectories_by_lander: {bad}\n")
         with pytest.raises(PinpointError, match=needle):
             load_settings("quick", str(cfg))

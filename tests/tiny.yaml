@@ -7,7 +7,7 @@ data:
 imitation:
   max_epochs: 30
   batch_size: 50
-closed_loop:
+refinement:
   steps: 10
   batch_size: 16
   imitation_batch_size: 100

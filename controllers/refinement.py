@@ -1,4 +1,4 @@
-"""Closed-loop refinement of the clone by differentiable rollouts (beyond the paper).
+"""Refinement of the clone by differentiable closed-loop rollouts (beyond the paper).
 
 Behavioral cloning fits pi(x) to the expert's controls pair by pair. The fuel the clone
 burns in a landing depends on where its own closed loop goes instead, and a small
@@ -26,20 +26,22 @@ most of the refinement (measured in the README).
 from __future__ import annotations
 
 import dataclasses
-import time
 from typing import Optional, Sequence
 
 import numpy as np
 import torch
 
 from controllers.policy import PolicyNetwork
+from controllers.training_loop import BestWeights, Deadline, progress_bar
+from landers.errors import InputError, raise_first_bad
 from landers.spec import LanderSpec
 from landers.torch_twin import torch_dynamics
 
 
 @dataclasses.dataclass
-class ClosedLoopSettings:
-    """The rollout objective and the refinement stage after cloning."""
+class RefinementSettings:
+    """The rollout objective and the refinement stage after cloning (YAML section
+    ``refinement``)."""
 
     steps: int = 0
     """Adam steps of the refinement after cloning (0: no refinement, the paper's pipeline)."""
@@ -85,18 +87,16 @@ class ClosedLoopSettings:
         ]
         for name in ("position_scale", "velocity_scale", "angle_scale", "rate_scale"):
             checks.append((name, getattr(self, name) > 0, "must be > 0"))
-        for name, ok, why in checks:
-            if not ok:
-                raise ValueError(f"closed_loop.{name} {why}, got {getattr(self, name)!r}")
+        raise_first_bad("refinement", self, checks)
 
 
-def state_scale(spec: LanderSpec, s: ClosedLoopSettings) -> np.ndarray:
+def state_scale(spec: LanderSpec, s: RefinementSettings) -> np.ndarray:
     """1 / tolerance per state, chosen by the state's unit."""
     by_unit = {"m": s.position_scale, "m/s": s.velocity_scale, "rad": s.angle_scale, "rad/s": s.rate_scale}
     try:
         return np.array([1.0 / by_unit[u] for u in spec.state_units])
     except KeyError as err:
-        raise ValueError(f"{spec.name}: no closed-loop scale for state unit {err.args[0]!r}") from None
+        raise ValueError(f"{spec.name}: no refinement scale for state unit {err.args[0]!r}") from None
 
 
 class ExpertStarts:
@@ -119,7 +119,8 @@ class ExpertStarts:
             tau.append(t[-1] - t[:-1])
             fuel.append(to_go[:-1])
         if not xs:
-            raise ValueError(f"{spec.name}: no successful expert trajectories to start rollouts from")
+            raise InputError(f"{spec.name}: no successful expert trajectories to start rollouts from; "
+                             "generate more trajectories")
         X, T, F = np.concatenate(xs), np.concatenate(tau), np.concatenate(fuel)
         if symmetry_images and spec.symmetries:
             Ximg, _ = spec.symmetry_images(X, np.zeros((len(X), spec.num_controls)))
@@ -167,7 +168,7 @@ def rollout(policy: PolicyNetwork, spec: LanderSpec, x0: torch.Tensor, horizon: 
 class RolloutObjective:
     """The closed-loop loss on draws from ``starts`` (see the module docstring)."""
 
-    def __init__(self, spec: LanderSpec, starts: ExpertStarts, settings: ClosedLoopSettings):
+    def __init__(self, spec: LanderSpec, starts: ExpertStarts, settings: RefinementSettings):
         settings.validate()
         self.spec, self.starts, self.s = spec, starts, settings
         self.scale = torch.as_tensor(state_scale(spec, settings), dtype=torch.float32)
@@ -194,7 +195,7 @@ class RefinementResult:
 
 
 def refine_policy(policy: PolicyNetwork, train: ExpertStarts, validation: Optional[ExpertStarts],
-                  X: np.ndarray, U: np.ndarray, s: ClosedLoopSettings, progress: bool = True) -> RefinementResult:
+                  X: np.ndarray, U: np.ndarray, s: RefinementSettings, progress: bool = True) -> RefinementResult:
     """Adam on normalised imitation MSE + rollout loss, from the clone's weights.
 
     ``validation`` (None: the training starts) gives a fixed draw of starts whose rollout
@@ -218,34 +219,23 @@ def refine_policy(policy: PolicyNetwork, train: ExpertStarts, validation: Option
                 "mse_normalised": float(mse)}
 
     log = [evaluate(0)]
-    best, best_step = log[0]["loss"], 0
-    best_state = {k: v.clone() for k, v in policy.state_dict().items()}
-    start = time.perf_counter()
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=s.steps, desc="closed-loop refinement", unit="step")
-    for step in range(1, s.steps + 1):
-        j = torch.randint(len(Xt), (min(s.imitation_batch_size, len(Xt)),), generator=gen)
-        mse = policy.imitation_loss(Xt[j], Ut[j])
-        roll, _, _ = objective.sampled_loss(policy, s.batch_size, gen)
-        loss = mse + roll
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        if step % s.validation_every == 0 or step == s.steps:
-            log.append(evaluate(step))
-            if log[-1]["loss"] < best:
-                best, best_step = log[-1]["loss"], step
-                best_state = {k: v.clone() for k, v in policy.state_dict().items()}
-            if bar is not None:
+    best = BestWeights(policy, log[0]["loss"], 0)
+    deadline = Deadline(s.max_minutes)
+    with progress_bar(s.steps, "refinement (closed-loop rollouts)", progress, unit="step") as bar:
+        for step in range(1, s.steps + 1):
+            j = torch.randint(len(Xt), (min(s.imitation_batch_size, len(Xt)),), generator=gen)
+            mse = policy.imitation_loss(Xt[j], Ut[j])
+            roll, _, _ = objective.sampled_loss(policy, s.batch_size, gen)
+            loss = mse + roll
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            if step % s.validation_every == 0 or step == s.steps:
+                log.append(evaluate(step))
+                best.offer(log[-1]["loss"], step)
                 bar.set_postfix(val_rollout=f"{log[-1]['loss']:.3f}", refresh=False)
-        if bar is not None:
             bar.update(1)
-        if (time.perf_counter() - start) > 60 * s.max_minutes:
-            break
-    if bar is not None:
-        bar.close()
-    policy.load_state_dict(best_state)
-    return RefinementResult(policy, log, best_step, time.perf_counter() - start)
+            if deadline.passed():
+                break
+    best.restore()
+    return RefinementResult(policy, log, best.step, deadline.elapsed())

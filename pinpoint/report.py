@@ -25,7 +25,8 @@ FIGURES = [
     ("training_curves.png", "Training: behavioral cloning, NNLF pretraining, constrained maximin"),
     ("open_loop_policy_test.png", "Open-loop policy test on expert test trajectories"),
     ("monte_carlo_histories.png", "Monte Carlo closed-loop histories"),
-    ("sos_vs_nnlf_coverage.png", "SOS quadratic region vs NNLF certificate"),
+    ("sos_vs_nnlf_coverage.png", "SOS quadratic region of the policy's polynomial surrogate (surrogate only, not a "
+                                 "certificate of the true loop) vs the NNLF's V̇ sign"),
 ]
 
 
@@ -59,26 +60,35 @@ def write_report(run_dir: Path) -> Path:
     if meta:
         L += [f"Command: `{' '.join(meta.get('command', []))}`  ", f"Preset: **{meta.get('settings', {}).get('preset', '?')}**  ",
               "Software: " + ", ".join(f"{k} {v}" for k, v in meta.get("software", {}).items()), ""]
-    L += ["Sampled fractions are estimates: each comes with its count, its sampling distribution and a one-sided 95 % "
-          "Clopper–Pearson lower bound; the level is Brunke et al.'s Level II when that bound reaches p_satisfy. "
-          "None of them is a Level III (everywhere) guarantee.", ""]
+    L += ["Sampled fractions are estimates: each comes with its count, its sampling distribution and its sampling "
+          "unit. A one-sided 95 % Clopper–Pearson lower bound, and Brunke et al.'s Level II when it reaches "
+          "p_satisfy, are computed over independent draws only: over states for X_MC, over trajectories for "
+          "states that lie on trajectories (expert test pairs, simulated landings), where the unit counts as "
+          "satisfied when every one of its states has V̇ ≤ 0. The share of such states is given without a bound. "
+          "None of these is a Level III (everywhere) guarantee.", ""]
     for lander, r in rep.items():
         if not isinstance(r, dict):
             continue
         certs = r.get("certificates", {})
         L += [f"## {lander}", "", "### Results (paper layout)", "",
-              "| quantity | ours | 95 % lower bound | samples | level | worst V̇ | paper |", "|---|---|---|---|---|---|---|"]
+              "| quantity | states with V̇ ≤ 0 | sampling unit | units satisfied | 95 % lower bound (units) | level "
+              "| worst V̇ | paper (states) |", "|---|---|---|---|---|---|---|---|"]
         for key, label in ROWS:
             c = certs.get(key)
+            paper = PAPER.get(lander, {}).get(key, '—')
             if c:
-                L.append(f"| {label} | {_pct(c['fraction'])} | {_pct(c['lower_bound_95'])} | {c['satisfied']} / {c['total']} "
-                         f"| {c['level']} | {_f(c['worst_vdot'])} | {PAPER.get(lander, {}).get(key, '—')} |")
+                states = c.get("states", c["total"])
+                state_frac = c.get("state_fraction", c["fraction"])
+                unit = c.get("sampling_unit", "state")
+                L.append(f"| {label} | {_pct(state_frac)} ({c.get('states_satisfied', c['satisfied'])} / {states}) "
+                         f"| {unit} | {c['satisfied']} / {c['total']} ({_pct(c['fraction'])}) "
+                         f"| {_pct(c['lower_bound_95'])} | {c['level']} | {_f(c['worst_vdot'])} | {paper} |")
             else:
-                L.append(f"| {label} | not run | | | | | {PAPER.get(lander, {}).get(key, '—')} |")
+                L.append(f"| {label} | not run | | | | | | {paper} |")
         mc = r.get("monte_carlo")
         if mc:
-            L.append(f"| Monte Carlo closed-loop landings | {mc['landed']} / {mc['landings']} land "
-                     f"({_pct(mc['landed_fraction'])}) | {_pct(mc['landed_lower_95'])} | {mc['landings']} | | | "
+            L.append(f"| Monte Carlo closed-loop landings | | landing | {mc['landed']} / {mc['landings']} land "
+                     f"({_pct(mc['landed_fraction'])}) | {_pct(mc['landed_lower_95'])} | | | "
                      f"{PAPER.get(lander, {}).get('monte_carlo', '—')} |")
         L.append("")
         if "nnlf_mc_test" in certs and "adversarial" in certs["nnlf_mc_test"]:
@@ -102,8 +112,8 @@ def write_report(run_dir: Path) -> Path:
                 ("open-loop test MSE after behavioral cloning [N²]", _f(pol['open_loop_test_mse_pretrained'])),
             ]
             if pol.get("open_loop_test_mse_refined") is not None:
-                rows.append((f"open-loop test MSE after the closed-loop refinement ({pol['closed_loop_refinement_steps']} "
-                             "rollout steps) [N²]", _f(pol['open_loop_test_mse_refined'])))
+                rows.append((f"open-loop test MSE after the refinement ({pol.get('refinement_steps')} "
+                             "closed-loop rollout steps) [N²]", _f(pol['open_loop_test_mse_refined'])))
             if pol.get("constrained_rollout_weight"):
                 rows.append(("weight of the rollout loss in the co-training", _f(pol['constrained_rollout_weight'], '{:g}')))
             L += _value_table("Policy", rows + [
@@ -111,6 +121,7 @@ def write_report(run_dir: Path) -> Path:
                  _f(pol['equilibrium_error'], '{:.3g}')),
                 ("constrained training converged (paper's stopping rule)",
                  f"{pol.get('constrained_converged')} after {pol.get('constrained_episodes')} episodes"),
+                ("constrained-training checkpoint", pol.get("constrained_checkpoint", "—")),
             ])
         loc = r.get("local_linearisation")
         if loc:
@@ -137,20 +148,28 @@ def write_report(run_dir: Path) -> Path:
             ])
         sos = r.get("sos")
         if sos:
-            cov = sos.get("coverage", {})
-            L += _value_table("Quadratic SOS baseline vs NNLF", [
+            cov = sos.get("coverage") or {}
+            feasible = {True: "yes", False: "no (the solver proved the SDP infeasible)",
+                        None: f"unknown: the solver failed ({sos.get('quadratic_expert_all_pairs_status')})"}
+            sdp = (f"{_pct(sos.get('quadratic_sdp_fraction'))} / {_pct(sos['quadratic_expert_best_fraction'])}"
+                   if sos.get("quadratic_sdp_solved", True) or sos.get("quadratic_sdp_P") is not None
+                   else f"the SDP failed ({sos.get('quadratic_sdp_status')}); no quadratic reported")
+            caveat = sos.get("roa_caveat") or "surrogate only, not a certificate of the true loop"
+            rho = _f(sos['roa_rho']) + (f" ({sos['roa_reason']})" if sos.get("roa_reason") else "")
+            if sos.get("roa_solver_failures"):
+                rho += f"; {sos['roa_solver_failures']} bisection solves failed (counted as not certified)"
+            L += _value_table(f"Quadratic SOS baseline ({caveat})", [
                 (f"best quadratic xᵀPx (SDP, L1 relaxation, on {sos.get('quadratic_sdp_pairs', '?')} sampled test pairs): "
-                 "share of those pairs / of all test pairs",
-                 f"{_pct(sos.get('quadratic_sdp_fraction'))} / {_pct(sos['quadratic_expert_best_fraction'])}"),
+                 "share of those pairs / of all test pairs", sdp),
                 ("some quadratic certifies every pair of the SDP's sample (feasibility SDP)",
-                 sos.get('quadratic_expert_all_pairs_feasible')),
-                (f"ROA sublevel ρ of xᵀPx (surrogate closed loop, SOS, {sos.get('solver')})", _f(sos['roa_rho'])),
+                 feasible.get(sos.get('quadratic_expert_all_pairs_feasible'), "—")),
+                (f"ROA sublevel ρ of xᵀPx for the polynomial surrogate of π ({sos.get('solver')}); {caveat}", rho),
                 ("surrogate RMS fitting error of clip(π) [N]", _f(sos['roa_surrogate_error'])),
-                ("true closed loop: samples inside the ROA with V̇ > 0",
+                ("true closed loop: samples inside the surrogate's ROA with V̇ > 0",
                  f"{sos.get('roa_check_positive_vdot_true_closed_loop')} / {sos.get('roa_check_samples')}"),
-                ("share of X_MC: inside SOS region / NNLF V̇ ≤ 0",
+                ("share of X_MC: inside the surrogate's ROA / NNLF V̇ ≤ 0",
                  f"{_pct(cov.get('sos_share_xmc'))} / {_pct(cov.get('nnlf_share_xmc'))}"),
-                ("share of the initial box: inside SOS region / NNLF V̇ ≤ 0",
+                ("share of the initial box: inside the surrogate's ROA / NNLF V̇ ≤ 0",
                  f"{_pct(cov.get('sos_share_box'))} / {_pct(cov.get('nnlf_share_box'))}"),
             ])
         ds = r.get("dataset")
@@ -166,7 +185,11 @@ def write_report(run_dir: Path) -> Path:
             if aug:
                 L += ["", "Training and validation pairs are used with their symmetry images (point mass x8, rigid body x2); "
                           "the test split is used as solved."]
-            L += ["", f"Median expert solve {_f(ds.get('median_solve_seconds'), '{:.3f}')} s, median IPOPT iterations {_f(ds.get('median_iterations'), '{:.0f}')}.", ""]
+            unknown = ds.get("iterations_unknown")
+            L += ["", f"Median expert solve {_f(ds.get('median_solve_seconds'), '{:.3f}')} s, median IPOPT iterations "
+                      f"{_f(ds.get('median_iterations'), '{:.0f}')}"
+                      + (f" ({unknown} solves with an unreadable IPOPT log are not counted)" if unknown else "")
+                      + f"; {ds.get('failures', 0)} trajectories without a validated expert solution.", ""]
         t = r.get("timings")
         if t:
             L += ["### Stage timings", "", "| stage | seconds |", "|---|---|"] + [f"| {k} | {v:.1f} |" for k, v in t.items()] + [""]

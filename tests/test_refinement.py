@@ -5,10 +5,10 @@ import pytest
 import torch
 
 from certification.monte_carlo import ClosedLoopSimulator
-from certification.training import ConstrainedSettings, constrained_training, make_nnlf, NnlfSettings
-from controllers.closed_loop import ClosedLoopSettings, ExpertStarts, RolloutObjective, refine_policy, rollout, state_scale
+from certification.nnlf_training import ConstrainedSettings, constrained_training, make_nnlf, NnlfSettings
+from controllers.refinement import RefinementSettings, ExpertStarts, RolloutObjective, refine_policy, rollout, state_scale
 from controllers.expert import ExpertSettings, FuelOptimalExpert
-from controllers.policy import ImitationSettings, train_policy
+from controllers.cloning import ImitationSettings, train_policy
 from landers import get_spec
 
 
@@ -22,7 +22,7 @@ def test_starts_carry_time_and_fuel_to_go():
     np.testing.assert_allclose(st.time_to_go[:4].numpy(), [2.0, 1.5, 1.0, 0.5])
     np.testing.assert_allclose(st.fuel_to_go[:4].numpy(), 13.0 * np.array([2.0, 1.5, 1.0, 0.5]), rtol=1e-6)
     np.testing.assert_allclose(st.x[4:].numpy(), st.x[:4].numpy() * np.array(spec.symmetries[0].state_sign))
-    np.testing.assert_allclose(state_scale(spec, ClosedLoopSettings()), [10, 10, 1 / 0.0873, 10, 10, 5])
+    np.testing.assert_allclose(state_scale(spec, RefinementSettings()), [10, 10, 1 / 0.0873, 10, 10, 5])
 
 
 @pytest.mark.parametrize("name", ["point-mass", "rigid-body"])
@@ -65,7 +65,7 @@ def tiny_clone():
 def test_refinement_lowers_the_rollout_loss(tiny_clone):
     spec, recs, X, U, clone = tiny_clone
     starts = ExpertStarts(spec, recs)
-    s = ClosedLoopSettings(steps=100, batch_size=64, imitation_batch_size=100, validation_every=20,
+    s = RefinementSettings(steps=100, batch_size=64, imitation_batch_size=100, validation_every=20,
                            validation_rollouts=256, learning_rate=1e-3)
     policy = type(clone)("point-mass", clone.hidden, pin_equilibrium=True)
     policy.load_state_dict(clone.state_dict())
@@ -88,13 +88,13 @@ def test_constrained_rollout_term_needs_its_objective_and_runs(tiny_clone):
                             rollout_weight=1.0, rollout_batch_size=16)
     with pytest.raises(ValueError, match="rollout_weight"):
         constrained_training(V, clone, spec, X, U, X, U, s, progress=False)
-    objective = RolloutObjective(spec, ExpertStarts(spec, recs), ClosedLoopSettings())
+    objective = RolloutObjective(spec, ExpertStarts(spec, recs), RefinementSettings())
     out = constrained_training(V, clone, spec, X, U, X, U, s, progress=False, rollout=objective)
     assert len(out["episodes"]) == 2 and np.isfinite(out["episodes"][-1]["rollout_terminal"])
 
 
 def test_bad_closed_loop_setting_names_the_field():
-    with pytest.raises(ValueError, match="closed_loop.time_step"):
-        ClosedLoopSettings(time_step=0).validate()
-    with pytest.raises(ValueError, match="closed_loop.steps"):
-        ClosedLoopSettings(steps=-1).validate()
+    with pytest.raises(ValueError, match="refinement.time_step"):
+        RefinementSettings(time_step=0).validate()
+    with pytest.raises(ValueError, match="refinement.steps"):
+        RefinementSettings(steps=-1).validate()

@@ -1,0 +1,319 @@
+"""NNLF pretraining (paper eq. 15 and 17) and the stability-constrained maximin (eq. 19-22).
+
+Penalty on V_dot. The paper minimises max V_dot over the batch. Raw V_dot spans
+orders of magnitude over X_MC (it scales with |f| and |grad V|), and a max alone sends a
+gradient through one sample per step, so we penalise the *normalised* derivative
+
+    r(x) = V_dot / (|S f| sqrt(V) + 1e-6),     penalty = mean(relu(r + margin)),
+
+with S the network's fixed input scaling. r has the sign of V_dot, is O(1) everywhere
+(|grad V| ~ 2 |J| sqrt(V)), and the penalty is zero exactly when r <= -margin on the
+batch (the README compares it with a raw-V_dot hinge). The constrained problem uses L = MSE_normalised(pi, pi*) + lambda * penalty with the
+outer update lambda <- max(0, lambda + max r on a validation X_MC); the paper uses
+max V_dot there, which has the same sign but scales lambda by |V_dot| (tens here).
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+import math
+import os
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import torch
+
+from certification.lyapunov import NeuralLyapunov, closed_loop_jacobian, default_input_scale
+from controllers.files import atomic_torch_save, safe_torch_load
+from controllers.policy import PolicyNetwork
+from controllers.training_loop import Deadline, progress_bar
+from landers.errors import InputError, raise_first_bad
+from landers.spec import LanderSpec
+from landers.torch_twin import torch_dynamics
+
+
+@dataclasses.dataclass
+class NnlfSettings:
+    """Architecture and the two pretraining steps of the neural Lyapunov function."""
+
+    layers: tuple = (100, 200, 300)
+    """Widths of v(x) (the paper: 100, 200, 300)."""
+    eps: float = 1e-3
+    """eps in W = [G1^T G1 + eps I; G2]."""
+    learning_rate: float = 1e-3
+    margin: float = 0.4
+    """Margin on the normalised derivative r (penalty relu(r + margin)) [-]. Once the
+    penalty reaches zero the training stops moving, so a margin is what buys
+    generalisation to unseen trajectories (README, "NNLF step-1 margin")."""
+    expert_steps: int = 600
+    """Step 1: Adam steps on the expert training pairs (eq. 15)."""
+    policy_steps: int = 400
+    """Step 2: Adam steps on fresh X_MC batches under pi (eq. 17)."""
+    batch_size: int = 10000
+    """States per Adam step [-]."""
+    seed: int = 0
+
+    def validate(self) -> None:
+        """Raises InputError naming the first bad field."""
+        widths = [int(w) for w in self.layers]
+        raise_first_bad("nnlf", self, [
+            ("layers", len(widths) >= 1 and all(b >= a for a, b in zip([6, *widths], widths)),
+             "must be widths that do not shrink from the 6 states (e.g. [100, 200, 300])"),
+            ("eps", self.eps > 0, "must be > 0"),
+            ("learning_rate", self.learning_rate > 0, "must be > 0"),
+            ("margin", self.margin >= 0, "must be >= 0"),
+            ("expert_steps", self.expert_steps >= 0, "must be >= 0"),
+            ("policy_steps", self.policy_steps >= 0, "must be >= 0"),
+            ("batch_size", self.batch_size >= 1, "must be >= 1"),
+        ])
+
+
+@dataclasses.dataclass
+class ConstrainedSettings:
+    """The maximin co-training of pi and V (paper eq. 19-22; authors' numbers as defaults)."""
+
+    max_episodes: int = 200
+    samples_per_episode: int = 100000
+    """Fresh X_MC states per episode (authors: 100k)."""
+    batch_size: int = 10000
+    """X_MC batch (authors: 10k); an expert batch of the same size goes with it."""
+    learning_rate: float = 1e-3
+    validation_samples: int = 100000
+    """Fixed validation X_MC for the lambda update and the stopping rule."""
+    stop_after: int = 5
+    """Stop after this many consecutive episodes with max V_dot_val < 0 and MSE_val < mse_threshold."""
+    mse_threshold: float = 0.5
+    """Imitation MSE on the validation split [N^2] (authors: 0.5)."""
+    lambda_initial: float = 0.0
+    margin: float = 0.2
+    """Margin on the normalised derivative r [-] (README, "constrained episodes")."""
+    policy_learning_rate: float = 1e-4
+    """Adam step for the policy's weights (the NNLF uses learning_rate)."""
+    hover_stability_margin: float = 0.3
+    """When > 0, adds relu(max Re eig(A) + margin) [1/s] to the loss, A the closed loop's
+    Jacobian at hover (beyond the paper; 0 gives the paper's loss). A clone can be locally
+    unstable at the target and still reach the landing tolerances; the README gives the
+    effect on the rigid body."""
+    rollout_weight: float = 0.0
+    """Weight of the closed-loop rollout loss (controllers.refinement) in the policy's
+    loss (beyond the paper; 0 gives the paper's loss). The Lyapunov penalty alone pulls
+    a refined policy back towards the clone (README, "Refinement")."""
+    rollout_batch_size: int = 128
+    """Rollouts per step when rollout_weight > 0."""
+    seed: int = 0
+    max_minutes: float = 600.0
+    """Wall-clock cap [min]; the run stops after the episode that crosses it."""
+
+    def validate(self) -> None:
+        """Raises InputError naming the first bad field."""
+        raise_first_bad("constrained", self, [
+            ("max_episodes", self.max_episodes >= 0, "must be >= 0"),
+            ("batch_size", self.batch_size >= 1, "must be >= 1"),
+            ("samples_per_episode", self.samples_per_episode >= self.batch_size, "must be >= constrained.batch_size"),
+            ("learning_rate", self.learning_rate > 0, "must be > 0"),
+            ("policy_learning_rate", self.policy_learning_rate >= 0, "must be >= 0"),
+            ("validation_samples", self.validation_samples >= 1, "must be >= 1"),
+            ("stop_after", self.stop_after >= 1, "must be >= 1"),
+            ("mse_threshold", self.mse_threshold > 0, "must be > 0 N^2"),
+            ("lambda_initial", self.lambda_initial >= 0, "must be >= 0"),
+            ("margin", self.margin >= 0, "must be >= 0"),
+            ("hover_stability_margin", self.hover_stability_margin >= 0, "must be >= 0 (0: off)"),
+            ("rollout_weight", self.rollout_weight >= 0, "must be >= 0 (0: the paper's loss)"),
+            ("rollout_batch_size", self.rollout_batch_size >= 1, "must be >= 1"),
+            ("max_minutes", self.max_minutes > 0, "must be > 0"),
+        ])
+
+
+def normalised_vdot(V, spec, x, u):
+    """(r, V_dot): the scale-free derivative used by the penalties, and V_dot itself."""
+    f = torch_dynamics(spec, x, u)
+    v, vd = V.value_and_derivative(x, f)
+    scale = (f * V.input_scale.to(x.dtype)).norm(dim=-1) * v.clamp_min(1e-12).sqrt() + 1e-6
+    return vd / scale, vd
+
+
+def penalty(r: torch.Tensor, margin: float) -> torch.Tensor:
+    return torch.relu(r + margin).mean()
+
+
+def make_nnlf(spec: LanderSpec, s: NnlfSettings) -> NeuralLyapunov:
+    return NeuralLyapunov(spec.num_states, s.layers, s.eps, default_input_scale(spec), seed=s.seed)
+
+
+def pretrain_on_expert(V: NeuralLyapunov, spec: LanderSpec, X: np.ndarray, U: np.ndarray,
+                       s: NnlfSettings, progress: bool = True) -> list:
+    """Step 1 (eq. 15): min_phi max over the expert pairs of V_dot(x, u*)."""
+    torch.manual_seed(s.seed)
+    gen = torch.Generator().manual_seed(s.seed + 1)
+    Xt, Ut = torch.as_tensor(X, dtype=torch.float32), torch.as_tensor(U, dtype=torch.float32)
+
+    def draw():
+        idx = torch.randint(len(Xt), (min(s.batch_size, len(Xt)),), generator=gen)
+        return Xt[idx], Ut[idx]
+
+    return _penalty_steps(V, spec, s, s.expert_steps, "NNLF step 1 (expert)", draw, progress)
+
+
+def pretrain_on_policy(V: NeuralLyapunov, policy: PolicyNetwork, spec: LanderSpec, s: NnlfSettings,
+                       progress: bool = True) -> list:
+    """Step 2 (eq. 17): min_phi max over X_MC of V_dot(x, clip(pi(x))), pi fixed."""
+    torch.manual_seed(s.seed)
+    rng = np.random.default_rng([s.seed, 17])
+
+    def draw():
+        x = torch.as_tensor(spec.sample_xmc(rng, s.batch_size), dtype=torch.float32)
+        with torch.no_grad():
+            return x, policy.clipped(x)
+
+    for p in policy.parameters():
+        p.requires_grad_(False)
+    try:
+        return _penalty_steps(V, spec, s, s.policy_steps, "NNLF step 2 (X_MC, policy)", draw, progress)
+    finally:
+        for p in policy.parameters():
+            p.requires_grad_(True)
+
+
+def _penalty_steps(V, spec, s: NnlfSettings, steps: int, desc: str, draw, progress: bool) -> list:
+    """Adam on V alone: ``steps`` minimisations of the V_dot penalty on batches from draw()."""
+    opt = torch.optim.Adam(V.parameters(), lr=s.learning_rate)
+    log = []
+    with progress_bar(steps, desc, progress, unit="step") as bar:
+        for step in range(steps):
+            x, u = draw()
+            r, vd = normalised_vdot(V, spec, x, u)
+            loss = penalty(r, s.margin)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            worst = float(vd.detach().max())
+            log.append({"step": step, "loss": float(loss.detach()), "max_vdot": worst})
+            bar.update(1)
+            bar.set_postfix(max_vdot=f"{worst:.2e}", refresh=False)
+    return log
+
+
+CHECKPOINT_FORMAT = "pinpoint-constrained-checkpoint-v1"
+
+
+def constrained_training(V: NeuralLyapunov, policy: PolicyNetwork, spec: LanderSpec,
+                         X: np.ndarray, U: np.ndarray, Xv: np.ndarray, Uv: np.ndarray,
+                         s: ConstrainedSettings, checkpoint: Optional[Path] = None,
+                         progress: bool = True, rollout=None) -> dict:
+    """Maximin co-training; resumable from ``checkpoint`` (written after every episode).
+
+    Args:
+        V, policy: the NNLF and the policy, trained in place.
+        X, U: expert training pairs (imitation term); Xv, Uv: validation pairs for the
+            stopping rule (when empty, the training pairs stand in, and the log says so).
+        s: ConstrainedSettings.
+        checkpoint: file written after every episode; an existing one is resumed, a
+            damaged one is moved aside to ``<name>.damaged`` and the stage restarts.
+        rollout: a controllers.refinement.RolloutObjective, required when
+            ``s.rollout_weight > 0``; its loss joins the policy's imitation term.
+
+    Returns {"episodes": [...log...], "converged": bool, "lambda": float,
+    "stopping_pairs": "validation" | "training", "checkpoint": what happened to it}.
+    Raises FloatingPointError when the validation MSE or V_dot turns NaN (diverged).
+    """
+    s.validate()
+    if s.rollout_weight > 0 and rollout is None:
+        raise InputError("constrained.rollout_weight > 0 needs the rollout objective (expert starts); "
+                         "pass rollout= or set rollout_weight to 0")
+    torch.manual_seed(s.seed)
+    opt = torch.optim.Adam([
+        {"params": list(policy.parameters()), "lr": s.policy_learning_rate},
+        {"params": list(V.parameters()), "lr": s.learning_rate},
+    ])
+    state = {"episode": 0, "lam": s.lambda_initial, "good": 0, "log": [], "converged": False}
+    checkpoint_note = "none" if checkpoint is None else "new"
+    if checkpoint is not None and Path(checkpoint).exists():
+        fresh = [{k: v.clone() for k, v in m.state_dict().items()} for m in (policy, V)]
+        fresh_opt = copy.deepcopy(opt.state_dict())
+        try:
+            ck = safe_torch_load(checkpoint)
+            if ck.get("format", CHECKPOINT_FORMAT) != CHECKPOINT_FORMAT:
+                raise InputError(f"{checkpoint} is not a constrained-training checkpoint")
+            policy.load_state_dict(ck["policy"])
+            V.load_state_dict(ck["nnlf"])
+            opt.load_state_dict(ck["optimizer"])
+            state = json.loads(ck["state"])
+            checkpoint_note = f"resumed at episode {state['episode']}"
+        except (InputError, KeyError, RuntimeError, ValueError) as err:
+            # A damaged checkpoint restarts the stage from its inputs (the failed load may
+            # have filled some weights already) and is kept aside for inspection.
+            policy.load_state_dict(fresh[0])
+            V.load_state_dict(fresh[1])
+            opt.load_state_dict(fresh_opt)
+            state = {"episode": 0, "lam": s.lambda_initial, "good": 0, "log": [], "converged": False}
+            damaged = Path(checkpoint).with_name(Path(checkpoint).name + ".damaged")
+            os.replace(checkpoint, damaged)
+            checkpoint_note = f"damaged ({str(err).splitlines()[0][:160]}); moved to {damaged.name}, stage restarted"
+    stopping_pairs = "validation"
+    if len(Xv) == 0:
+        Xv, Uv, stopping_pairs = X, U, "training"
+    Xt, Ut = torch.as_tensor(X, dtype=torch.float32), torch.as_tensor(U, dtype=torch.float32)
+    Xvt, Uvt = torch.as_tensor(Xv, dtype=torch.float32), torch.as_tensor(Uv, dtype=torch.float32)
+    xval = torch.as_tensor(spec.sample_xmc(np.random.default_rng([s.seed, 99]), s.validation_samples), dtype=torch.float32)
+    deadline = Deadline(s.max_minutes)
+    with progress_bar(s.max_episodes, "constrained training", progress, initial=state["episode"], unit="episode") as bar:
+        while state["episode"] < s.max_episodes and not state["converged"]:
+            ep = state["episode"]
+            lam = state["lam"]
+            last = _constrained_episode(V, policy, spec, s, opt, Xt, Ut, ep, lam, rollout)
+            with torch.no_grad():
+                r_val, vd_val = normalised_vdot(V, spec, xval, policy.clipped(xval))
+                max_vd = float(vd_val.max())
+                max_r = float(r_val.max())
+                frac = float((vd_val <= 0).double().mean())
+                mse_val = float(torch.mean((policy(Xvt) - Uvt) ** 2))
+            if not (math.isfinite(mse_val) and math.isfinite(max_r)):
+                raise FloatingPointError(f"constrained training diverged at episode {ep}: validation MSE {mse_val}, "
+                                         f"max r {max_r}; lower constrained.learning_rate or policy_learning_rate")
+            state["lam"] = max(0.0, lam + max_r)
+            good = max_vd < 0 and mse_val < s.mse_threshold
+            state["good"] = state["good"] + 1 if good else 0
+            state["converged"] = state["good"] >= s.stop_after
+            entry = {"episode": ep, "lambda": lam, "max_vdot_val": max_vd, "max_r_val": max_r, "fraction_val": frac,
+                     "mse_val": mse_val, "seconds": deadline.elapsed(), **last}
+            state["log"].append(entry)
+            state["episode"] = ep + 1
+            if checkpoint is not None:
+                atomic_torch_save({"format": CHECKPOINT_FORMAT, "policy": policy.state_dict(), "nnlf": V.state_dict(),
+                                   "optimizer": opt.state_dict(), "state": json.dumps(state)}, Path(checkpoint))
+            bar.update(1)
+            bar.set_postfix(lam=f"{lam:.3g}", max_vdot=f"{max_vd:.2e}", sat=f"{frac:.5f}", mse=f"{mse_val:.3f}",
+                            refresh=False)
+            if deadline.passed():
+                break
+    return {"episodes": state["log"], "converged": state["converged"], "lambda": state["lam"],
+            "stopping_pairs": stopping_pairs, "checkpoint": checkpoint_note}
+
+
+def _constrained_episode(V, policy, spec, s: ConstrainedSettings, opt, Xt, Ut, ep: int, lam: float, rollout) -> dict:
+    """One episode: fresh X_MC states, Adam steps on imitation + lam * penalty (+ the
+    rollout and hover terms). Returns the rollout terms of the last batch (or {})."""
+    rng = np.random.default_rng([s.seed, 1000 + ep])
+    gen = torch.Generator().manual_seed(s.seed * 100003 + ep)
+    xmc = torch.as_tensor(spec.sample_xmc(rng, s.samples_per_episode), dtype=torch.float32)
+    last = {}
+    for i in range(0, len(xmc), s.batch_size):
+        x = xmc[i:i + s.batch_size]
+        idx = torch.randint(len(Xt), (min(s.batch_size, len(Xt)),), generator=gen)
+        mse = policy.imitation_loss(Xt[idx], Ut[idx])
+        r, _ = normalised_vdot(V, spec, x, policy.clipped(x))
+        loss = mse + lam * penalty(r, s.margin)
+        if s.rollout_weight > 0:
+            roll, terminal, excess = rollout.sampled_loss(policy, s.rollout_batch_size, gen)
+            loss = loss + s.rollout_weight * roll
+            last = {"rollout_terminal": float(terminal.detach()), "rollout_fuel_excess": float(excess.detach())}
+        if s.hover_stability_margin > 0:
+            A = closed_loop_jacobian(policy, spec, create_graph=True)
+            loss = loss + torch.relu(torch.linalg.eigvals(A).real.max() + s.hover_stability_margin).to(loss.dtype)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return last

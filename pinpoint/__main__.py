@@ -1,0 +1,5 @@
+import sys
+
+from pinpoint.cli import main
+
+sys.exit(main())

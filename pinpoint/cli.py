@@ -1,0 +1,339 @@
+"""The ``pinpoint`` command line: it parses arguments and wires stages together.
+
+Bad input (an InputError) prints one line naming the field and the fix, and exits 2;
+nothing already written is touched. Any other exception is a bug: its traceback shows
+and the exit status is 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+from landers.errors import InputError
+
+
+def _log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def _parse_x0(text: str) -> list[float]:
+    try:
+        values = [float(v) for v in text.replace(" ", "").split(",") if v != ""]
+    except ValueError:
+        raise InputError(f"--x0 must be comma-separated numbers, got {text!r}") from None
+    if not all(math.isfinite(v) for v in values):
+        raise InputError(f"--x0 must be finite numbers (no NaN/inf), got {text!r}")
+    return values
+
+
+def _positive(name: str, value: int) -> int:
+    if value < 1:
+        raise InputError(f"{name} must be >= 1, got {value}")
+    return value
+
+
+# ----------------------------------------------------------------------------- domain commands
+def cmd_expert(args) -> int:
+    import numpy as np
+
+    from controllers.expert import ExpertSettings, FuelOptimalExpert
+    from landers.spec import get_spec
+
+    spec = get_spec(args.lander)
+    x0 = _parse_x0(args.x0)
+    if len(x0) != spec.num_states:
+        raise InputError(f"--x0 needs {spec.num_states} values for {spec.name} ({', '.join(spec.state_names)}), got {len(x0)}")
+    settings = ExpertSettings(nodes=args.nodes, smoothing=args.smoothing)
+    settings.validate("expert (--nodes, --smoothing)")
+    sol = FuelOptimalExpert(spec.name, settings).solve(np.array(x0))
+    if args.json:
+        print(json.dumps(sol.to_json()))
+    else:
+        print(
+            f"{spec.name}: success={sol.success} ({sol.reason}) cost={sol.cost:.4f} "
+            f"t_final={sol.t_final:.4f} s iterations={sol.iterations} "
+            f"solve={sol.solve_seconds:.3f} s max_defect={sol.max_defect:.2e}"
+        )
+    return 0 if sol.success else 1
+
+
+def cmd_generate(args) -> int:
+    from controllers.campaign import CampaignSettings, run_campaign
+    from controllers.expert import ExpertSettings
+    from controllers.parallel import local_executor
+
+    settings = CampaignSettings(
+        lander=args.lander, trajectories=args.trajectories, seed=args.seed,
+        expert=ExpertSettings(nodes=args.nodes, smoothing=args.smoothing),
+    )
+    _positive("--workers", args.workers)
+    info = run_campaign(Path(args.out), settings, executor=local_executor(args.workers), progress=not args.quiet)
+    if info["damaged_resolved"]:
+        _log(f"moved {len(info['damaged_resolved'])} damaged trajectory file(s) to {Path(args.out) / 'damaged'} "
+             f"and solved them again: {info['damaged_resolved']}")
+    _print_info(info, as_json=False)
+    return 0
+
+
+def _print_info(info: dict, as_json: bool) -> None:
+    if as_json:
+        print(json.dumps(info))
+        return
+    print(f"dataset: {info['lander']}, {info['completed']}/{info['requested']} trajectories solved, "
+          f"{len(info['failures'])} failed, {info['missing']} missing")
+    for name, s in info["splits"].items():
+        print(f"  {name:<10} {s['trajectories']:>7} trajectories {s['pairs']:>9} pairs")
+    if info["median_solve_seconds"] is not None:
+        known = "" if not info.get("iterations_unknown") else f" ({info['iterations_unknown']} unknown)"
+        print(f"  median solve {info['median_solve_seconds']:.3f} s, median IPOPT iterations "
+              f"{info['median_iterations'] if info['median_iterations'] is not None else float('nan'):.0f}{known}")
+    for f in info["failures"][:10]:
+        print(f"  failed #{f['trajectory_id']}: {f['reason']}")
+
+
+def cmd_dataset_info(args) -> int:
+    from controllers.campaign import dataset_info
+
+    _print_info(dataset_info(Path(args.dir)), as_json=args.json)
+    return 0
+
+
+# ----------------------------------------------------------------------------- study commands
+def _settings_for(run_dir: Path):
+    """The settings a run folder was made with (its settings.json), else the quick preset."""
+    from controllers.files import read_json
+    from pinpoint.settings import load_settings, settings_from_record
+
+    meta = read_json(run_dir / "settings.json")
+    return settings_from_record(meta) if meta else load_settings("quick")
+
+
+def _landers_of(run, lander_arg=None) -> list[str]:
+    from landers.spec import canonical_lander_name
+
+    if lander_arg:
+        return [canonical_lander_name(lander_arg)]
+    landers = run.landers()
+    if not landers:
+        raise InputError(f"{run.root} is not a Pinpoint run folder (no stages.json found); "
+                         "run 'pinpoint run' or 'pinpoint train' first")
+    return landers
+
+
+def _locked(run_dir: Path, args):
+    from controllers.files import FolderLock
+
+    return FolderLock(run_dir, "pinpoint " + " ".join(sys.argv[1:]) if sys.argv[1:] else f"pinpoint {args.command}")
+
+
+def cmd_train(args) -> int:
+    from controllers.campaign import TrajectoryDataset
+    from pinpoint import stages
+    from pinpoint.run_folder import Run
+    from pinpoint.settings import load_settings
+
+    data = Path(args.data)
+    ds = TrajectoryDataset(data)
+    run = Run(Path(args.out))
+    s = load_settings(args.preset, args.config)
+    _positive("--workers", args.workers)
+    lander = ds.spec.name
+    with _locked(run.root, args):
+        stages.record_run_metadata(run, s, [lander], sys.argv)
+        stages.register_external_data(run, lander, "data", data, _log)
+        terminal = None
+        if args.terminal_data:
+            terminal = Path(args.terminal_data)
+            stages.register_external_data(run, lander, "data.terminal", terminal, _log)
+        elif s.data.terminal_trajectories:
+            terminal = stages.stage_terminal_data(run, lander, s, args.workers, _log)
+        stages.stage_train(run, lander, s, data, _log, terminal=terminal)
+    return 0
+
+
+def _per_lander(args, stage) -> int:
+    """Runs ``stage(run, lander, settings)`` for each lander of RUN, then the report."""
+    from pinpoint.report import write_report
+    from pinpoint.run_folder import Run
+
+    run = Run(Path(args.run))
+    landers = _landers_of(run, getattr(args, "lander", None))
+    s = _settings_for(run.root)
+    with _locked(run.root, args):
+        for lander in landers:
+            stage(run, lander, s)
+        write_report(run.root)
+    return 0
+
+
+def cmd_certify(args) -> int:
+    from pinpoint import stages
+
+    return _per_lander(args, lambda run, lander, s: stages.stage_certify(
+        run, lander, s, stages.dataset_dir(run, lander), _log))
+
+
+def cmd_sos(args) -> int:
+    from pinpoint import stages
+
+    return _per_lander(args, lambda run, lander, s: stages.stage_sos(
+        run, lander, s, stages.dataset_dir(run, lander), _log))
+
+
+def cmd_simulate(args) -> int:
+    from pinpoint import stages
+
+    if args.landings is not None:
+        _positive("--landings", args.landings)
+    _positive("--workers", args.workers)
+    return _per_lander(args, lambda run, lander, s: stages.stage_simulate(
+        run, lander, s, args.workers, _log, landings=args.landings))
+
+
+def cmd_report(args) -> int:
+    from pinpoint.report import write_report
+
+    run_dir = Path(args.run)
+    if not (run_dir / "report.json").exists():
+        raise InputError(f"{run_dir} has no report.json; run 'pinpoint run' first")
+    print(write_report(run_dir))
+    return 0
+
+
+def cmd_run(args) -> int:
+    from landers.spec import canonical_lander_name
+    from pinpoint import stages
+    from pinpoint.estimate import estimate_seconds
+    from pinpoint.report import write_report
+    from pinpoint.run_folder import Run
+    from pinpoint.settings import load_settings
+
+    landers = ["point-mass", "rigid-body"] if args.lander == "both" else [canonical_lander_name(args.lander)]
+    _positive("--workers", args.workers)
+    if args.device == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise InputError("--device cuda: no CUDA device is visible to torch; use --device cpu")
+        _log("note: training runs on the CPU in this version; --device cuda is accepted but not yet used")
+    s = load_settings(args.preset, args.config)
+    run = Run(Path(args.out))
+    with _locked(run.root, args):
+        stages.record_run_metadata(run, s, landers, sys.argv)
+        for lander in landers:
+            est = estimate_seconds(s, lander, args.workers)
+            _log(f"[{lander}] estimated time from measured rates (2 cores): {sum(est.values()) / 60:.1f} min "
+                 + ", ".join(f"{k} {v / 60:.1f}" for k, v in est.items()))
+        start = time.perf_counter()
+        for lander in landers:
+            data = stages.stage_data(run, lander, s, args.workers, _log)
+            terminal = stages.stage_terminal_data(run, lander, s, args.workers, _log)
+            stages.stage_train(run, lander, s, data, _log, terminal=terminal)
+            stages.stage_certify(run, lander, s, data, _log)
+            stages.stage_simulate(run, lander, s, args.workers, _log)
+            stages.stage_sos(run, lander, s, data, _log)
+            write_report(run.root)
+        out = write_report(run.root)
+    _log(f"done in {(time.perf_counter() - start) / 60:.1f} min; report: {out}")
+    print(out)
+    return 0
+
+
+# ----------------------------------------------------------------------------- parser
+class _Parser(argparse.ArgumentParser):
+    """argparse, with usage errors on one line (exit 2) like every other bad input."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="pinpoint", description="Certified neural feedback control for pinpoint landers.")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    e = sub.add_parser("expert", help="solve one fuel-optimal landing")
+    e.add_argument("--lander", required=True, help="point-mass or rigid-body")
+    e.add_argument("--x0", required=True, help='initial state "a,b,c,d,e,f"')
+    e.add_argument("--nodes", type=int, default=100)
+    e.add_argument("--smoothing", type=float, default=0.1, help="eps in sqrt(u.u + eps) [N^2]")
+    e.add_argument("--json", action="store_true")
+    e.set_defaults(func=cmd_expert)
+
+    g = sub.add_parser("generate", help="run a resumable expert campaign")
+    g.add_argument("--lander", required=True)
+    g.add_argument("--trajectories", type=int, required=True)
+    g.add_argument("--workers", type=int, default=1)
+    g.add_argument("--out", required=True)
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--nodes", type=int, default=100)
+    g.add_argument("--smoothing", type=float, default=0.1)
+    g.add_argument("--quiet", action="store_true")
+    g.set_defaults(func=cmd_generate)
+
+    d = sub.add_parser("dataset", help="inspect a dataset folder")
+    dsub = d.add_subparsers(dest="dataset_command", required=True)
+    di = dsub.add_parser("info", help="trajectories, pairs and failures per split; names damaged files")
+    di.add_argument("dir")
+    di.add_argument("--json", action="store_true")
+    di.set_defaults(func=cmd_dataset_info)
+
+    t = sub.add_parser("train", help="imitation learning, NNLF pretraining and constrained training")
+    t.add_argument("--data", required=True, help="dataset folder made by 'pinpoint generate'")
+    t.add_argument("--out", required=True, help="run folder")
+    t.add_argument("--preset", default="quick", choices=["quick", "paper"])
+    t.add_argument("--config", help="YAML file overriding preset settings")
+    t.add_argument("--terminal-data", help="terminal-phase dataset folder (default: solve data.terminal_trajectories "
+                                           "into RUN/<lander>/data_terminal; 0 of them: none)")
+    t.add_argument("--workers", type=int, default=1, help="processes for the terminal-phase campaign")
+    t.set_defaults(func=cmd_train)
+
+    for name, func, helptext in (("certify", cmd_certify, "sampled certificates and V_dot phase plots"),
+                                 ("sos", cmd_sos, "quadratic SDP/SOS baselines (surrogate only) and the comparison")):
+        c = sub.add_parser(name, help=helptext)
+        c.add_argument("run")
+        c.add_argument("--lander")
+        c.set_defaults(func=func)
+
+    m = sub.add_parser("simulate", help="closed-loop Monte Carlo landings in Drake's Simulator")
+    m.add_argument("run")
+    m.add_argument("--landings", type=int)
+    m.add_argument("--workers", type=int, default=2)
+    m.add_argument("--lander")
+    m.set_defaults(func=cmd_simulate)
+
+    r = sub.add_parser("run", help="the whole study: data, training, certificates, Monte Carlo, SOS, report")
+    r.add_argument("--lander", required=True, help="point-mass, rigid-body or both")
+    r.add_argument("--preset", default="quick", choices=["quick", "paper"])
+    r.add_argument("--out", default="runs/quick")
+    r.add_argument("--workers", type=int, default=2)
+    r.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    r.add_argument("--config")
+    r.set_defaults(func=cmd_run)
+
+    p_ = sub.add_parser("report", help="rebuild RUN/report.md from the stored results")
+    p_.add_argument("run")
+    p_.set_defaults(func=cmd_report)
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        print("pinpoint: interrupted; rerun the same command to resume", file=sys.stderr)
+        return 130
+    except (InputError, PermissionError, NotADirectoryError, IsADirectoryError) as err:
+        # The OS errors name a path the user gave that cannot be written or read as asked.
+        msg = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        print(f"pinpoint: error: {msg}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

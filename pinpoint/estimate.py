@@ -1,0 +1,36 @@
+"""A study's time estimate, from rates measured on this machine kind (2 cores), scaled by
+the settings' sizes (printed before `pinpoint run` starts)."""
+
+from __future__ import annotations
+
+from landers.spec import get_spec
+from pinpoint.settings import StudySettings
+
+# Median seconds per expert solve at IPOPT tol 1e-8 (benchmarks/expert.py); tol 1e-5 halves them.
+SECONDS_PER_SOLVE = {"point-mass": 1.5, "rigid-body": 4.5}
+PAIR_STEPS_PER_SECOND = 40000.0  # cloning, batch 100
+SAMPLES_PER_SECOND = 100000.0  # V_dot with gradients (NNLF steps, co-training)
+ROLLOUTS_PER_SECOND = 850.0  # with gradients at 0.04 s RK4 steps
+
+
+def estimate_seconds(s: StudySettings, lander: str, workers: int) -> dict:
+    """{stage: seconds} for ``lander`` with ``workers`` processes for the campaigns."""
+    per_solve = SECONDS_PER_SOLVE[get_spec(lander).name]
+    if s.data.expert.tolerance >= 1e-5:
+        per_solve *= 0.5
+    data = (s.data.trajectories_for(lander) + s.data.terminal_trajectories) * per_solve / max(workers, 1)
+    pairs = s.data.trajectories_for(lander) * s.data.expert.nodes * 4 / 9
+    aug = (1 + len(get_spec(lander).symmetries)) if s.imitation.symmetry_augmentation else 1
+    bc = s.imitation.max_epochs * pairs * aug / PAIR_STEPS_PER_SECOND
+    nnlf = (s.nnlf.expert_steps + s.nnlf.policy_steps) * s.nnlf.batch_size / SAMPLES_PER_SECOND
+    con = s.constrained.max_episodes * s.constrained.samples_per_episode * 2 / SAMPLES_PER_SECOND
+    rollouts_per_second = ROLLOUTS_PER_SECOND * s.refinement.time_step / 0.04
+    refine = s.refinement.steps * s.refinement.batch_size / rollouts_per_second
+    if s.constrained.rollout_weight > 0:
+        steps = s.constrained.max_episodes * -(-s.constrained.samples_per_episode // s.constrained.batch_size)
+        con += steps * s.constrained.rollout_batch_size / rollouts_per_second
+    cert = s.certificates.xmc_test_samples / 400000.0 + 20
+    mc = s.monte_carlo.landings * 0.02 + min(s.monte_carlo.expert_fuel_landings, s.monte_carlo.landings) * per_solve / max(workers, 1)
+    return {"data": data, "train.imitation": min(bc, 60 * s.imitation.max_minutes),
+            "train.refinement": min(refine, 60 * s.refinement.max_minutes), "train.nnlf": nnlf,
+            "train.constrained": min(con, 60 * s.constrained.max_minutes), "certify": cert, "simulate": mc, "sos": 30}

@@ -1,0 +1,88 @@
+"""A run folder: RUN/report.json (all landers), RUN/settings.json, RUN/<lander>/...
+
+Each stage records in RUN/<lander>/stages.json a key (a hash of its settings and of the
+keys of the stages it depends on). A rerun skips a stage whose key and outputs are
+unchanged, so changing a late stage's settings redoes only that stage and the ones
+after it; an interrupted stage resumes from its own checkpoints where it has them
+(the campaign per trajectory, constrained training per episode, verification per
+batch of boxes).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from pathlib import Path
+from typing import Callable, Optional
+
+from controllers.files import read_json, write_json_atomic
+from landers.spec import canonical_lander_name
+
+
+def settings_hash(obj) -> str:
+    """A short, stable hash of JSON-able settings (the stage keys)."""
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+class Run:
+    """A run folder: RUN/report.json (all landers) and RUN/<lander>/ per lander."""
+
+    def __init__(self, root: Path):
+        self.root = Path(root)
+
+    def lander_dir(self, lander: str) -> Path:
+        return self.root / canonical_lander_name(lander)
+
+    @property
+    def report_path(self) -> Path:
+        return self.root / "report.json"
+
+    def report(self) -> dict:
+        return read_json(self.report_path, {})
+
+    def update_report(self, lander: str, section: str, value) -> None:
+        """Sets (or, for dicts, merges into) report.json's ``lander.section``."""
+        rep = self.report()
+        entry = rep.setdefault(canonical_lander_name(lander), {})
+        if isinstance(value, dict) and isinstance(entry.get(section), dict):
+            entry[section].update(value)
+        else:
+            entry[section] = value
+        write_json_atomic(self.report_path, rep)
+
+    def landers(self) -> list[str]:
+        """The landers with a stages.json in this folder."""
+        if not self.root.exists():
+            return []
+        return [d.name for d in sorted(self.root.iterdir()) if d.is_dir() and (d / "stages.json").exists()]
+
+    def stages(self, lander: str) -> dict:
+        return read_json(self.lander_dir(lander) / "stages.json", {})
+
+    def key(self, lander: str, name: str) -> Optional[str]:
+        """The cache key of a finished stage, or None."""
+        return self.stages(lander).get(name, {}).get("key")
+
+    def stage(self, lander: str, name: str, key_material, outputs: list[str], fn: Callable[[], dict],
+              log: Callable[[str], None] = print) -> dict:
+        """Runs ``fn`` unless a record with the same key exists and every file in
+        ``outputs`` (relative to RUN/<lander>) is there; returns the stage's record."""
+        d = self.lander_dir(lander)
+        d.mkdir(parents=True, exist_ok=True)
+        key = settings_hash(key_material)
+        done = self.stages(lander).get(name)
+        if done and done.get("key") == key and all((d / o).exists() for o in outputs):
+            log(f"[{lander}] {name}: cached ({done.get('seconds', 0):.1f} s when run)")
+            return done
+        log(f"[{lander}] {name}: running")
+        start = time.perf_counter()
+        info = fn() or {}
+        record = {"key": key, "seconds": time.perf_counter() - start, "finished": time.time(), **info}
+        st = self.stages(lander)
+        st[name] = record
+        write_json_atomic(d / "stages.json", st)
+        rep = self.report()
+        rep.setdefault(canonical_lander_name(lander), {}).setdefault("timings", {})[name] = record["seconds"]
+        write_json_atomic(self.report_path, rep)
+        return record

@@ -1,0 +1,230 @@
+"""Typed study settings, the presets (quick, paper) and their one override path.
+
+A study's settings are dataclasses from the domain packages gathered in
+:class:`StudySettings`. Every override, from a ``--config`` YAML file or from a run
+folder's ``settings.json``, goes through :func:`apply_overrides`, which checks each
+key and type by name; then :meth:`StudySettings.validate` checks every value.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from pathlib import Path
+
+from certification.certificates import CertificateSettings
+from certification.monte_carlo import MonteCarloSettings
+from certification.nnlf_training import ConstrainedSettings, NnlfSettings
+from certification.sos import SosSettings
+from controllers.cloning import ImitationSettings
+from controllers.expert import ExpertSettings
+from controllers.refinement import RefinementSettings
+from landers.errors import InputError, raise_first_bad
+from landers.spec import canonical_lander_name
+
+PRESETS = ("quick", "paper")
+
+
+@dataclasses.dataclass
+class DataSettings:
+    """The expert campaigns of a study (YAML section ``data``)."""
+
+    trajectories: int = 90
+    """Expert trajectories (paper: 90,000)."""
+    trajectories_by_lander: dict = dataclasses.field(default_factory=dict)
+    """Per-lander overrides of ``trajectories``, e.g. {"rigid-body": 360}: the rigid
+    body has one symmetry image where the point mass has seven, and needs the data. A
+    config that sets ``trajectories`` without this field clears the preset's overrides."""
+    seed: int = 0
+    expert: ExpertSettings = dataclasses.field(default_factory=ExpertSettings)
+    terminal_trajectories: int = 0
+    """Extra expert trajectories from near the target (beyond the paper): initial positions
+    from the box scaled by terminal_position_scale, split 4 : 1 into train and validation
+    only (the test split stays the paper's box). They teach the policy the last metres,
+    where a clone of box-only data creeps in slowly and burns hover fuel."""
+    terminal_position_scale: float = 0.1
+    """Position scale of the terminal campaign's box [-]."""
+
+    def trajectories_for(self, lander: str) -> int:
+        """The box campaign's size for ``lander`` (the override, else ``trajectories``)."""
+        by = {canonical_lander_name(k): v for k, v in self.trajectories_by_lander.items()}
+        return int(by.get(canonical_lander_name(lander), self.trajectories))
+
+    def validate(self) -> None:
+        raise_first_bad("data", self, [
+            ("trajectories", self.trajectories >= 3, "must be >= 3 (train, validation and test need one each)"),
+            ("trajectories_by_lander", isinstance(self.trajectories_by_lander, dict),
+             "must be a mapping from lander name to a count, e.g. {rigid-body: 360}"),
+            ("terminal_trajectories", self.terminal_trajectories >= 0, "must be >= 0 (0: none)"),
+            ("terminal_position_scale", 0 < self.terminal_position_scale <= 1, "must be in (0, 1]"),
+        ])
+        for lander, count in self.trajectories_by_lander.items():
+            try:
+                canonical_lander_name(lander)
+            except InputError as err:
+                raise InputError(f"setting data.trajectories_by_lander: {err}") from None
+            if isinstance(count, bool) or not isinstance(count, int) or count < 3:
+                raise InputError(f"setting data.trajectories_by_lander.{lander} must be an integer >= 3, got {count!r}")
+        self.expert.validate("data.expert")
+
+
+@dataclasses.dataclass
+class StudySettings:
+    """Everything a study needs; recorded in RUN/settings.json."""
+
+    preset: str = "quick"
+    data: DataSettings = dataclasses.field(default_factory=DataSettings)
+    imitation: ImitationSettings = dataclasses.field(default_factory=ImitationSettings)
+    refinement: RefinementSettings = dataclasses.field(default_factory=RefinementSettings)
+    nnlf: NnlfSettings = dataclasses.field(default_factory=NnlfSettings)
+    constrained: ConstrainedSettings = dataclasses.field(default_factory=ConstrainedSettings)
+    certificates: CertificateSettings = dataclasses.field(default_factory=CertificateSettings)
+    monte_carlo: MonteCarloSettings = dataclasses.field(default_factory=MonteCarloSettings)
+    sos: SosSettings = dataclasses.field(default_factory=SosSettings)
+
+    def validate(self) -> None:
+        """Raises InputError naming the first bad setting (section.field)."""
+        if self.preset not in PRESETS:
+            raise InputError(f"setting preset must be one of {', '.join(PRESETS)}, got {self.preset!r}")
+        for f in dataclasses.fields(self):
+            section = getattr(self, f.name)
+            if dataclasses.is_dataclass(section):
+                section.validate()
+
+
+def preset(name: str) -> StudySettings:
+    """'quick': the embedded default (minutes on 2 cores); 'paper': the paper's sizes.
+
+    The README explains each quick-preset choice with what it measured."""
+    if name == "quick":
+        s = StudySettings(preset="quick")
+        s.data.trajectories = 180
+        s.data.trajectories_by_lander = {"rigid-body": 360}  # one symmetry image, not seven
+        s.data.terminal_trajectories = 60
+        s.data.expert.tolerance = 1e-5  # every solution is still validated as at 1e-8
+        # Epoch and episode counts, not the wall clock, end the quick stages (the minute
+        # caps are only a safety net), so a quick run gives the same numbers on a busy machine.
+        s.imitation.max_epochs = 250
+        s.imitation.batch_size = 100
+        s.imitation.max_minutes = 30.0
+        s.nnlf.expert_steps = 800
+        s.nnlf.policy_steps = 300
+        s.nnlf.batch_size = 4000
+        s.constrained.max_episodes = 200
+        s.constrained.samples_per_episode = 20000
+        s.constrained.batch_size = 4000
+        s.constrained.validation_samples = 20000
+        s.constrained.max_minutes = 30.0
+        s.refinement.steps = 600
+        s.constrained.rollout_weight = 0.5
+        s.certificates.xmc_test_samples = 100000
+        s.monte_carlo.landings = 200
+        s.monte_carlo.expert_fuel_landings = 60
+        return s
+    if name == "paper":
+        s = StudySettings(preset="paper")
+        s.data.trajectories = 90000
+        s.imitation.max_epochs = 10000
+        s.imitation.max_minutes = 24 * 60
+        s.nnlf.expert_steps = 20000
+        s.nnlf.policy_steps = 20000
+        s.constrained.max_episodes = 1000
+        s.constrained.max_minutes = 7 * 24 * 60
+        s.certificates.xmc_test_samples = 10_000_000
+        s.certificates.p_satisfy = 0.99999
+        s.monte_carlo.landings = 1000
+        return s
+    raise InputError(f"unknown preset {name!r}: choose one of {', '.join(PRESETS)}")
+
+
+def _coerce(value, hint, current, path: str):
+    """``value`` as the field's type, or InputError naming ``path``."""
+    origin = typing.get_origin(hint)
+    try:
+        if hint is bool:
+            if not isinstance(value, bool):
+                raise TypeError
+            return value
+        if hint is int:
+            if isinstance(value, bool) or float(value) != int(value):
+                raise TypeError
+            return int(value)
+        if hint is float:
+            if isinstance(value, bool):
+                raise TypeError
+            return float(value)
+        if hint is str:
+            if not isinstance(value, str):
+                raise TypeError
+            return value
+        if hint is tuple or origin is tuple or isinstance(current, tuple):
+            if isinstance(value, (str, bytes, dict)):
+                raise TypeError
+            return tuple(value)
+        if hint is dict or origin is dict or isinstance(current, dict):
+            if not isinstance(value, dict):
+                raise TypeError
+            return dict(value)
+    except (TypeError, ValueError):
+        name = getattr(hint, "__name__", None) or type(current).__name__
+        raise InputError(f"config: setting {path!r} must be {name}, got {value!r}") from None
+    return value
+
+
+def apply_overrides(obj, data: dict, where: str = ""):
+    """Writes a nested dict onto a settings dataclass, rejecting unknown fields and
+    values of the wrong type by name. The one path for YAML files and settings.json."""
+    if not isinstance(data, dict):
+        raise InputError(f"config {where or 'root'}: expected a mapping, got {type(data).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(obj)}
+    hints = typing.get_type_hints(type(obj))
+    for key, value in data.items():
+        path = f"{where}.{key}" if where else key
+        if key not in fields:
+            raise InputError(f"config: unknown setting {path!r}; known: {', '.join(sorted(fields))}")
+        current = getattr(obj, key)
+        if dataclasses.is_dataclass(current):
+            apply_overrides(current, value, path)
+            continue
+        setattr(obj, key, _coerce(value, hints.get(key), current, path))
+    return obj
+
+
+def load_settings(preset_name: str, config: str | None = None) -> StudySettings:
+    """The preset, with the YAML file ``config`` (if any) applied, validated."""
+    settings = preset(preset_name)
+    if config:
+        import yaml
+
+        path = Path(config)
+        if not path.exists():
+            raise InputError(f"--config {config}: no such file")
+        try:
+            data = yaml.safe_load(path.read_text()) or {}
+        except yaml.YAMLError as err:
+            raise InputError(f"--config {config}: not valid YAML ({str(err).splitlines()[0]})") from None
+        if not isinstance(data, dict):
+            raise InputError(f"--config {config}: expected a mapping of sections, got {type(data).__name__}")
+        data.pop("preset", None)
+        section = data.get("data") if isinstance(data.get("data"), dict) else {}
+        if "trajectories" in section and "trajectories_by_lander" not in section:
+            # "trajectories: N" in a config means N for every lander.
+            settings.data.trajectories_by_lander = {}
+        apply_overrides(settings, data)
+    settings.validate()
+    return settings
+
+
+def settings_from_record(record: dict) -> StudySettings:
+    """The StudySettings stored in a run folder's settings.json ({"settings": ...})."""
+    data = dict(record.get("settings", {}))
+    if "closed_loop" in data and "refinement" not in data:  # runs written before the rename
+        data["refinement"] = data.pop("closed_loop")
+    settings = preset(data.pop("preset", "quick"))
+    apply_overrides(settings, data)
+    settings.validate()
+    return settings
+
+
+def to_dict(settings) -> dict:
+    return dataclasses.asdict(settings)

@@ -1,0 +1,437 @@
+"""The study's pipeline stages, cached and resumable (see :mod:`pinpoint.run_folder`).
+
+Each stage is a module-level function whose inputs are its arguments: the run folder,
+the lander, the settings and what earlier stages produced. It writes its files into
+RUN/<lander>/ and its numbers into RUN/report.json. No mathematics lives here; the
+stages call the domain packages.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from pathlib import Path
+from typing import Callable, Optional
+
+import numpy as np
+
+from certification.certificates import adversarial_search, sampled_certificate, xmc_support_box
+from certification.lyapunov import (NeuralLyapunov, QuadraticLyapunov, batched_vdot, closed_loop_jacobian,
+                                    local_growth_rate)
+from certification.nnlf_training import constrained_training, make_nnlf, pretrain_on_expert, pretrain_on_policy
+from controllers.campaign import CampaignSettings, TrajectoryDataset, run_campaign
+from controllers.cloning import policy_mse, train_policy
+from controllers.files import read_json, software_versions, write_json_atomic
+from controllers.parallel import local_executor
+from controllers.policy import PolicyNetwork
+from controllers.refinement import ExpertStarts, RolloutObjective, refine_policy
+from landers.errors import InputError
+from landers.spec import canonical_lander_name
+from pinpoint import figures
+from pinpoint.run_folder import Run, settings_hash
+from pinpoint.settings import StudySettings, to_dict
+
+Log = Callable[[str], None]
+
+
+def record_run_metadata(run: Run, s: StudySettings, landers: list[str], argv: list[str]) -> None:
+    """RUN/settings.json: the full settings, the landers, the command line, the versions."""
+    run.root.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(run.root / "settings.json", {"settings": to_dict(s), "landers": landers, "command": argv,
+                                                   "software": software_versions()})
+
+
+# ----------------------------------------------------------------------------- data
+def stage_data(run: Run, lander: str, s: StudySettings, workers: int, log: Log = print) -> Path:
+    """The expert campaign into RUN/<lander>/data; returns the dataset folder."""
+    data = run.lander_dir(lander) / "data"
+    campaign = CampaignSettings(lander=lander, trajectories=s.data.trajectories_for(lander), seed=s.data.seed,
+                                expert=s.data.expert)
+    _campaign_stage(run, lander, "data", "dataset", campaign, data, workers, log)
+    return data
+
+
+def stage_terminal_data(run: Run, lander: str, s: StudySettings, workers: int, log: Log = print) -> Optional[Path]:
+    """The terminal-phase expert campaign into RUN/<lander>/data_terminal (None when
+    data.terminal_trajectories is 0): initial positions from the box scaled by
+    data.terminal_position_scale, split 4 : 1 : 0 (train, validation; never test)."""
+    if s.data.terminal_trajectories == 0:
+        return None
+    data = run.lander_dir(lander) / "data_terminal"
+    campaign = CampaignSettings(lander=lander, trajectories=s.data.terminal_trajectories, seed=s.data.seed + 1,
+                                split=(4, 1, 0), expert=s.data.expert,
+                                position_scale=s.data.terminal_position_scale)
+    _campaign_stage(run, lander, "data.terminal", "dataset_terminal", campaign, data, workers, log)
+    return data
+
+
+def register_external_data(run: Run, lander: str, stage: str, data: Path, log: Log = print) -> None:
+    """Records a dataset made elsewhere ('pinpoint train --data DIR') as a stage of RUN."""
+    data = Path(data).resolve()
+    run.stage(lander, stage, {"external": str(data)}, [], lambda: {"data_dir": str(data)}, log)
+
+
+def dataset_dir(run: Run, lander: str, stage: str = "data") -> Path:
+    """The dataset folder a finished data stage used."""
+    rec = run.stages(lander).get(stage)
+    d = Path(rec["data_dir"]) if rec and rec.get("data_dir") else run.lander_dir(lander) / "data"
+    if not (d / "manifest.json").exists():
+        raise InputError(f"no dataset for {lander} in {run.root}; run 'pinpoint train --data DIR --out {run.root}' first")
+    return d
+
+
+def _campaign_stage(run: Run, lander: str, stage: str, section: str, campaign: CampaignSettings, data: Path,
+                    workers: int, log: Log) -> None:
+    """One cached expert campaign into ``data``, summarised in report section ``section``."""
+
+    def fn():
+        info = run_campaign(data, campaign, executor=local_executor(workers))
+        return {"data_dir": str(data), "dataset": {k: info[k] for k in ("splits", "median_solve_seconds",
+                                                                          "median_iterations", "iterations_unknown",
+                                                                          "completed")},
+                "failures": len(info["failures"]), "damaged_resolved": info["damaged_resolved"]}
+
+    rec = run.stage(lander, stage, {"campaign": campaign.identity(), "data": str(data)}, [], fn, log)
+    run.update_report(lander, section, {**rec.get("dataset", {}), "failures": rec.get("failures", 0)})
+
+
+# ----------------------------------------------------------------------------- training
+@dataclasses.dataclass
+class TrainingPairs:
+    """The pairs the training stages use, read once: train and validation with the
+    terminal campaign's pairs and the symmetry images (when enabled), test as solved."""
+
+    spec: object
+    dataset: TrajectoryDataset
+    terminal: Optional[TrajectoryDataset]
+    X: np.ndarray
+    U: np.ndarray
+    Xv: np.ndarray
+    Uv: np.ndarray
+    Xt: np.ndarray
+    Ut: np.ndarray
+    test_ids: np.ndarray
+    symmetry_images: bool
+    data_key: str
+    terminal_key: Optional[str]
+
+    @functools.cached_property
+    def _starts(self) -> dict:
+        return {}
+
+    def starts(self, split: str) -> Optional[ExpertStarts]:
+        """Refinement starts on the successful trajectories of ``split`` (terminal campaign
+        included), or None when there are none; read on first use."""
+        if split not in self._starts:
+            recs = [self.dataset.trajectory(i) for i in self.dataset.splits[split]]
+            if self.terminal is not None:
+                recs += [self.terminal.trajectory(i) for i in self.terminal.splits[split]]
+            ok = any(r is not None and r["success"] for r in recs)
+            self._starts[split] = ExpertStarts(self.spec, recs, self.symmetry_images) if ok else None
+        return self._starts[split]
+
+
+def load_training_pairs(run: Run, lander: str, s: StudySettings, data: Path, terminal: Optional[Path],
+                        log: Log = print) -> TrainingPairs:
+    """Reads the dataset (and the terminal campaign) of ``lander`` into TrainingPairs."""
+    ds = TrajectoryDataset(data)
+    if ds.spec.name != canonical_lander_name(lander):
+        raise InputError(f"dataset {data} is for {ds.spec.name}, not {lander}")
+    spec = ds.spec
+    (X, U, _), (Xv, Uv, _), (Xt, Ut, test_ids) = (ds.pairs(k) for k in ("train", "validation", "test"))
+    if len(X) == 0:
+        raise InputError(f"dataset {data} has no solved training trajectories; generate more")
+    tds, terminal_key = None, None
+    if terminal is not None:
+        tds = TrajectoryDataset(terminal)
+        if tds.spec.name != spec.name:
+            raise InputError(f"terminal dataset {terminal} is for {tds.spec.name}, not {spec.name}")
+        (tX, tU, _), (tXv, tUv, _) = tds.pairs("train"), tds.pairs("validation")
+        X, U = np.concatenate([X, tX]), np.concatenate([U, tU])
+        Xv, Uv = np.concatenate([Xv, tXv]), np.concatenate([Uv, tUv])
+        terminal_key = run.key(lander, "data.terminal") or str(terminal)
+        log(f"{spec.name}: + terminal-phase pairs: {len(tX)} train, {len(tXv)} validation")
+    if s.imitation.symmetry_augmentation:
+        X, U = spec.symmetry_images(X, U)
+        Xv, Uv = spec.symmetry_images(Xv, Uv)
+        log(f"{spec.name}: symmetry augmentation x{1 + len(spec.symmetries)}: {len(X)} train, {len(Xv)} validation pairs")
+    data_key = run.key(lander, "data") or settings_hash(sorted(p.name for p in (data / "trajectories").glob("*.npz")))
+    return TrainingPairs(spec, ds, tds, X, U, Xv, Uv, Xt, Ut, test_ids, s.imitation.symmetry_augmentation,
+                         data_key, terminal_key)
+
+
+def stage_imitation(run: Run, lander: str, s: StudySettings, pairs: TrainingPairs, log: Log = print) -> dict:
+    """Behavioral cloning -> policy_pretrained.pt, bc_log.json."""
+    d = run.lander_dir(lander)
+
+    def fn():
+        res = train_policy(pairs.spec.name, pairs.X, pairs.U, pairs.Xv, pairs.Uv, s.imitation)
+        res.policy.save(d / "policy_pretrained.pt", {"best_epoch": res.best_epoch})
+        write_json_atomic(d / "bc_log.json", {"train_loss": res.train_loss, "validation_loss": res.validation_loss,
+                                              "best_epoch": res.best_epoch, "seconds": res.seconds})
+        return {"best_epoch": res.best_epoch}
+
+    key = {"data": pairs.data_key, "imitation": dataclasses.asdict(s.imitation)}
+    if pairs.terminal_key is not None:  # absent when unused, so earlier runs stay cached
+        key["terminal"] = pairs.terminal_key
+    return run.stage(lander, "train.imitation", key, ["policy_pretrained.pt"], fn, log)
+
+
+def stage_refinement(run: Run, lander: str, s: StudySettings, pairs: TrainingPairs, upstream: dict,
+                     log: Log = print) -> dict:
+    """Closed-loop rollout refinement of the clone -> policy_refined.pt, refine_log.json."""
+    d = run.lander_dir(lander)
+
+    def fn():
+        res = refine_policy(PolicyNetwork.load(d / "policy_pretrained.pt"), pairs.starts("train"),
+                            pairs.starts("validation"), pairs.X, pairs.U, s.refinement)
+        res.policy.save(d / "policy_refined.pt", {"best_step": res.best_step})
+        write_json_atomic(d / "refine_log.json", {"log": res.log, "best_step": res.best_step, "seconds": res.seconds})
+        return {"best_step": res.best_step}
+
+    key = {"bc": upstream["key"], "refinement": dataclasses.asdict(s.refinement)}
+    return run.stage(lander, "train.refinement", key, ["policy_refined.pt"], fn, log)
+
+
+def stage_nnlf(run: Run, lander: str, s: StudySettings, pairs: TrainingPairs, policy_file: str, upstream: dict,
+               log: Log = print) -> dict:
+    """NNLF steps 1 (expert pairs) and 2 (X_MC under the policy) -> nnlf_step1.pt, nnlf_step2.pt."""
+    d = run.lander_dir(lander)
+
+    def fn():
+        V = make_nnlf(pairs.spec, s.nnlf)
+        log1 = pretrain_on_expert(V, pairs.spec, pairs.X, pairs.U, s.nnlf)
+        V.save(d / "nnlf_step1.pt")
+        log2 = pretrain_on_policy(V, PolicyNetwork.load(d / policy_file), pairs.spec, s.nnlf)
+        V.save(d / "nnlf_step2.pt")
+        write_json_atomic(d / "nnlf_log.json", {"step1": log1, "step2": log2})
+        return {}
+
+    key = {"bc": upstream["key"], "nnlf": dataclasses.asdict(s.nnlf)}
+    return run.stage(lander, "train.nnlf", key, ["nnlf_step1.pt", "nnlf_step2.pt"], fn, log)
+
+
+def stage_constrained(run: Run, lander: str, s: StudySettings, pairs: TrainingPairs, policy_file: str,
+                      upstream: dict, log: Log = print) -> dict:
+    """The maximin co-training -> policy.pt, nnlf.pt, constrained_log.json (resumable)."""
+    d = run.lander_dir(lander)
+    key = {"nnlf": upstream["key"], "constrained": dataclasses.asdict(s.constrained)}
+    if s.constrained.rollout_weight > 0:  # absent when unused, so earlier runs stay cached
+        key["refinement"] = dataclasses.asdict(s.refinement)
+    # The checkpoint's name carries the settings hash, so an interrupted run resumes only
+    # into the same problem; checkpoints of other settings are left alone until done.
+    checkpoint = d / f"constrained_checkpoint_{settings_hash(key)}.pt"
+
+    def fn():
+        policy = PolicyNetwork.load(d / policy_file)
+        V = NeuralLyapunov.load(d / "nnlf_step2.pt")
+        objective = (RolloutObjective(pairs.spec, pairs.starts("train"), s.refinement)
+                     if s.constrained.rollout_weight > 0 else None)
+        out = constrained_training(V, policy, pairs.spec, pairs.X, pairs.U, pairs.Xv, pairs.Uv, s.constrained,
+                                   checkpoint=checkpoint, rollout=objective)
+        policy.save(d / "policy.pt", {"converged": out["converged"]})
+        V.save(d / "nnlf.pt")
+        write_json_atomic(d / "constrained_log.json", out)
+        return {"converged": out["converged"], "episodes": len(out["episodes"]), "checkpoint": out["checkpoint"]}
+
+    rec = run.stage(lander, "train.constrained", key, ["policy.pt", "nnlf.pt"], fn, log)
+    for old in d.glob("constrained_checkpoint_*.pt"):
+        old.unlink()
+    return rec
+
+
+def stage_train(run: Run, lander: str, s: StudySettings, data: Path, log: Log = print,
+                terminal: Optional[Path] = None) -> dict:
+    """Cloning, the refinement (when refinement.steps > 0), NNLF steps 1 and 2, and the
+    constrained co-training; then the report's policy section and the training figure.
+
+    ``terminal``: a terminal-phase dataset whose train and validation pairs join those
+    of ``data``; the test split is always ``data``'s."""
+    d = run.lander_dir(lander)
+    pairs = load_training_pairs(run, lander, s, data, terminal, log)
+    bc = stage_imitation(run, lander, s, pairs, log)
+    refine = s.refinement.steps > 0
+    policy_file, upstream = "policy_pretrained.pt", bc
+    if refine:
+        upstream = stage_refinement(run, lander, s, pairs, bc, log)
+        policy_file = "policy_refined.pt"
+    nnlf = stage_nnlf(run, lander, s, pairs, policy_file, upstream, log)
+    con = stage_constrained(run, lander, s, pairs, policy_file, nnlf, log)
+    post = PolicyNetwork.load(d / "policy.pt")
+    run.update_report(lander, "policy", {
+        "open_loop_test_mse": policy_mse(post, pairs.Xt, pairs.Ut),
+        "open_loop_test_mse_pretrained": policy_mse(PolicyNetwork.load(d / "policy_pretrained.pt"), pairs.Xt, pairs.Ut),
+        "open_loop_test_mse_refined": policy_mse(PolicyNetwork.load(d / policy_file), pairs.Xt, pairs.Ut) if refine else None,
+        "refinement_steps": int(s.refinement.steps),
+        "constrained_rollout_weight": float(s.constrained.rollout_weight),
+        "equilibrium_error": post.equilibrium_error(),
+        "pin_equilibrium": post.pin_equilibrium,
+        "test_pairs": int(len(pairs.Xt)),
+        "constrained_converged": bool(con.get("converged", False)),
+        "constrained_episodes": int(con.get("episodes", 0)),
+        "constrained_checkpoint": con.get("checkpoint"),
+    })
+    figures.training_figure(d, refined=refine)
+    return con
+
+
+# ----------------------------------------------------------------------------- certificates
+def stage_certify(run: Run, lander: str, s: StudySettings, data: Path, log: Log = print) -> None:
+    """Sampled certificates: the quadratic and the NNLF (step 1) on expert test pairs (unit:
+    the trajectory), the final NNLF on an independent X_MC test sample (unit: the state)
+    with an adversarial search, the phase plots, and Lyapunov's indirect method at the target."""
+    d = run.lander_dir(lander)
+    ds = TrajectoryDataset(data)
+    spec = ds.spec
+    Xt, Ut, test_ids = ds.pairs("test")
+    status = ds.split_status("test")
+    cs = s.certificates
+
+    def fn():
+        figs = d / "figures"
+        excluded = (f"; {status['failed']} of {status['requested']} test trajectories have no expert solution "
+                    "and are left out" if status["failed"] else "")
+        certs = {}
+        q = QuadraticLyapunov(num_states=spec.num_states)
+        vq = batched_vdot(q, spec, Xt, Ut)
+        certs["quadratic_expert_test"] = sampled_certificate(
+            vq, "expert test states and controls (all nodes of the test trajectories), V = x^T x / 2" + excluded,
+            cs.p_satisfy, trajectory_ids=test_ids)
+        figures.phase_plot(figs / "vdot_quadratic_expert_test.png", spec, Xt, vq, "V = ½xᵀx on expert test pairs")
+        V1 = NeuralLyapunov.load(d / "nnlf_step1.pt")
+        v1 = batched_vdot(V1, spec, Xt, Ut)
+        certs["nnlf_expert_test"] = sampled_certificate(
+            v1, "expert test states and controls, NNLF after step 1" + excluded, cs.p_satisfy, trajectory_ids=test_ids)
+        figures.phase_plot(figs / "vdot_nnlf_expert_test.png", spec, Xt, v1, "NNLF (step 1) on expert test pairs")
+        for c in (certs["quadratic_expert_test"], certs["nnlf_expert_test"]):
+            c["test_trajectories"] = status
+        V = NeuralLyapunov.load(d / "nnlf.pt")
+        policy = PolicyNetwork.load(d / "policy.pt")
+        xmc = spec.sample_xmc(np.random.default_rng([cs.seed, 1]), cs.xmc_test_samples)
+        vm = batched_vdot(V, spec, xmc, policy=policy)
+        lo, hi = xmc_support_box(spec)
+        adv = adversarial_search(V, policy, spec, xmc, lo, hi, steps=cs.adversarial_steps)
+        certs["nnlf_mc_test"] = sampled_certificate(
+            vm, spec.xmc_description() + ", independent test sample, u = clip(pi(x))", cs.p_satisfy,
+            adversarial_worst=adv["worst_vdot"])
+        certs["nnlf_mc_test"]["adversarial"] = adv
+        figures.phase_plot(figs / "vdot_nnlf_mc_test.png", spec, xmc, vm, "NNLF, X_MC test under π_θ")
+        vqm = batched_vdot(q, spec, xmc, policy=policy)
+        certs["quadratic_mc_test"] = sampled_certificate(
+            vqm, spec.xmc_description() + ", V = x^T x / 2, u = clip(pi(x))", cs.p_satisfy)
+        write_json_atomic(d / "certificates.json", certs)
+        figures.open_loop_figure(figs / "open_loop_policy_test.png", ds, policy)
+        return {}
+
+    key = {"train": run.key(lander, "train.constrained"), "cert": dataclasses.asdict(cs)}
+    run.stage(lander, "certify", key, ["certificates.json"], fn, log)
+    run.update_report(lander, "certificates", read_json(d / "certificates.json"))
+    run.update_report(lander, "local_linearisation", local_linearisation(d))
+
+
+def local_linearisation(d: Path) -> dict:
+    """Lyapunov's indirect method at the target for the final NNLF and policy: the closed
+    loop's eigenvalues and gamma, the least rate with V_dot <= gamma V along the
+    linearisation (gamma < 0: V_dot < 0 on a neighbourhood of the target, for sure)."""
+    V = NeuralLyapunov.load(d / "nnlf.pt")
+    policy = PolicyNetwork.load(d / "policy.pt")
+    spec = policy.spec
+    A = closed_loop_jacobian(policy, spec).numpy()
+    gamma = float(local_growth_rate(V, policy, spec).detach())
+    eig = np.linalg.eigvals(A)
+    slow = float(eig.real.max())
+    return {"closed_loop_eigenvalues_real": sorted(float(e) for e in eig.real), "slowest_mode": slow,
+            "nnlf_growth_rate": gamma, "best_possible_growth_rate": 2 * slow,
+            "nnlf_locally_decreasing": bool(gamma < 0)}
+
+
+# ----------------------------------------------------------------------------- Monte Carlo
+def _require_policy(d: Path) -> None:
+    if not (d / "policy.pt").exists():
+        raise InputError(f"{d} has no trained policy; run 'pinpoint train' (or 'pinpoint run') first")
+
+
+def stage_simulate(run: Run, lander: str, s: StudySettings, workers: int, log: Log = print,
+                   landings: Optional[int] = None) -> None:
+    """Closed-loop landings in Drake's Simulator -> monte_carlo.json and its figures."""
+    from certification.monte_carlo import run_monte_carlo
+
+    d = run.lander_dir(lander)
+    mc = dataclasses.replace(s.monte_carlo, landings=landings or s.monte_carlo.landings)
+    _require_policy(d)
+
+    def fn():
+        res = run_monte_carlo(d / "policy.pt", d / "nnlf.pt", mc, workers=workers, expert_settings=s.data.expert,
+                              cache_dir=d)
+        write_json_atomic(d / "monte_carlo.json", {"summary": res.summary, "certificate": res.certificate,
+                                                   "rows": res.rows})
+        spec = PolicyNetwork.load(d / "policy.pt").spec
+        figures.monte_carlo_figure(d / "figures" / "monte_carlo_histories.png", spec, res.rows, res.histories)
+        figures.phase_plot(d / "figures" / "vdot_nnlf_closed_loop.png", spec, res.states, res.vdot,
+                           "NNLF on simulated closed-loop states")
+        return {}
+
+    key = {"train": run.key(lander, "train.constrained"), "mc": dataclasses.asdict(mc), "expert": dataclasses.asdict(s.data.expert)}
+    run.stage(lander, "simulate", key, ["monte_carlo.json"], fn, log)
+    out = read_json(d / "monte_carlo.json")
+    run.update_report(lander, "monte_carlo", out["summary"])
+    run.update_report(lander, "certificates", {"nnlf_closed_loop": out["certificate"]})
+
+
+# ----------------------------------------------------------------------------- SOS
+def stage_sos(run: Run, lander: str, s: StudySettings, data: Path, log: Log = print) -> None:
+    """The quadratic SDP on expert test pairs and the SOS region of the policy's
+    polynomial surrogate (surrogate only) -> sos.json and the coverage figure."""
+    from certification.sos import best_quadratic_on_pairs, coverage, roa_certificate
+    from controllers.expert import numeric_derivatives
+
+    d = run.lander_dir(lander)
+    _require_policy(d)
+    ds = TrajectoryDataset(data)
+    spec = ds.spec
+    Xt, Ut, _ = ds.pairs("test")
+
+    def fn():
+        best = best_quadratic_on_pairs(spec, Xt, numeric_derivatives(spec, Xt, Ut), solver="clarabel")
+        if best["best_P"] is not None:  # the SDP's share on all test pairs in physical units
+            vq = batched_vdot(QuadraticLyapunov(np.array(best["best_P"]), spec.num_states), spec, Xt, Ut)
+            best["quadratic_expert_best_fraction_all_test_pairs"] = float(np.mean(vq <= 0))
+        else:
+            best["quadratic_expert_best_fraction_all_test_pairs"] = float("nan")
+        policy = PolicyNetwork.load(d / "policy.pt")
+        roa = roa_certificate(policy, spec, s.sos.surrogate_degree, s.sos.surrogate_radius,
+                              s.sos.multiplier_degree, s.sos.solver, check_samples=s.sos.check_samples)
+        V = NeuralLyapunov.load(d / "nnlf.pt")
+        rng = np.random.default_rng(77)
+        xmc = spec.sample_xmc(rng, 50000)
+        box = spec.sample_initial_states(rng, 50000)
+        vd_xmc = batched_vdot(V, spec, xmc, policy=policy)
+        cov = coverage(spec, roa["P"], roa["roa_rho"], vd_xmc, xmc, box, batched_vdot(V, spec, box, policy=policy)) \
+            if "P" in roa else None
+        write_json_atomic(d / "sos.json", {"best_quadratic": best, "roa": roa, "coverage": cov})
+        figures.coverage_figure(d / "figures" / "sos_vs_nnlf_coverage.png", spec, roa, xmc, vd_xmc)
+        return {}
+
+    key = {"train": run.key(lander, "train.constrained"), "sos": dataclasses.asdict(s.sos), "data": run.key(lander, "data")}
+    run.stage(lander, "sos", key, ["sos.json"], fn, log)
+    out = read_json(d / "sos.json")
+    best, roa = out["best_quadratic"], out["roa"]
+    run.update_report(lander, "sos", {
+        "quadratic_expert_best_fraction": best["quadratic_expert_best_fraction_all_test_pairs"],
+        "quadratic_expert_all_pairs_feasible": best["all_pairs_feasible"],
+        "quadratic_expert_all_pairs_status": best.get("all_pairs_status"),
+        "quadratic_sdp_solved": best.get("relaxation_solved", True),
+        "quadratic_sdp_status": best.get("relaxation_status"),
+        "quadratic_sdp_pairs": best["pairs"],
+        "quadratic_sdp_fraction": best["quadratic_expert_best_fraction"],
+        "quadratic_sdp_P": best["best_P"],
+        "roa_rho": roa["roa_rho"],
+        "roa_caveat": roa.get("caveat"),
+        "roa_reason": roa.get("reason"),
+        "roa_surrogate_error": roa["roa_surrogate_error"],
+        "roa_check_positive_vdot_true_closed_loop": roa.get("check_positive_vdot_true_closed_loop"),
+        "roa_check_samples": roa.get("check_samples"),
+        "roa_solver_failures": len(roa.get("solver_failures", [])),
+        "solver": roa["solver"],
+        "coverage": out["coverage"],
+    })
