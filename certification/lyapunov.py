@@ -147,18 +147,27 @@ def _forward64(policy, x: torch.Tensor) -> torch.Tensor:
     return functional_call(policy, {**params, **buffers}, (x,))
 
 
-def local_growth_rate(V: "NeuralLyapunov", policy, spec: LanderSpec, create_graph: bool = False) -> torch.Tensor:
-    """gamma [1/s], the least number with V_dot <= gamma V along the closed loop's
-    linearisation at the target: the largest eigenvalue of Q^(-1/2) (Q A + A^T Q) Q^(-1/2)
-    with Q = V.local_quadratic() and A = closed_loop_jacobian. gamma < 0 proves V_dot < 0
-    in a neighbourhood of the target (Lyapunov's indirect method); gamma >= 2 max Re eig(A)
-    for any Q, so a slow closed-loop mode bounds how negative it can be."""
-    A = closed_loop_jacobian(policy, spec, create_graph=create_graph)
-    Q = V.local_quadratic()
-    L = torch.linalg.cholesky(Q)
+def growth_rates(Q: torch.Tensor, A: torch.Tensor):
+    """(rates, R, L) for V = x^T Q x along x_dot = A x: Q = L L^T, and the eigenvalues
+    ``rates`` (ascending) and eigenvectors R of L^-1 (Q A + A^T Q) L^-T. In z = R^T L^T x,
+    V = |z|^2 and V_dot = sum_k rates_k z_k^2, so V_dot <= rates[-1] V."""
+    L = torch.linalg.cholesky(0.5 * (Q + Q.T))
     S = Q @ A + A.T @ Q
     K = torch.linalg.solve_triangular(L, torch.linalg.solve_triangular(L, S, upper=False).T, upper=False)
-    return torch.linalg.eigvalsh(0.5 * (K + K.T)).max()
+    rates, R = torch.linalg.eigh(0.5 * (K + K.T))
+    return rates, R, L
+
+
+def local_growth_rate(V: "NeuralLyapunov", policy, spec: LanderSpec, create_graph: bool = False,
+                      jacobian: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """gamma [1/s], the least number with V_dot <= gamma V along the closed loop's
+    linearisation at the target: the largest eigenvalue of Q^(-1/2) (Q A + A^T Q) Q^(-1/2)
+    with Q = V.local_quadratic() and A = closed_loop_jacobian (or ``jacobian`` when given,
+    e.g. detached so that no gradient reaches the policy). gamma < 0 proves V_dot < 0 in
+    a neighbourhood of the target (Lyapunov's indirect method); gamma >= 2 max Re eig(A)
+    for any Q, so a slow closed-loop mode bounds how negative it can be."""
+    A = closed_loop_jacobian(policy, spec, create_graph=create_graph) if jacobian is None else jacobian
+    return growth_rates(V.local_quadratic(), A)[0][-1]
 
 
 def default_input_scale(spec: LanderSpec) -> np.ndarray:

@@ -26,7 +26,7 @@ from typing import Optional
 import numpy as np
 import torch
 
-from certification.lyapunov import NeuralLyapunov, closed_loop_jacobian, default_input_scale
+from certification.lyapunov import NeuralLyapunov, closed_loop_jacobian, default_input_scale, local_growth_rate
 from controllers.files import atomic_torch_save, safe_torch_load
 from controllers.policy import PolicyNetwork
 from controllers.training_loop import Deadline, progress_bar
@@ -55,11 +55,28 @@ class NnlfSettings:
     batch_size: int = 10000
     """States per Adam step [-]."""
     seed: int = 0
+    growth_rate_weight: float = 0.0
+    """Weight of the local-decay term in step 2 (beyond the paper; 0 gives the paper's loss):
+    relu((gamma - target) / |gamma_best|), gamma the NNLF's local growth rate at hover
+    (certification.lyapunov.local_growth_rate) with the closed loop's Jacobian detached,
+    so that only the NNLF moves. gamma < 0 is what makes V_dot < 0 near the target, where
+    every landing ends."""
+    growth_rate_target: float = 0.5
+    """target = growth_rate_target * gamma_best, gamma_best = 2 max Re eig(A) < 0 the
+    fastest local decay any quadratic form can show [-]."""
+    near_target_share: float = 0.0
+    """Share of each step-2 X_MC batch scaled towards the target by 10^-U(0, near_target_decades) [-]."""
+    near_target_decades: float = 3.0
+    """Decades of the near-target scaling [-]."""
 
     def validate(self) -> None:
         """Raises InputError naming the first bad field."""
         widths = [int(w) for w in self.layers]
         raise_first_bad("nnlf", self, [
+            ("growth_rate_weight", self.growth_rate_weight >= 0, "must be >= 0 (0: the paper's loss)"),
+            ("growth_rate_target", 0 < self.growth_rate_target < 1, "must be in (0, 1)"),
+            ("near_target_share", 0 <= self.near_target_share < 1, "must be in [0, 1)"),
+            ("near_target_decades", self.near_target_decades > 0, "must be > 0"),
             ("layers", len(widths) >= 1 and all(b >= a for a, b in zip([6, *widths], widths)),
              "must be widths that do not shrink from the 6 states (e.g. [100, 200, 300])"),
             ("eps", self.eps > 0, "must be > 0"),
@@ -106,10 +123,22 @@ class ConstrainedSettings:
     seed: int = 0
     max_minutes: float = 600.0
     """Wall-clock cap [min]; the run stops after the episode that crosses it."""
+    growth_rate_weight: float = 0.0
+    """As NnlfSettings.growth_rate_weight, on every co-training step; the Jacobian is
+    detached, so the term moves the NNLF and never the policy (0: the paper's loss)."""
+    growth_rate_target: float = 0.5
+    """As NnlfSettings.growth_rate_target [-]."""
+    near_target_share: float = 0.0
+    """As NnlfSettings.near_target_share, for the episodes' fresh X_MC states [-]."""
+    near_target_decades: float = 3.0
 
     def validate(self) -> None:
         """Raises InputError naming the first bad field."""
         raise_first_bad("constrained", self, [
+            ("growth_rate_weight", self.growth_rate_weight >= 0, "must be >= 0 (0: the paper's loss)"),
+            ("growth_rate_target", 0 < self.growth_rate_target < 1, "must be in (0, 1)"),
+            ("near_target_share", 0 <= self.near_target_share < 1, "must be in [0, 1)"),
+            ("near_target_decades", self.near_target_decades > 0, "must be > 0"),
             ("max_episodes", self.max_episodes >= 0, "must be >= 0"),
             ("batch_size", self.batch_size >= 1, "must be >= 1"),
             ("samples_per_episode", self.samples_per_episode >= self.batch_size, "must be >= constrained.batch_size"),
@@ -139,6 +168,27 @@ def penalty(r: torch.Tensor, margin: float) -> torch.Tensor:
     return torch.relu(r + margin).mean()
 
 
+def growth_rate_penalty(V: NeuralLyapunov, A: torch.Tensor, target_fraction: float) -> torch.Tensor:
+    """relu((gamma - target) / |gamma_best|) for the closed loop's Jacobian A (detached):
+    zero once V decays near the target at least ``target_fraction`` as fast as the best
+    quadratic form could (gamma_best = 2 max Re eig(A); an unstable A counts as -0.1)."""
+    A = A.detach().double()
+    best = min(2.0 * float(torch.linalg.eigvals(A).real.max()), -0.1)
+    gamma = local_growth_rate(V, None, None, jacobian=A)
+    return torch.relu((gamma - target_fraction * best) / abs(best)).float()
+
+
+def xmc_batch(spec: LanderSpec, rng: np.random.Generator, count: int, near_share: float = 0.0,
+              decades: float = 3.0) -> np.ndarray:
+    """X_MC states, the first round(near_share * count) scaled towards the target by
+    log-uniform factors 10^-U(0, decades) (no extra draws when near_share is 0)."""
+    x = spec.sample_xmc(rng, count)
+    k = int(round(near_share * count))
+    if k:
+        x[:k] *= 10.0 ** (-rng.uniform(0.0, decades, (k, 1)))
+    return x
+
+
 def make_nnlf(spec: LanderSpec, s: NnlfSettings) -> NeuralLyapunov:
     return NeuralLyapunov(spec.num_states, s.layers, s.eps, default_input_scale(spec), seed=s.seed)
 
@@ -164,21 +214,27 @@ def pretrain_on_policy(V: NeuralLyapunov, policy: PolicyNetwork, spec: LanderSpe
     rng = np.random.default_rng([s.seed, 17])
 
     def draw():
-        x = torch.as_tensor(spec.sample_xmc(rng, s.batch_size), dtype=torch.float32)
+        x = torch.as_tensor(xmc_batch(spec, rng, s.batch_size, s.near_target_share, s.near_target_decades),
+                            dtype=torch.float32)
         with torch.no_grad():
             return x, policy.clipped(x)
 
+    extra = None
+    if s.growth_rate_weight > 0:
+        A = closed_loop_jacobian(policy, spec).detach()
+        extra = lambda: s.growth_rate_weight * growth_rate_penalty(V, A, s.growth_rate_target)
     for p in policy.parameters():
         p.requires_grad_(False)
     try:
-        return _penalty_steps(V, spec, s, s.policy_steps, "NNLF step 2 (X_MC, policy)", draw, progress)
+        return _penalty_steps(V, spec, s, s.policy_steps, "NNLF step 2 (X_MC, policy)", draw, progress, extra)
     finally:
         for p in policy.parameters():
             p.requires_grad_(True)
 
 
-def _penalty_steps(V, spec, s: NnlfSettings, steps: int, desc: str, draw, progress: bool) -> list:
-    """Adam on V alone: ``steps`` minimisations of the V_dot penalty on batches from draw()."""
+def _penalty_steps(V, spec, s: NnlfSettings, steps: int, desc: str, draw, progress: bool, extra=None) -> list:
+    """Adam on V alone: ``steps`` minimisations of the V_dot penalty on batches from draw()
+    (plus ``extra()``, a further loss term, when given)."""
     opt = torch.optim.Adam(V.parameters(), lr=s.learning_rate)
     log = []
     with progress_bar(steps, desc, progress, unit="step") as bar:
@@ -186,6 +242,8 @@ def _penalty_steps(V, spec, s: NnlfSettings, steps: int, desc: str, draw, progre
             x, u = draw()
             r, vd = normalised_vdot(V, spec, x, u)
             loss = penalty(r, s.margin)
+            if extra is not None:
+                loss = loss + extra()
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -298,7 +356,8 @@ def _constrained_episode(V, policy, spec, s: ConstrainedSettings, opt, Xt, Ut, e
     rollout and hover terms). Returns the rollout terms of the last batch (or {})."""
     rng = np.random.default_rng([s.seed, 1000 + ep])
     gen = torch.Generator().manual_seed(s.seed * 100003 + ep)
-    xmc = torch.as_tensor(spec.sample_xmc(rng, s.samples_per_episode), dtype=torch.float32)
+    xmc = torch.as_tensor(xmc_batch(spec, rng, s.samples_per_episode, s.near_target_share, s.near_target_decades),
+                          dtype=torch.float32)
     last = {}
     for i in range(0, len(xmc), s.batch_size):
         x = xmc[i:i + s.batch_size]
@@ -310,9 +369,12 @@ def _constrained_episode(V, policy, spec, s: ConstrainedSettings, opt, Xt, Ut, e
             roll, terminal, excess = rollout.sampled_loss(policy, s.rollout_batch_size, gen)
             loss = loss + s.rollout_weight * roll
             last = {"rollout_terminal": float(terminal.detach()), "rollout_fuel_excess": float(excess.detach())}
+        if s.hover_stability_margin > 0 or s.growth_rate_weight > 0:
+            A = closed_loop_jacobian(policy, spec, create_graph=s.hover_stability_margin > 0)
         if s.hover_stability_margin > 0:
-            A = closed_loop_jacobian(policy, spec, create_graph=True)
             loss = loss + torch.relu(torch.linalg.eigvals(A).real.max() + s.hover_stability_margin).to(loss.dtype)
+        if s.growth_rate_weight > 0:  # the NNLF's term: A is detached inside
+            loss = loss + s.growth_rate_weight * growth_rate_penalty(V, A, s.growth_rate_target)
         opt.zero_grad()
         loss.backward()
         opt.step()

@@ -128,6 +128,8 @@ class LanderSpec:
     phase_plane: tuple[int, int]  # state indices for the V_dot-sign phase plot
     position_indices: tuple[int, ...]  # translational position states [m]
     velocity_indices: tuple[int, ...]  # translational velocity states [m/s]
+    domain_lower: np.ndarray  # the box D the verifier proves stability in: it holds the
+    domain_upper: np.ndarray  # initial-condition box and the states the landings visit
     attitude: Attitude | None = None  # the rigid body's attitude (None: a point mass)
     symmetries: tuple = ()  # Symmetry maps other than the identity (see Symmetry)
 
@@ -216,6 +218,9 @@ def point_mass_spec(params: PointMassParameters | None = None) -> LanderSpec:
         phase_plane=(2, 5),
         position_indices=(0, 1, 2),
         velocity_indices=(3, 4, 5),
+        # Landings from the box fall at up to ~14 m/s and swing sideways at ~6 m/s.
+        domain_lower=-np.array([6.0, 6.0, 24.0, 8.0, 8.0, 16.0]),
+        domain_upper=np.array([6.0, 6.0, 24.0, 8.0, 8.0, 16.0]),
         symmetries=_point_mass_symmetries(),
     )
 
@@ -265,6 +270,9 @@ def rigid_body_spec(params: RigidBodyParameters | None = None) -> LanderSpec:
         phase_plane=(2, 5),
         position_indices=(0, 1),
         velocity_indices=(3, 4),
+        # As the point mass's, with the tilt at its 50 deg limit and the tilt rate at 4 rad/s.
+        domain_lower=-np.array([6.0, 24.0, np.deg2rad(50.0), 8.0, 16.0, 4.0]),
+        domain_upper=np.array([6.0, 24.0, np.deg2rad(50.0), 8.0, 16.0, 4.0]),
         attitude=Attitude(rate_index=5, axial_control_index=0, lateral_control_index=1,
                           rate_gain=p.moment_arm / p.inertia),
         symmetries=(Symmetry("mirror x", (0, 1, 2, 3, 4, 5), (-1, 1, -1, -1, 1, -1), (0, 1), (1, -1)),),

@@ -195,6 +195,15 @@ def cmd_simulate(args) -> int:
         run, lander, s, args.workers, _log, landings=args.landings))
 
 
+def cmd_verify(args) -> int:
+    from pinpoint import stages
+
+    if args.budget_minutes is not None and not args.budget_minutes > 0:
+        raise InputError(f"--budget-minutes must be > 0, got {args.budget_minutes}")
+    return _per_lander(args, lambda run, lander, s: stages.stage_verify(
+        run, lander, s, _log, budget_minutes=args.budget_minutes))
+
+
 def cmd_report(args) -> int:
     from pinpoint.report import write_report
 
@@ -206,14 +215,14 @@ def cmd_report(args) -> int:
 
 
 def cmd_run(args) -> int:
-    from landers.spec import canonical_lander_name
+    from landers.spec import LANDER_NAMES, canonical_lander_name
     from pinpoint import stages
     from pinpoint.estimate import estimate_seconds
     from pinpoint.report import write_report
     from pinpoint.run_folder import Run
     from pinpoint.settings import load_settings
 
-    landers = ["point-mass", "rigid-body"] if args.lander == "both" else [canonical_lander_name(args.lander)]
+    landers = list(LANDER_NAMES) if args.lander == "both" else [canonical_lander_name(args.lander)]
     _positive("--workers", args.workers)
     if args.device == "cuda":
         import torch
@@ -237,6 +246,7 @@ def cmd_run(args) -> int:
             stages.stage_certify(run, lander, s, data, _log)
             stages.stage_simulate(run, lander, s, args.workers, _log)
             stages.stage_sos(run, lander, s, data, _log)
+            stages.stage_verify(run, lander, s, _log)
             write_report(run.root)
         out = write_report(run.root)
     _log(f"done in {(time.perf_counter() - start) / 60:.1f} min; report: {out}")
@@ -306,7 +316,15 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--lander")
     m.set_defaults(func=cmd_simulate)
 
-    r = sub.add_parser("run", help="the whole study: data, training, certificates, Monte Carlo, SOS, report")
+    v = sub.add_parser("verify", help="sound certificates of the true closed loop (branch and bound, resumable)")
+    v.add_argument("run")
+    v.add_argument("--lander")
+    v.add_argument("--budget-minutes", type=float, help="per lander, shared by the candidates "
+                                                         "(default: verification.budget_minutes)")
+    v.set_defaults(func=cmd_verify)
+
+    r = sub.add_parser("run", help="the whole study: data, training, certificates, Monte Carlo, SOS, "
+                                   "verification, report")
     r.add_argument("--lander", required=True, help="point-mass, rigid-body or both")
     r.add_argument("--preset", default="quick", choices=["quick", "paper"])
     r.add_argument("--out", default="runs/quick")

@@ -25,6 +25,7 @@ FIGURES = [
     ("training_curves.png", "Training: behavioral cloning, NNLF pretraining, constrained maximin"),
     ("open_loop_policy_test.png", "Open-loop policy test on expert test trajectories"),
     ("monte_carlo_histories.png", "Monte Carlo closed-loop histories"),
+    ("verified_sets.png", "Verified sets {V ≤ c} of the true closed loop, slices through the target"),
     ("sos_vs_nnlf_coverage.png", "SOS quadratic region of the policy's polynomial surrogate (surrogate only, not a "
                                  "certificate of the true loop) vs the NNLF's V̇ sign"),
 ]
@@ -172,6 +173,9 @@ def write_report(run_dir: Path) -> Path:
                 ("share of the initial box: inside the surrogate's ROA / NNLF V̇ ≤ 0",
                  f"{_pct(cov.get('sos_share_box'))} / {_pct(cov.get('nnlf_share_box'))}"),
             ])
+        ver = r.get("verification")
+        if ver:
+            L += verified_section(lander, ver)
         ds = r.get("dataset")
         if ds:
             L += ["### Dataset", "", "| split | trajectories | pairs |", "|---|---|---|"]
@@ -203,3 +207,48 @@ def write_report(run_dir: Path) -> Path:
     out = run_dir / "report.md"
     out.write_text("\n".join(L))
     return out
+
+
+CANDIDATE_NAMES = {"nnlf": "NNLF", "quadratic_lyapunov": "xᵀPx, AᵀP + PA = −I at hover",
+                   "quadratic_sdp": "xᵀPx, the SDP's best on expert pairs", "quadratic_half": "½xᵀx"}
+
+
+def _widths(v) -> str:
+    return "—" if not v else "(" + ", ".join(f"{w:.3g}" for w in v) + ")"
+
+
+def verified_section(lander: str, ver: dict) -> list:
+    """The report's "Verified" subsection: each candidate's proved set, in numbers and words."""
+    L = ["### Verified (sound bounds on the true closed loop)", "",
+         "Proved by branch and bound with float64 enclosures of V and V̇ = ∇V·f(x, clip(π(x))) over the policy "
+         "network, the saturation and the lander's equations (`certification.verification`); a sample can only "
+         "refute. `box_fraction` and `xmc_mass` are sampled shares of the initial-condition box and of X_MC "
+         "inside the proved set: sizes, not certificates.", "",
+         "| candidate | sound | level c | inner level ρ | δ [1/s·V] | reach time bound [s] | boxes | seconds / budget "
+         "| box_fraction | xmc_mass | proved box around the target (half-widths) |",
+         "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for name, rec in ver.items():
+        L.append(f"| {CANDIDATE_NAMES.get(name, name)} | {'**yes**' if rec.get('sound') else 'no'} "
+                 f"| {_f(rec.get('level'))} | {_f(rec.get('inner_level'))} | {_f(rec.get('delta'))} "
+                 f"| {_f(rec.get('reach_time_bound'))} | {rec.get('boxes', '—')} "
+                 f"| {_f(rec.get('seconds'), '{:.0f}')} / {_f(rec.get('budget_seconds'), '{:.0f}')} "
+                 f"| {_pct(rec.get('box_fraction'))} | {_pct(rec.get('xmc_mass'))} "
+                 f"| {_widths(rec.get('inner_box_half_widths'))} |")
+    L.append("")
+    for name, rec in ver.items():
+        label = CANDIDATE_NAMES.get(name, name)
+        if rec.get("sound"):
+            tol = rec.get("tolerances", {})
+            L.append(f"- **{label}**: every trajectory that starts in {{V ≤ {rec['level']:.4g}}} stays in it and "
+                     f"reaches {{V ≤ {rec['inner_level']:.3g}}}, which lies inside the landing tolerances (position "
+                     f"< {tol.get('position')} m, velocity < {tol.get('velocity')} m/s"
+                     + (f", tilt < {tol.get('tilt')} rad" if lander == "rigid-body" else "")
+                     + f"), within (c − ρ)/δ = {rec['reach_time_simple']:.3g} s, and by the level-wise bound on "
+                       f"V̇ within {rec['reach_time_bound']:.3g} s; it never leaves it again.")
+        else:
+            why = rec.get("reason") or "not proved"
+            cex = rec.get("counterexample")
+            extra = (f" A state with V = {cex['V']:.3g} has V̇ = {cex['V_dot']:.3g}." if cex else "")
+            L.append(f"- **{label}**: not proved: {why}.{extra}")
+    L.append("")
+    return L

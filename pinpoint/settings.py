@@ -16,6 +16,7 @@ from certification.certificates import CertificateSettings
 from certification.monte_carlo import MonteCarloSettings
 from certification.nnlf_training import ConstrainedSettings, NnlfSettings
 from certification.sos import SosSettings
+from certification.verification import VerificationSettings
 from controllers.cloning import ImitationSettings
 from controllers.expert import ExpertSettings
 from controllers.refinement import RefinementSettings
@@ -81,6 +82,7 @@ class StudySettings:
     certificates: CertificateSettings = dataclasses.field(default_factory=CertificateSettings)
     monte_carlo: MonteCarloSettings = dataclasses.field(default_factory=MonteCarloSettings)
     sos: SosSettings = dataclasses.field(default_factory=SosSettings)
+    verification: VerificationSettings = dataclasses.field(default_factory=VerificationSettings)
 
     def validate(self) -> None:
         """Raises InputError naming the first bad setting (section.field)."""
@@ -133,6 +135,7 @@ def preset(name: str) -> StudySettings:
         s.certificates.xmc_test_samples = 10_000_000
         s.certificates.p_satisfy = 0.99999
         s.monte_carlo.landings = 1000
+        s.verification.budget_minutes = 240.0
         return s
     raise InputError(f"unknown preset {name!r}: choose one of {', '.join(PRESETS)}")
 

@@ -435,3 +435,38 @@ def stage_sos(run: Run, lander: str, s: StudySettings, data: Path, log: Log = pr
         "solver": roa["solver"],
         "coverage": out["coverage"],
     })
+
+
+# ----------------------------------------------------------------------------- verification
+def stage_verify(run: Run, lander: str, s: StudySettings, log: Log = print,
+                 budget_minutes: Optional[float] = None) -> None:
+    """Sound certificates of the true closed loop for each candidate -> verification.json,
+    the verified-set figure; the branch-and-bound queues are checkpointed in
+    RUN/<lander>/verification/, so a rerun with a larger budget continues them."""
+    from certification.verification import verify_lander
+
+    d = run.lander_dir(lander)
+    _require_policy(d)
+    if not (d / "nnlf.pt").exists():
+        raise InputError(f"{d} has no nnlf.pt; run 'pinpoint train' (or 'pinpoint run') first")
+    vs = dataclasses.replace(s.verification, budget_minutes=budget_minutes or s.verification.budget_minutes)
+    vs.validate()
+    sos = read_json(d / "sos.json", {})
+    sdp_P = (sos.get("best_quadratic") or {}).get("best_P")
+    tolerances = s.monte_carlo.tolerances()
+
+    def fn():
+        policy = PolicyNetwork.load(d / "policy.pt")
+        V = NeuralLyapunov.load(d / "nnlf.pt")
+        spec = policy.spec
+        out = verify_lander(policy, V, vs, tolerances, spec.domain_lower, spec.domain_upper, sdp_P,
+                            checkpoint_dir=d / "verification", log=log)
+        write_json_atomic(d / "verification.json", out)
+        states = read_json(d / "monte_carlo.json", {}).get("rows")
+        figures.verified_sets_figure(d / "figures" / "verified_sets.png", spec, out, V, states)
+        return {}
+
+    key = {"train": run.key(lander, "train.constrained"), "verification": dataclasses.asdict(vs),
+           "sos": run.key(lander, "sos"), "tolerances": dataclasses.asdict(tolerances)}
+    run.stage(lander, "verify", key, ["verification.json"], fn, log)
+    run.update_report(lander, "verification", read_json(d / "verification.json"))

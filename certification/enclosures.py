@@ -1,0 +1,475 @@
+"""Sound enclosures over batches of boxes, in float64: affine forms inside the graph,
+quadratic forms at its outputs.
+
+Over a box with normalised coordinates s in [-1, 1]^d (s = (z - centre) / radius), an
+*affine form* encloses a quantity y as
+
+    y(s) in  c + g^T s + [-r, r]      for every s in the box,
+
+and a *quadratic form* encloses a scalar as c + g^T s + s^T H s + [-r, r]. The graph
+of a closed loop is evaluated with affine forms, one operation at a time, for B boxes
+and n quantities at once: affine maps (network layers), sums, elementwise products,
+tanh, sin, cos and the saturation clip(y, lo, hi). A nonlinear f gets the enclosure
+f(y) in alpha y + [beta_lo, beta_hi] over y's range, with beta the exact extremes of
+f(y) - alpha y (at the range's ends and where f' = alpha); of two slopes, the chord's
+and f' at the middle, the narrower result is kept. A product keeps the affine terms and
+encloses the bilinear rest by (g_x s)(g_y s) in [-|g_x - g_y|_1^2 / 4, |g_x + g_y|_1^2 / 4].
+
+The outputs V = sum h_i^2 and V_dot = 2 sum h_i dh_i are formed as quadratic forms with
+their quadratic terms kept exactly (:func:`sum_of_products`), and bounded by the dual
+bound of :func:`box_qp_upper`. This matters near the target: there the loop is almost
+linear and V_dot almost a negative definite quadratic form, which an affine enclosure
+over a box of half-width r would blur by O(r^2), as much as the form itself; here what
+is left is O(r^3).
+
+Rounding: every operation widens the radius by a bound on its own float64 rounding
+error: for an inner product of length n, gamma_n = 2 (n + 8) u times the sum of the
+magnitudes of its terms (u = 2^-53; twice the textbook n u / (1 - n u)), and for
+elementwise operations 1e-13 times the magnitudes of their operands. Library functions
+(tanh, sin, cos) are accurate to a few units in the last place, far inside that margin.
+So a bound computed here holds for the exact real-number value of the float64 graph.
+
+Tensor layout: ``coef`` [B, 1 + d, n] holds c (row 0) and g (rows 1..d); ``r`` [B, n].
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+U_ROUND = 2.0 ** -53
+ELEMENTWISE_MARGIN = 1e-13
+DTYPE = torch.float64
+
+
+def _gamma(n: int) -> float:
+    return 2.0 * (n + 8) * U_ROUND
+
+
+class AffineForm:
+    """Affine enclosures c + g^T s + [-r, r] of n quantities over B boxes."""
+
+    __slots__ = ("coef", "r", "_spread", "_bounds")
+
+    def __init__(self, coef: torch.Tensor, r: torch.Tensor):
+        self.coef, self.r = coef, r
+        self._spread = self._bounds = None  # computed once: the forms are never changed
+
+    # ------------------------------------------------------------------ construction
+    @staticmethod
+    def affine_input(center: torch.Tensor, matrix: torch.Tensor) -> "AffineForm":
+        """x = center + matrix s, exactly: center [B, n], matrix [B, n, d]."""
+        coef = torch.cat([center[:, None, :], matrix.transpose(1, 2)], 1)
+        return AffineForm(coef.contiguous(), torch.zeros_like(center))
+
+    @staticmethod
+    def constant(value: torch.Tensor, d: int, radius: torch.Tensor | None = None) -> "AffineForm":
+        """A value [B, n] within ``radius``."""
+        B, n = value.shape
+        coef = torch.zeros(B, 1 + d, n, dtype=DTYPE)
+        coef[:, 0] = value
+        return AffineForm(coef, torch.zeros_like(value) if radius is None else radius)
+
+    # ------------------------------------------------------------------ parts
+    @property
+    def d(self) -> int:
+        return self.coef.shape[1] - 1
+
+    @property
+    def n(self) -> int:
+        return self.coef.shape[2]
+
+    @property
+    def c(self) -> torch.Tensor:
+        return self.coef[:, 0]
+
+    @property
+    def g(self) -> torch.Tensor:
+        """[B, d, n]"""
+        return self.coef[:, 1:]
+
+    def spread(self) -> torch.Tensor:
+        """sum_j |g_j| [B, n]: how far the affine part moves over the box."""
+        if self._spread is None:
+            self._spread = self.coef[:, 1:].abs().sum(1)
+        return self._spread
+
+    def magnitude(self) -> torch.Tensor:
+        """An upper bound of |y| over the box (the scale of its rounding errors) [B, n]."""
+        return self.c.abs() + self.spread() + self.r
+
+    def bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Sound (lower, upper) of y over each box [B, n]."""
+        if self._bounds is None:
+            c, w = self.c, self.spread() + self.r
+            w = w + ELEMENTWISE_MARGIN * (c.abs() + w)
+            self._bounds = (c - w, c + w)
+        return self._bounds
+
+    def column(self, i: int) -> "AffineForm":
+        return AffineForm(self.coef[:, :, i:i + 1], self.r[:, i:i + 1])
+
+    @staticmethod
+    def stack(forms: list) -> "AffineForm":
+        """Concatenates forms along the quantity axis."""
+        return AffineForm(torch.cat([f.coef for f in forms], -1), torch.cat([f.r for f in forms], -1))
+
+    # ------------------------------------------------------------------ linear operations
+    def matmul(self, W: torch.Tensor, b: torch.Tensor | None = None) -> "AffineForm":
+        """y = W x + b for W [m, n] (a network layer)."""
+        B, K, n = self.coef.shape
+        coef = (self.coef.reshape(B * K, n) @ W.T).reshape(B, K, W.shape[0])
+        r = (self.r + _gamma(n) * self.magnitude()) @ W.abs().T
+        if b is not None:
+            coef[:, 0] += b
+            r = r + ELEMENTWISE_MARGIN * b.abs()
+        return AffineForm(coef, r)
+
+    def scale(self, a) -> "AffineForm":
+        """a * y for a float, a tensor [n] (per quantity) or [B, n]."""
+        if isinstance(a, (int, float)):
+            return AffineForm(self.coef * a, (self.r + ELEMENTWISE_MARGIN * self.magnitude()) * abs(a))
+        a = torch.as_tensor(a, dtype=DTYPE)
+        a2 = a[None] if a.dim() == 1 else a
+        return AffineForm(self.coef * a2[:, None, :], (self.r + ELEMENTWISE_MARGIN * self.magnitude()) * a2.abs())
+
+    def add_constant(self, a) -> "AffineForm":
+        coef = self.coef.clone()
+        coef[:, 0] = coef[:, 0] + a
+        a_abs = abs(a) if isinstance(a, (int, float)) else torch.as_tensor(a, dtype=DTYPE).abs()
+        return AffineForm(coef, self.r + ELEMENTWISE_MARGIN * (self.c.abs() + a_abs))
+
+    def __add__(self, other):
+        if isinstance(other, AffineForm):
+            err = ELEMENTWISE_MARGIN * (self.magnitude() + other.magnitude())
+            return AffineForm(self.coef + other.coef, self.r + other.r + err)
+        return self.add_constant(other)
+
+    __radd__ = __add__
+
+    def __neg__(self):
+        return AffineForm(-self.coef, self.r)
+
+    def __sub__(self, other):
+        return self + (-other)
+
+    def __rsub__(self, other):
+        return (-self) + other
+
+    def __truediv__(self, a):
+        if isinstance(a, AffineForm):
+            raise TypeError("division by an enclosure is not supported (the dynamics divide by constants)")
+        return self.scale(1.0 / a)
+
+    def __mul__(self, other):
+        return self.product(other) if isinstance(other, AffineForm) else self.scale(other)
+
+    __rmul__ = __mul__
+
+    def sum(self) -> "AffineForm":
+        """The sum over the quantity axis (n -> 1)."""
+        err = _gamma(self.n) * self.magnitude().sum(-1, keepdim=True)
+        return AffineForm(self.coef.sum(-1, keepdim=True), self.r.sum(-1, keepdim=True) + err)
+
+    def narrowed(self, lo: torch.Tensor, hi: torch.Tensor) -> "AffineForm":
+        """Per quantity, this form, or the constant enclosure of a known range [lo, hi]
+        where that is less than half as wide (a constant forgets how the quantity moves
+        with the box's coordinates, which later operations need)."""
+        w = self.spread() + self.r
+        use = (hi - lo) < w
+        if not use.any():
+            return self
+        const = AffineForm.constant(0.5 * (lo + hi), self.d, 0.5 * (hi - lo) * (1 + 1e-15))
+        return AffineForm(torch.where(use[:, None], const.coef, self.coef), torch.where(use, const.r, self.r))
+
+    # ------------------------------------------------------------------ products
+    def product(self, other: "AffineForm") -> "AffineForm":
+        """Elementwise x * y: the affine terms exactly, the bilinear rest enclosed."""
+        cx, cy = self.c, other.c
+        gx, gy = self.g, other.g
+        plus = (gx + gy).abs().sum(1)
+        minus = (gx - gy).abs().sum(1)
+        b_lo, b_hi = -0.25 * minus * minus, 0.25 * plus * plus
+        coef = torch.cat([(cx * cy + 0.5 * (b_lo + b_hi))[:, None], cx[:, None] * gy + cy[:, None] * gx], 1)
+        sx, sy = self.spread(), other.spread()
+        r = (0.5 * (b_hi - b_lo) + self.r * (cy.abs() + sy) + other.r * (cx.abs() + sx) + self.r * other.r
+             + ELEMENTWISE_MARGIN * (self.magnitude() * other.magnitude()))
+        # Interval arithmetic is sometimes narrower (a wide factor times a small one).
+        xl, xh = self.bounds()
+        yl, yh = other.bounds()
+        corners = torch.stack([xl * yl, xl * yh, xh * yl, xh * yh])
+        pad = ELEMENTWISE_MARGIN * corners.abs().amax(0)
+        return AffineForm(coef, r).narrowed(corners.amin(0) - pad, corners.amax(0) + pad)
+
+    def square(self) -> "AffineForm":
+        return self.product(self)
+
+    # ------------------------------------------------------------------ unary functions
+    def _enclose(self, alpha, beta_lo, beta_hi) -> "AffineForm":
+        """alpha y + [beta_lo, beta_hi] (valid over y's range)."""
+        out = self.scale(alpha).add_constant(0.5 * (beta_lo + beta_hi))
+        rad = 0.5 * (beta_hi - beta_lo) + ELEMENTWISE_MARGIN * (beta_lo.abs() + beta_hi.abs())
+        return AffineForm(out.coef, out.r + rad)
+
+    def _relax(self, f, lo, hi, alpha, critical) -> tuple[torch.Tensor, torch.Tensor]:
+        """Exact extremes of f(y) - alpha y over [lo, hi], padded for rounding; the
+        candidates are the ends and ``critical(alpha)`` (points with f' = alpha, or NaN)."""
+        flo, fhi = f(lo), f(hi)
+        e1, e2 = flo - alpha * lo, fhi - alpha * hi
+        b_lo, b_hi = torch.minimum(e1, e2), torch.maximum(e1, e2)
+        for p in critical(alpha):
+            ok = torch.isfinite(p) & (p >= lo) & (p <= hi)
+            q = torch.where(ok, p, lo)
+            val = f(q) - alpha * q
+            b_lo = torch.where(ok, torch.minimum(b_lo, val), b_lo)
+            b_hi = torch.where(ok, torch.maximum(b_hi, val), b_hi)
+        pad = 4 * U_ROUND * (b_lo.abs() + b_hi.abs() + (alpha * lo).abs() + (alpha * hi).abs() + 1.0)
+        return b_lo - pad, b_hi + pad
+
+    def _unary(self, f, df, critical) -> "AffineForm":
+        """The narrower of the chord-slope and middle-slope enclosures of f(y)."""
+        lo, hi = self.bounds()
+        width = hi - lo
+        point = width <= 1e-300
+        chord = torch.where(point, df(lo), (f(hi) - f(lo)) / torch.where(point, torch.ones_like(width), width))
+        best = None
+        for alpha in (chord, df(0.5 * (lo + hi))):
+            b_lo, b_hi = self._relax(f, lo, hi, alpha, critical)
+            out = self._enclose(alpha, b_lo, b_hi)
+            if best is None:
+                best = out
+            else:
+                keep = (out.r + alpha.abs() * self.spread()) < (best.r + best.spread())
+                best = AffineForm(torch.where(keep[:, None], out.coef, best.coef), torch.where(keep, out.r, best.r))
+        return best
+
+    def tanh(self) -> "AffineForm":
+        def critical(alpha):  # sech^2(y) = alpha, alpha in (0, 1]
+            valid = (alpha > 0) & (alpha <= 1)
+            y = torch.atanh(torch.sqrt((1 - alpha.clamp(0, 1)).clamp(0, 1 - 1e-16)))
+            return [torch.where(valid, y, torch.nan), torch.where(valid, -y, torch.nan)]
+
+        lo, hi = self.bounds()
+        pad = 4 * U_ROUND
+        out = self._unary(torch.tanh, lambda y: 1 - torch.tanh(y) ** 2, critical)
+        return out.narrowed(torch.tanh(lo) - pad, torch.tanh(hi) + pad)
+
+    def sin(self) -> "AffineForm":
+        # sin' = cos = alpha at +-acos(alpha) + 2 pi k.
+        return self._periodic(torch.sin, torch.cos,
+                              lambda a: [torch.acos(a.clamp(-1, 1)), -torch.acos(a.clamp(-1, 1))])
+
+    def cos(self) -> "AffineForm":
+        # cos' = -sin = alpha at -asin(alpha) + 2 pi k and pi + asin(alpha) + 2 pi k.
+        return self._periodic(torch.cos, lambda y: -torch.sin(y),
+                              lambda a: [-torch.asin(a.clamp(-1, 1)), math.pi + torch.asin(a.clamp(-1, 1))])
+
+    def _periodic(self, f, df, branches) -> "AffineForm":
+        lo, _ = self.bounds()
+
+        def critical(alpha):
+            # Each branch repeats every 2 pi: take its copies from the range's low end on;
+            # a range wider than 4 pi is not met here (and would only lose tightness).
+            out = []
+            for base in branches(alpha):
+                k0 = torch.ceil((lo - base) / (2 * math.pi))
+                first = base + 2 * math.pi * k0
+                for j in range(3):
+                    out.append(torch.where(alpha.abs() <= 1, first + 2 * math.pi * j, torch.nan))
+            return out
+
+        out = self._unary(f, df, critical)
+        lo, hi = self.bounds()
+        wide = (hi - lo) > 4 * math.pi
+        if wide.any():  # beyond two periods: just [-1, 1]
+            const = AffineForm.constant(torch.zeros_like(lo), self.d, torch.ones_like(lo) * (1 + 1e-15))
+            out = AffineForm(torch.where(wide[:, None], const.coef, out.coef), torch.where(wide, const.r, out.r))
+        return out
+
+    def clip(self, lower: torch.Tensor, upper: torch.Tensor) -> "AffineForm":
+        """clip(y, lower, upper) per quantity (the thrust saturation); lower, upper [n]."""
+        lo, hi = self.bounds()
+        L = lower.to(DTYPE)[None].expand_as(lo)
+        U = upper.to(DTYPE)[None].expand_as(lo)
+
+        def f(y):
+            return torch.minimum(torch.maximum(y, L), U)
+
+        inside = (lo >= L) & (hi <= U)
+        const = (hi <= L) | (lo >= U)
+        width = (hi - lo).clamp_min(1e-300)
+        alpha = (f(hi) - f(lo)) / width
+        # f - alpha y is piecewise linear: its extremes are at the ends and the two kinks.
+        b_lo, b_hi = self._relax(f, lo, hi, alpha, lambda a: [L, U])
+        relaxed = self._enclose(alpha, b_lo, b_hi)
+        fixed = AffineForm.constant(torch.where(hi <= L, L, U), self.d)
+        coef = torch.where(inside[:, None], self.coef, torch.where(const[:, None], fixed.coef, relaxed.coef))
+        r = torch.where(inside, self.r, torch.where(const, fixed.r, relaxed.r))
+        return AffineForm(coef, r)
+
+
+class EnclosureMath:
+    """The math namespace the lander equations (landers.dynamics) take, for enclosures."""
+
+    @staticmethod
+    def sin(y: AffineForm) -> AffineForm:
+        return y.sin()
+
+    @staticmethod
+    def cos(y: AffineForm) -> AffineForm:
+        return y.cos()
+
+
+class QuadraticForm:
+    """Enclosures c + g^T s + s^T H s + [-r, r] of one scalar over B boxes, with an
+    optional interval [lo, hi] known to hold too (from the factors' ranges)."""
+
+    __slots__ = ("c", "g", "H", "r", "known")
+
+    def __init__(self, c, g, H, r, known=None):
+        self.c, self.g, self.H, self.r = c, g, H, r  # [B], [B, d], [B, d, d], [B]
+        self.known = known  # (lo [B], hi [B]) or None
+
+    def scale(self, a: float) -> "QuadraticForm":
+        mag = self.c.abs() + self.g.abs().sum(-1) + self.H.abs().sum((1, 2)) + self.r
+        known = None
+        if self.known is not None:
+            lo, hi = self.known[0] * a, self.known[1] * a
+            pad = ELEMENTWISE_MARGIN * (lo.abs() + hi.abs())
+            known = (torch.minimum(lo, hi) - pad, torch.maximum(lo, hi) + pad)
+        return QuadraticForm(self.c * a, self.g * a, self.H * a, (self.r + ELEMENTWISE_MARGIN * mag) * abs(a), known)
+
+    def interval_bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(lo, hi): each g_j s_j + H_jj s_j^2 by its exact range, cross terms by +-|H_jk|."""
+        g, H = self.g, self.H
+        diag = torch.diagonal(H, dim1=1, dim2=2)
+        e1, e2 = g + diag, -g + diag
+        lo, hi = torch.minimum(e1, e2), torch.maximum(e1, e2)
+        safe = torch.where(diag != 0, diag, torch.ones_like(diag))
+        inside = (diag != 0) & ((g / (2 * safe)).abs() <= 1)
+        vertex = -g * g / (4 * safe)
+        lo = torch.where(inside, torch.minimum(lo, vertex), lo).sum(-1)
+        hi = torch.where(inside, torch.maximum(hi, vertex), hi).sum(-1)
+        off = H.abs().sum((1, 2)) - diag.abs().sum(-1)
+        err = ELEMENTWISE_MARGIN * (self.c.abs() + g.abs().sum(-1) + H.abs().sum((1, 2)) + self.r)
+        lo, hi = self.c + lo - off - self.r - err, self.c + hi + off + self.r + err
+        if self.known is not None:
+            lo, hi = torch.maximum(lo, self.known[0]), torch.minimum(hi, self.known[1])
+        return lo, hi
+
+    def bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Sound (lower, upper) per box [B]: the interval bound, tightened by the dual bound."""
+        lo, hi = self.interval_bounds()
+        return self.tightened_lower(lo), self.tightened_upper(hi)
+
+    def tightened_upper(self, hi: torch.Tensor, where: torch.Tensor | None = None) -> torch.Tensor:
+        """``hi`` lowered by the dual bound on the boxes ``where`` (all when None)."""
+        idx = torch.arange(len(hi)) if where is None else torch.nonzero(where)[:, 0]
+        if len(idx) == 0:
+            return hi
+        err = ELEMENTWISE_MARGIN * (self.c[idx].abs() + self.r[idx])
+        up = self.c[idx] + box_qp_upper(self.g[idx], self.H[idx]) + self.r[idx] + err
+        out = hi.clone()
+        out[idx] = torch.minimum(hi[idx], up)
+        return out
+
+    def tightened_lower(self, lo: torch.Tensor, where: torch.Tensor | None = None) -> torch.Tensor:
+        """``lo`` raised by the dual bound on the boxes ``where`` (all when None)."""
+        neg = QuadraticForm(-self.c, -self.g, -self.H, self.r)
+        return -neg.tightened_upper(-lo, where)
+
+    def sensitivity(self) -> torch.Tensor:
+        """How much each normalised coordinate moves the form [B, d] (for splitting)."""
+        return self.g.abs() + self.H.abs().sum(-1) + torch.diagonal(self.H, dim1=1, dim2=2).abs()
+
+
+def sum_of_products(x: AffineForm, y: AffineForm) -> QuadraticForm:
+    """sum_i x_i y_i with the quadratic terms kept: the exact polynomial product of the
+    affine parts, and the remainders enclosed."""
+    cx, cy, gx, gy = x.c, y.c, x.g, y.g
+    c = (cx * cy).sum(-1)
+    g = (cx[:, None] * gy + cy[:, None] * gx).sum(-1)
+    M = gx @ gy.transpose(1, 2)  # [B, d, d]
+    H = 0.5 * (M + M.transpose(1, 2))
+    sx, sy = gx.abs().sum(1), gy.abs().sum(1)
+    n = x.n
+    r = (x.r * (cy.abs() + sy) + y.r * (cx.abs() + sx) + x.r * y.r).sum(-1)
+    r = r + (_gamma(n) + ELEMENTWISE_MARGIN) * (x.magnitude() * y.magnitude()).sum(-1)
+    # Interval arithmetic on the same sum, exact for squares at 0: far from the target,
+    # where the factors are wide, it is often the narrower of the two.
+    xl, xh = x.bounds()
+    yl, yh = y.bounds()
+    if x is y:
+        straddle = (xl <= 0) & (xh >= 0)
+        p_lo = torch.where(straddle, torch.zeros_like(xl), torch.minimum(xl * xl, xh * xh))
+        p_hi = torch.maximum(xl * xl, xh * xh)
+    else:
+        corners = torch.stack([xl * yl, xl * yh, xh * yl, xh * yh])
+        p_lo, p_hi = corners.amin(0), corners.amax(0)
+    pad = (_gamma(n) + ELEMENTWISE_MARGIN) * (p_lo.abs() + p_hi.abs()).sum(-1)
+    return QuadraticForm(c, g, H, r, (p_lo.sum(-1) - pad, p_hi.sum(-1) + pad))
+
+
+def box_qp_upper(g: torch.Tensor, H: torch.Tensor, iterations: int = 30) -> torch.Tensor:
+    """A sound upper bound of g^T s + s^T H s over s in [-1, 1]^d, for a batch.
+
+    Weak duality with diagonal multipliers lambda >= 0: for every s in the box,
+    q(s) <= q(s) + sum_j lambda_j (1 - s_j^2), whose maximum over all s is
+    sum(lambda) + g^T M^-1 g / 4 with M = diag(lambda) - H positive definite. lambda is
+    improved by multiplicative gradient steps; the bound holds for any lambda. To be sound
+    in floating point, the value is taken at the computed s0 = M^-1 g / 2 and corrected
+    by |g - 2 M s0|^2 / (4 mu), mu > 0 a lower bound of M's eigenvalues.
+
+    Args: g [B, d], H [B, d, d] symmetric. Returns [B]; +inf where no multiplier made M
+    safely definite (the interval bound then stands alone).
+    """
+    return _sound_dual_value(g, H, _dual_search(g, H, iterations))
+
+
+def _dual_search(g: torch.Tensor, H: torch.Tensor, iterations: int) -> torch.Tensor:
+    """The multipliers lambda [B, d] with the lowest dual value seen (inf rows: none)."""
+    B, d = g.shape
+    eye = torch.eye(d, dtype=DTYPE)
+    top = torch.linalg.eigvalsh(H)[:, -1:]
+    scale = H.abs().amax((1, 2))[:, None] + g.abs().amax(-1, keepdim=True) + 1e-300
+    lam = (top.clamp_min(0) + 0.5 * g.abs().sum(-1, keepdim=True) / math.sqrt(d) + 1e-9 * scale).expand(B, d).clone()
+    best_val = torch.full((B,), math.inf, dtype=DTYPE)
+    best_lam = lam.clone()
+    for _ in range(iterations):
+        L, info = torch.linalg.cholesky_ex(torch.diag_embed(lam) - H)
+        ok = info == 0
+        y = torch.cholesky_solve(g[..., None], torch.where(ok[:, None, None], L, eye))[..., 0]
+        val = lam.sum(-1) + 0.25 * (g * y).sum(-1)
+        improve = ok & (val < best_val)
+        best_val = torch.where(improve, val, best_val)
+        best_lam = torch.where(improve[:, None], lam, best_lam)
+        # d(value)/d lambda_j = 1 - (y_j / 2)^2; an indefinite M doubles lambda.
+        grad = 1 - 0.25 * y * y
+        step = torch.where(ok[:, None], torch.exp((-0.5 * grad).clamp(-1, 1)), torch.full_like(lam, 2.0))
+        lam = torch.maximum(lam * step, 1e-12 * scale)
+    return torch.where(torch.isfinite(best_val)[:, None], best_lam, torch.full_like(best_lam, math.inf))
+
+
+def _sound_dual_value(g: torch.Tensor, H: torch.Tensor, lam: torch.Tensor) -> torch.Tensor:
+    """sum(lambda) + max over all s of (g^T s - s^T M s), M = diag(lambda) - H, bounded
+    above soundly; +inf where M is not safely definite."""
+    B, d = g.shape
+    eye = torch.eye(d, dtype=DTYPE)
+    finite = torch.isfinite(lam).all(-1)
+    lam = torch.where(finite[:, None], lam, torch.ones_like(lam))
+    M = torch.diag_embed(lam) - H
+    mu = 0.5 * torch.linalg.eigvalsh(M)[:, 0]
+    # mu bounds M's spectrum from below when M - mu I still factors, with room to spare.
+    _, info = torch.linalg.cholesky_ex(M - mu[:, None, None] * eye)
+    ok = finite & (mu > 1e-12 * (M.abs().amax((1, 2)) + 1e-300)) & (info == 0)
+    Ls, _ = torch.linalg.cholesky_ex(torch.where(ok[:, None, None], M, eye))
+    s0 = 0.5 * torch.cholesky_solve(g[..., None], Ls)[..., 0]
+    Ms0 = (M @ s0[..., None])[..., 0]
+    value = lam.sum(-1) + (g * s0).sum(-1) - (s0 * Ms0).sum(-1)
+    res = g - 2 * Ms0
+    correction = (res * res).sum(-1) / (4 * mu.clamp_min(1e-300))
+    mag = lam.abs().sum(-1) + (g.abs() * s0.abs()).sum(-1) \
+        + (s0.abs() * (M.abs() @ s0.abs()[..., None])[..., 0]).sum(-1)
+    bound = value + correction + _gamma(2 * d) * mag
+    return torch.where(ok, bound, torch.full_like(bound, math.inf))

@@ -1,0 +1,713 @@
+"""Sound stability certificates of the true closed loop by branch and bound.
+
+For a Lyapunov candidate V (positive definite, V(0) = 0), the policy pi and the lander
+f, over a domain box D, the verifier proves
+
+  (a) V > c on the boundary of D, so {x in D : V(x) <= c} is closed and inside D;
+  (b) V_dot(x) = grad V(x) . f(x, clip(pi(x))) <= -delta < 0 for every x in D with
+      rho <= V(x) <= c;
+  (c) {x in D : V(x) <= rho} lies inside the landing tolerances.
+
+Then every trajectory that starts in {V <= c} stays in it, reaches {V <= rho} within
+(c - rho) / delta seconds (and within the sharper ``reach_time_bound``, which integrates
+the proved bound on V_dot level by level), and never leaves it again. Nothing here is a
+sample: every number called proved comes from the sound bounds of
+:mod:`certification.enclosures` over boxes that cover the set. Samples are used only
+to refute: a state where V_dot > -delta caps the level c at once.
+
+The graph bounded is the one the Drake controller runs: the policy's float64 layers
+with its normalisation and hover pin folded in (``PolicyNetwork.affine_layers``), the
+saturation, the lander's own equations (``LanderSpec.derivatives``, called with
+enclosures, sin and cos included) and the candidate's forward-mode derivative.
+
+Branching happens in whitened coordinates z = L^T x, Q = L L^T the candidate's local
+quadratic form (V = x^T Q x + O(|x|^4)), where V's level sets near the target are
+spheres. Boxes are taken in increasing order of their lower bound on V, so the level
+proved so far only grows: at any moment, every state of D with rho <= V < (the least
+lower bound left in the queue) lies in a box already proved. That makes the search an
+anytime one, resumable from a checkpoint of its queue.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import math
+import time
+from pathlib import Path
+from typing import Callable, Optional
+
+import numpy as np
+import torch
+
+from certification.lyapunov import NeuralLyapunov, QuadraticLyapunov, closed_loop_jacobian, growth_rates
+from certification.enclosures import DTYPE, AffineForm, EnclosureMath, QuadraticForm, sum_of_products
+from controllers.files import atomic_torch_save, safe_torch_load
+from controllers.policy import PolicyNetwork, in_dtype
+from controllers.training_loop import progress_bar
+from landers.errors import InputError, raise_first_bad
+from landers.spec import LanderSpec, LandingTolerances
+from landers.torch_twin import torch_dynamics
+
+CANDIDATES = ("nnlf", "quadratic_lyapunov", "quadratic_sdp", "quadratic_half")
+CHECKPOINT_FORMAT = "pinpoint-verification-checkpoint-v1"
+
+
+@dataclasses.dataclass
+class VerificationSettings:
+    """The sound verification stage (YAML section ``verification``)."""
+
+    budget_minutes: float = 3.0
+    """Wall-clock budget per lander [min], shared equally by the candidates."""
+    candidates: tuple = CANDIDATES
+    """Which candidates to verify: nnlf, quadratic_lyapunov (A^T P + P A = -I at hover),
+    quadratic_sdp (the SOS stage's best P on expert pairs), quadratic_half (V = x^T x / 2)."""
+    batch_boxes: int = 512
+    """Boxes split per step (each gives two children, bounded in one batch)."""
+    delta_fraction: float = 0.01
+    """delta = delta_fraction * |gamma| * rho, gamma < 0 the candidate's local growth
+    rate [1/s]: the margin (b) asks for, as a small share of the decay at the inner level."""
+    inner_search_share: float = 0.1
+    """Share of a candidate's budget for the bounds behind (a) and (c) [-]."""
+    checkpoint_seconds: float = 30.0
+    """How often the branch-and-bound queue is written to disk [s]."""
+    sample_states: int = 100000
+    """States sampled to report a verified set's size (box_fraction, xmc_mass) [-]."""
+    check_samples: int = 1000000
+    """States drawn to cross-check every proved set by sampling (a proof admits no state
+    with V_dot >= 0 there) [-]."""
+    seed: int = 7
+
+    def validate(self) -> None:
+        bad = [c for c in self.candidates if c not in CANDIDATES]
+        raise_first_bad("verification", self, [
+            ("budget_minutes", self.budget_minutes > 0, "must be > 0 (the --budget-minutes of 'pinpoint verify')"),
+            ("candidates", len(self.candidates) >= 1 and not bad, f"must be some of {', '.join(CANDIDATES)}"),
+            ("batch_boxes", self.batch_boxes >= 1, "must be >= 1"),
+            ("delta_fraction", 0 < self.delta_fraction < 1, "must be in (0, 1)"),
+            ("inner_search_share", 0 < self.inner_search_share < 1, "must be in (0, 1)"),
+            ("checkpoint_seconds", self.checkpoint_seconds > 0, "must be > 0"),
+            ("sample_states", self.sample_states >= 1, "must be >= 1"),
+            ("check_samples", self.check_samples >= 0, "must be >= 0"),
+        ])
+
+
+# ----------------------------------------------------------------------------- the graph
+class CandidateGraph:
+    """A Lyapunov candidate as enclosure code: V and its derivative along f."""
+
+    def __init__(self, candidate):
+        if isinstance(candidate, NeuralLyapunov):
+            v64 = in_dtype(candidate, DTYPE)
+            with torch.no_grad():
+                self.weights = [W.detach().clone() for W in v64.weights()]
+                self.scale = v64.input_scale.detach().clone()
+                self.Q = v64.local_quadratic(DTYPE).detach()
+            self.kind = "nnlf"
+        elif isinstance(candidate, QuadraticLyapunov):
+            P = candidate.P.detach().to(DTYPE)
+            self.Lt = torch.linalg.cholesky(P).T.contiguous()  # V = |L^T x|^2
+            self.Q = P
+            self.kind = "quadratic"
+        else:
+            raise TypeError(f"no bound graph for {type(candidate).__name__}")
+        self.module = in_dtype(candidate, DTYPE)
+
+    def value(self, x: AffineForm) -> QuadraticForm:
+        if self.kind == "quadratic":
+            w = x.matmul(self.Lt)
+            return sum_of_products(w, w)
+        h = x.scale(self.scale)
+        for W in self.weights:
+            h = h.matmul(W).tanh()
+        return sum_of_products(h, h)
+
+    def value_and_derivative(self, x: AffineForm, f: AffineForm) -> tuple[QuadraticForm, QuadraticForm]:
+        """V = v^T v and V_dot = 2 v^T (dv/dx f), v's tangent carried forward with h."""
+        if self.kind == "quadratic":
+            w = x.matmul(self.Lt)
+            return sum_of_products(w, w), sum_of_products(w, f.matmul(self.Lt)).scale(2.0)
+        h, dh = x.scale(self.scale), f.scale(self.scale)
+        for W in self.weights:
+            h = h.matmul(W).tanh()
+            dh = (1.0 - h.square()) * dh.matmul(W)
+        return sum_of_products(h, h), sum_of_products(h, dh).scale(2.0)
+
+
+class ClosedLoopBounds:
+    """Sound bounds of V and V_dot over boxes of the coordinates z, x = T z."""
+
+    def __init__(self, graph: CandidateGraph, policy: PolicyNetwork, spec: LanderSpec, T: torch.Tensor):
+        self.graph, self.spec = graph, spec
+        self.T = T.to(DTYPE)
+        self.layers = [(torch.as_tensor(W, dtype=DTYPE), torch.as_tensor(b, dtype=DTYPE))
+                       for W, b in policy.affine_layers()]
+        self.u_lo = torch.as_tensor(spec.control_lower, dtype=DTYPE)
+        self.u_hi = torch.as_tensor(spec.control_upper, dtype=DTYPE)
+        self.policy64 = in_dtype(policy, DTYPE)
+        self.boxes_bounded = 0
+
+    def _state(self, zc: torch.Tensor, zr: torch.Tensor, T: torch.Tensor):
+        xc = zc @ T.T
+        xm = T[None] * zr[:, None, :]
+        rad = xm.abs().sum(-1)
+        err = 1e-15 * (xc.abs() + rad)
+        return AffineForm.affine_input(xc, xm), xc - rad - err, xc + rad + err
+
+    def thrust(self, x: AffineForm) -> AffineForm:
+        h = x
+        for W, b in self.layers[:-1]:
+            h = h.matmul(W, b).tanh()
+        W, b = self.layers[-1]
+        return h.matmul(W, b).clip(self.u_lo, self.u_hi)
+
+    def evaluate(self, zc: torch.Tensor, zr: torch.Tensor, with_vdot: bool = True, rho: float = 0.0,
+                 delta: float = 0.0, in_state_coordinates: bool = False) -> dict:
+        """Bounds for boxes zc +- zr [B, d]: x_lo, x_hi [B, n_x]; V_lo, V_hi [B]; and with
+        ``with_vdot`` Vd_hi [B] and a per-dimension split score [B, d].
+
+        The dual bounds, the costly part, tighten only what can change a decision: V_dot's
+        upper bound where the interval bound misses -delta, V's upper bound where it might
+        fall below rho, and V's lower bound of the boxes left open. With
+        ``in_state_coordinates`` the boxes are in x itself (T = I)."""
+        T = torch.eye(self.T.shape[0], dtype=DTYPE) if in_state_coordinates else self.T
+        x, x_lo, x_hi = self._state(zc, zr, T)
+        out = {"x_lo": x_lo, "x_hi": x_hi}
+        if not with_vdot:
+            out["V_lo"], out["V_hi"] = self.graph.value(x).bounds()
+            self.boxes_bounded += len(zc)
+            return out
+        u = self.thrust(x)
+        xs = [x.column(i) for i in range(self.spec.num_states)]
+        us = [u.column(j) for j in range(self.spec.num_controls)]
+        f = AffineForm.stack(self.spec.derivatives(xs, us, self.spec.parameters, EnclosureMath))
+        V, Vd = self.graph.value_and_derivative(x, f)
+        v_lo, v_hi = V.interval_bounds()
+        _, vd_hi = Vd.interval_bounds()
+        vd_hi = Vd.tightened_upper(vd_hi, vd_hi > -delta)
+        v_hi = V.tightened_upper(v_hi, (v_hi >= rho) & (v_lo < rho))
+        v_lo = V.tightened_lower(v_lo, vd_hi > -delta)
+        out["V_lo"], out["V_hi"], out["Vd_hi"] = v_lo, v_hi, vd_hi
+        out["score"] = Vd.sensitivity()  # split where V_dot's enclosure varies most
+        self.boxes_bounded += len(zc)
+        return out
+
+    def true_value(self, x: np.ndarray) -> np.ndarray:
+        """V at states x [B, n_x] (float64, the torch path)."""
+        with torch.no_grad():
+            return self.graph.module(torch.as_tensor(x, dtype=DTYPE)).numpy()
+
+    def true_values(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """V and V_dot at states x [B, n_x], by the torch path (float64), for refutation."""
+        with torch.no_grad():
+            xt = torch.as_tensor(x, dtype=DTYPE)
+            f = torch_dynamics(self.spec, xt, self.policy64.clipped(xt))
+            v, vd = self.graph.module.value_and_derivative(xt, f)
+        return v.numpy(), vd.numpy()
+
+
+# ----------------------------------------------------------------------------- searches
+def _split(zc: np.ndarray, zr: np.ndarray, dims: np.ndarray):
+    """Each box halved along its dimension ``dims``: children (2B, d)."""
+    idx = np.arange(len(zc))
+    r = zr.copy()
+    r[idx, dims] *= 0.5
+    c1, c2 = zc.copy(), zc.copy()
+    c1[idx, dims] -= r[idx, dims]
+    c2[idx, dims] += r[idx, dims]
+    return np.concatenate([c1, c2]), np.concatenate([r, r])
+
+
+def _evaluate_np(bounds: ClosedLoopBounds, zc: np.ndarray, zr: np.ndarray, with_vdot: bool, chunk: int,
+                 rho: float = 0.0, delta: float = 0.0, in_state_coordinates: bool = False) -> dict:
+    parts = []
+    for i in range(0, len(zc), chunk):
+        with torch.no_grad():
+            out = bounds.evaluate(torch.as_tensor(zc[i:i + chunk]), torch.as_tensor(zr[i:i + chunk]), with_vdot,
+                                  rho, delta, in_state_coordinates)
+        parts.append({k: v.numpy() for k, v in out.items()})
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+def minimum_of_v(bounds: ClosedLoopBounds, lower: np.ndarray, upper: np.ndarray, seconds: float,
+                 relative_gap: float = 1e-3, chunk: int = 1024) -> dict:
+    """A sound lower bound of min V over the union of the state boxes [lower_i, upper_i]
+    (best-first branch and bound on V's lower bound, in state coordinates; a split halves
+    the side that is longest in whitened units). Returns {"lower": the bound,
+    "upper_sample": the least V seen at a box centre, "boxes", "converged": gap reached}."""
+    scale = np.abs(torch.linalg.inv(bounds.T).numpy()).sum(0)  # whitened length per state unit
+    c_q, r_q = 0.5 * (lower + upper), 0.5 * (upper - lower)
+    lo_q = _evaluate_np(bounds, c_q, r_q, False, chunk, in_state_coordinates=True)["V_lo"]
+    best = float(bounds.true_value(c_q).min())
+    start, boxes = time.perf_counter(), len(c_q)
+    while len(lo_q) and time.perf_counter() - start < seconds and best - lo_q.min() > relative_gap * abs(best):
+        k = min(chunk // 2, len(lo_q))
+        sel = np.argpartition(lo_q, k - 1)[:k]
+        keep = np.ones(len(lo_q), bool)
+        keep[sel] = False
+        cc, cr = _split(c_q[sel], r_q[sel], np.argmax(r_q[sel] * scale, axis=1))
+        lo_c = _evaluate_np(bounds, cc, cr, False, chunk, in_state_coordinates=True)["V_lo"]
+        boxes += len(cc)
+        best = min(best, float(bounds.true_value(cc).min()))
+        lo_q, c_q, r_q = np.concatenate([lo_q[keep], lo_c]), np.concatenate([c_q[keep], cc]), np.concatenate([r_q[keep], cr])
+        live = lo_q <= best  # a box whose lower bound exceeds a value seen cannot hold the minimum
+        lo_q, c_q, r_q = lo_q[live], c_q[live], r_q[live]
+    lower_bound = min(float(lo_q.min()), best) if len(lo_q) else best
+    return {"lower": lower_bound, "upper_sample": best, "boxes": boxes,
+            "converged": bool(best - lower_bound <= relative_gap * abs(best))}
+
+
+def v_at_most(bounds: ClosedLoopBounds, lower: np.ndarray, upper: np.ndarray, level: float, seconds: float,
+              chunk: int = 1024) -> Optional[bool]:
+    """Whether V <= level on the whole state box [lower, upper]: True proved by bounds,
+    False refuted by a state, None undecided within ``seconds``."""
+    scale = np.abs(torch.linalg.inv(bounds.T).numpy()).sum(0)
+    c_q, r_q = (0.5 * (lower + upper))[None], (0.5 * (upper - lower))[None]
+    start = time.perf_counter()
+    while len(c_q):
+        if time.perf_counter() - start > seconds:
+            return None
+        take = min(len(c_q), chunk // 2)
+        cc, cr, c_q, r_q = c_q[:take], r_q[:take], c_q[take:], r_q[take:]
+        if bounds.true_value(cc).max() > level:
+            return False
+        open_ = _evaluate_np(bounds, cc, cr, False, chunk, in_state_coordinates=True)["V_hi"] > level
+        if open_.any():
+            sc, sr = _split(cc[open_], cr[open_], np.argmax(cr[open_] * scale, axis=1))
+            c_q, r_q = np.concatenate([c_q, sc]), np.concatenate([r_q, sr])
+    return True
+
+
+def _tolerance_box(problem: "CandidateProblem") -> tuple[np.ndarray, np.ndarray]:
+    """The box inscribed in the landing tolerances, cut to the domain (the tilt rate,
+    which the tolerances leave free, spans D)."""
+    t_lo, t_hi = problem.tolerances.inscribed_box(problem.spec)
+    return np.maximum(t_lo, problem.domain_lower), np.minimum(t_hi, problem.domain_upper)
+
+
+def _faces(lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The faces of a box as degenerate boxes (lower, upper) [2n, n]."""
+    los, his = [], []
+    for i in range(len(lower)):
+        for v in (lower[i], upper[i]):
+            lo, hi = lower.copy(), upper.copy()
+            lo[i] = hi[i] = v
+            los.append(lo)
+            his.append(hi)
+    return np.array(los), np.array(his)
+
+
+@dataclasses.dataclass
+class _Search:
+    """The main branch and bound's state (what a checkpoint holds)."""
+
+    zc: np.ndarray
+    zr: np.ndarray
+    v_lo: np.ndarray
+    dims: np.ndarray
+    level_cap: float
+    counterexample: Optional[dict]
+    boxes: int
+    verified: int
+    seconds: float
+    bins: np.ndarray  # worst proved V_dot per level bin (-inf: none yet)
+    vd_max_verified: float
+
+
+def _time_bins(rho: float, c: float, count: int = 64) -> np.ndarray:
+    return np.geomspace(rho, max(c, rho * (1 + 1e-9)), count + 1)
+
+
+def reach_time(rho: float, c: float, edges: np.ndarray, worst: np.ndarray) -> float:
+    """Seconds to go from level c to rho when V_dot <= worst[k] < 0 on each level bin."""
+    total = 0.0
+    for k in range(len(worst)):
+        a, b = max(edges[k], rho), min(edges[k + 1], c)
+        if b <= a:
+            continue
+        if not worst[k] < 0:
+            return math.inf
+        total += (b - a) / -worst[k]
+    return total
+
+
+def _branching_map(graph: CandidateGraph, policy: PolicyNetwork, spec: LanderSpec) -> tuple[torch.Tensor, float]:
+    """(T, gamma): the branching coordinates x = T z, and the candidate's local growth
+    rate gamma [1/s] (V_dot <= gamma V on the linearisation at the target).
+
+    z = R^T L^T x with Q = L L^T the candidate's local quadratic form and R the
+    eigenvectors of L^-1 (Q A + A^T Q) L^-T: then V = |z|^2 + O(|z|^4) and, on the
+    linearisation, V_dot = sum_k rate_k z_k^2, so near the target both forms are diagonal
+    in the branching coordinates and their interval bounds are nearly exact."""
+    rates, R, L = growth_rates(graph.Q, closed_loop_jacobian(policy, spec).to(DTYPE))
+    return torch.linalg.inv(L.T) @ R, float(rates[-1])
+
+
+# ----------------------------------------------------------------------------- one candidate
+@dataclasses.dataclass
+class CandidateProblem:
+    """Everything one verification needs, named."""
+
+    name: str
+    candidate: object
+    policy: PolicyNetwork
+    spec: LanderSpec
+    domain_lower: np.ndarray
+    domain_upper: np.ndarray
+    tolerances: LandingTolerances
+
+
+def _key(problem: CandidateProblem, settings: VerificationSettings) -> str:
+    h = hashlib.sha256()
+    for t in list(problem.candidate.state_dict().values()) + list(problem.policy.state_dict().values()):
+        h.update(t.detach().cpu().double().numpy().tobytes())
+    h.update(np.concatenate([problem.domain_lower, problem.domain_upper]).tobytes())
+    h.update(repr((problem.name, problem.spec.name, dataclasses.asdict(problem.tolerances), settings.delta_fraction,
+                   settings.inner_search_share, settings.batch_boxes)).encode())
+    return h.hexdigest()[:20]
+
+
+def verify_candidate(problem: CandidateProblem, settings: VerificationSettings, budget_seconds: float,
+                     checkpoint: Optional[Path] = None, progress: bool = True,
+                     log: Callable[[str], None] = lambda m: None) -> dict:
+    """Proves (a)-(c) for the largest level c it reaches within ``budget_seconds``.
+
+    Returns the ``verification.<candidate>`` record of report.json (see the module
+    docstring and the README for each field). A checkpoint of the queue is written every
+    ``settings.checkpoint_seconds`` and at the end; a rerun with the same problem and a
+    larger budget continues from it."""
+    spec, pol = problem.spec, problem.policy
+    start = time.perf_counter()
+    graph = CandidateGraph(problem.candidate)
+    T, gamma = _branching_map(graph, pol, spec)
+    bounds = ClosedLoopBounds(graph, pol, spec, T)
+    D_lo, D_hi = problem.domain_lower.astype(float), problem.domain_upper.astype(float)
+    record = {"candidate": problem.name, "sound": False, "domain_lower": D_lo.tolist(), "domain_upper": D_hi.tolist(),
+              "budget_seconds": float(budget_seconds), "growth_rate": gamma,
+              "tolerances": dataclasses.asdict(problem.tolerances)}
+    key = _key(problem, settings)
+    ck = _load_checkpoint(checkpoint, key)
+    if ck is not None:
+        rho, c_boundary, inner, delta = ck["rho"], ck["c_boundary"], ck["inner"], ck["delta"]
+        search: _Search = ck["search"]
+        log(f"{problem.name}: resuming at {search.boxes} boxes, {search.seconds:.0f} s")
+    else:
+        side = settings.inner_search_share * budget_seconds / 2
+        # (c): rho below min V over the faces of the tolerance box T inscribed in the landing
+        # tolerances (inside D). The main search then drops a box with V < rho only when it
+        # lies inside T: a box with V < rho everywhere cannot cross T's faces.
+        t_lo, t_hi = _tolerance_box(problem)
+        f_lo, f_hi = _faces(t_lo, t_hi)
+        inner = minimum_of_v(bounds, f_lo, f_hi, side)
+        rho = inner["lower"] * (1 - 1e-9)
+        # (a): c below min V over D's boundary.
+        f_lo, f_hi = _faces(D_lo, D_hi)
+        boundary = minimum_of_v(bounds, f_lo, f_hi, side)
+        c_boundary = boundary["lower"] * (1 - 1e-9)
+        inner = {"inner": inner, "boundary": boundary}
+        delta = settings.delta_fraction * max(-gamma, 0.0) * max(rho, 0.0)
+        z_half = np.abs(torch.linalg.inv(T).numpy()) @ np.maximum(np.abs(D_lo), np.abs(D_hi))
+        zc, zr = np.zeros((1, spec.num_states)), z_half[None]
+        search = _Search(zc, zr, np.zeros(1), np.zeros(1, int), c_boundary, None, 0, 0, 0.0,
+                         np.full(64, -np.inf), -np.inf)
+        first = _evaluate_np(bounds, zc, zr, True, settings.batch_boxes)
+        search.v_lo, search.dims = first["V_lo"], np.argmax(first["score"], 1)
+        search.seconds = time.perf_counter() - start
+    record.update({"inner_level": float(rho), "boundary_level": float(c_boundary), "delta": float(delta),
+                   "inner_search": inner["inner"], "boundary_search": inner["boundary"]})
+    if not (rho > 0 and delta > 0 and c_boundary > rho):
+        why = ("the candidate grows near the target (local growth rate >= 0), so no margin delta > 0 exists there"
+               if gamma >= 0 else "no positive inner level inside the landing tolerances" if not rho > 0
+               else "the boundary of D is not above the inner level")
+        record.update({"level": 0.0, "reason": why,
+                       "boxes": int(search.boxes + inner["inner"]["boxes"] + inner["boundary"]["boxes"]),
+                       "seconds": time.perf_counter() - start, "inner_within_tolerance": bool(rho > 0)})
+        return record
+    edges = _time_bins(rho, c_boundary)
+    remaining = budget_seconds - search.seconds
+    _branch_and_bound(bounds, search, problem, settings, rho, delta, edges, remaining, checkpoint, key,
+                      {"rho": rho, "c_boundary": c_boundary, "inner": inner, "delta": delta}, progress)
+    c_cert = min(search.level_cap, float(search.v_lo.min()) if len(search.v_lo) else search.level_cap)
+    c = c_cert * (1 - 1e-9)
+    sound = bool(c > rho)
+    record.update({
+        "sound": sound, "level": float(c), "boxes": int(search.boxes + inner["inner"]["boxes"] + inner["boundary"]["boxes"]),
+        "verified_boxes": int(search.verified),
+        "queue": int(len(search.v_lo)), "seconds": float(search.seconds),
+        "boxes_per_second": search.boxes / max(search.seconds, 1e-9),
+        "counterexample": search.counterexample,
+        "inner_within_tolerance": bool(rho > 0),
+        "reach_time_simple": float((c - rho) / delta) if sound else None,
+        "reach_time_bound": float(reach_time(rho, c, edges, search.bins)) if sound else None,
+        "converged": bool(len(search.v_lo) == 0 or search.v_lo.min() >= search.level_cap),
+        "reason": None if sound else "the proved level did not rise above the inner level within the budget",
+    })
+    return record
+
+
+def _branch_and_bound(bounds: ClosedLoopBounds, s: _Search, problem: CandidateProblem,
+                      settings: VerificationSettings, rho: float, delta: float, edges: np.ndarray,
+                      seconds: float, checkpoint: Optional[Path], key: str, fixed: dict, progress: bool) -> None:
+    """Best-first on V's lower bound until the queue holds nothing below the level cap or
+    the time is up; updates ``s`` in place."""
+    D_lo, D_hi = problem.domain_lower, problem.domain_upper
+    T_lo, T_hi = _tolerance_box(problem)
+    start = time.perf_counter()
+    base_seconds = s.seconds
+    last_save = start
+    K = settings.batch_boxes
+    with progress_bar(max(int(seconds), 1), f"verify {problem.name}", progress, unit="s") as bar:
+        while len(s.v_lo) and time.perf_counter() - start < seconds:
+            if s.v_lo.min() >= s.level_cap:
+                break
+            k = min(K, len(s.v_lo))
+            sel = np.argpartition(s.v_lo, k - 1)[:k] if k < len(s.v_lo) else np.arange(len(s.v_lo))
+            keep = np.ones(len(s.v_lo), bool)
+            keep[sel] = False
+            cc, cr = _split(s.zc[sel], s.zr[sel], s.dims[sel])
+            ev = _evaluate_np(bounds, cc, cr, True, 2 * K, rho, delta)
+            s.boxes += len(cc)
+            outside_d = np.any(ev["x_hi"] < D_lo, 1) | np.any(ev["x_lo"] > D_hi, 1)
+            above = ev["V_lo"] > s.level_cap
+            inner = (ev["V_hi"] < rho) & np.all((ev["x_lo"] > T_lo) & (ev["x_hi"] < T_hi), 1)
+            proved = ev["Vd_hi"] <= -delta
+            done = outside_d | above | inner | proved
+            # Level bins: the worst proved V_dot over each level the proved boxes touch.
+            pv = proved & ~outside_d & ~inner & ~above
+            if pv.any():
+                first = np.searchsorted(edges, np.maximum(ev["V_lo"][pv], rho), side="right") - 1
+                last = np.searchsorted(edges, np.minimum(ev["V_hi"][pv], edges[-1]), side="left")
+                worst = ev["Vd_hi"][pv]
+                for k in range(len(s.bins)):
+                    touch = (first <= k) & (last > k)
+                    if touch.any():
+                        s.bins[k] = max(s.bins[k], float(worst[touch].max()))
+                s.verified += int(pv.sum())
+                s.vd_max_verified = max(s.vd_max_verified, float(worst.max()))
+            # Refutation at the centres of the boxes left open.
+            open_ = ~done
+            if open_.any():
+                xc = cc[open_] @ bounds.T.numpy().T
+                in_d = np.all((xc >= D_lo) & (xc <= D_hi), 1)
+                v, vd = bounds.true_values(xc)
+                bad = in_d & (v >= rho) & (v <= s.level_cap) & (vd > -delta)
+                if bad.any():
+                    i = int(np.argmin(np.where(bad, v, np.inf)))
+                    s.level_cap = float(v[i])
+                    s.counterexample = {"state": xc[i].tolist(), "V": float(v[i]), "V_dot": float(vd[i])}
+            s.zc = np.concatenate([s.zc[keep], cc[open_]])
+            s.zr = np.concatenate([s.zr[keep], cr[open_]])
+            s.v_lo = np.concatenate([s.v_lo[keep], ev["V_lo"][open_]])
+            s.dims = np.concatenate([s.dims[keep], np.argmax(ev["score"][open_], 1)])
+            below = s.v_lo < s.level_cap
+            s.zc, s.zr, s.v_lo, s.dims = s.zc[below], s.zr[below], s.v_lo[below], s.dims[below]
+            now = time.perf_counter()
+            s.seconds = base_seconds + (now - start)
+            level = min(s.level_cap, float(s.v_lo.min()) if len(s.v_lo) else s.level_cap)
+            bar.n = min(int(now - start), bar.total)
+            bar.set_postfix(level=f"{level:.4g}", queue=len(s.v_lo), boxes=s.boxes, refresh=True)
+            if checkpoint is not None and now - last_save > settings.checkpoint_seconds:
+                _save_checkpoint(checkpoint, key, s, fixed)
+                last_save = now
+    s.seconds = base_seconds + (time.perf_counter() - start)
+    if checkpoint is not None:
+        _save_checkpoint(checkpoint, key, s, fixed)
+
+
+def _save_checkpoint(path: Path, key: str, s: _Search, fixed: dict) -> None:
+    import json
+
+    atomic_torch_save({
+        "format": CHECKPOINT_FORMAT, "key": key,
+        "zc": torch.as_tensor(s.zc), "zr": torch.as_tensor(s.zr), "v_lo": torch.as_tensor(s.v_lo),
+        "dims": torch.as_tensor(s.dims), "bins": torch.as_tensor(s.bins),
+        "state": json.dumps({"level_cap": s.level_cap, "counterexample": s.counterexample, "boxes": s.boxes,
+                             "verified": s.verified, "seconds": s.seconds, "vd_max_verified": s.vd_max_verified,
+                             **fixed}),
+    }, Path(path))
+
+
+def _load_checkpoint(path: Optional[Path], key: str) -> Optional[dict]:
+    """The checkpoint's search when it belongs to this problem; None otherwise (a damaged
+    or foreign file is ignored and later overwritten)."""
+    import json
+
+    if path is None or not Path(path).exists():
+        return None
+    try:
+        ck = safe_torch_load(path, CHECKPOINT_FORMAT)
+    except InputError:
+        return None
+    if ck.get("key") != key:
+        return None
+    st = json.loads(ck["state"])
+    search = _Search(ck["zc"].numpy(), ck["zr"].numpy(), ck["v_lo"].numpy(), ck["dims"].numpy(), st["level_cap"],
+                     st["counterexample"], st["boxes"], st["verified"], st["seconds"], ck["bins"].numpy(),
+                     st["vd_max_verified"])
+    return {"search": search, "rho": st["rho"], "c_boundary": st["c_boundary"], "inner": st["inner"],
+            "delta": st["delta"]}
+
+
+# ----------------------------------------------------------------------------- the set's size
+def describe_verified_set(bounds: ClosedLoopBounds, problem: CandidateProblem, level: float,
+                          settings: VerificationSettings, seconds: float) -> dict:
+    """Sizes of {x in D : V(x) <= level} a reader can picture.
+
+    ``box_fraction`` and ``xmc_mass`` are shares of independent samples (of the
+    initial-condition box and of X_MC) that fall inside; they measure the set, they do
+    not certify anything. ``inner_box_half_widths`` is proved: the largest box around
+    the target, shaped like the initial-condition box, on which the bounds show V <= level."""
+    spec = problem.spec
+    D_lo, D_hi = problem.domain_lower, problem.domain_upper
+    rng = np.random.default_rng(settings.seed)
+    n = settings.sample_states
+    out = {"size_samples": int(n)}
+    for name, X in (("box_fraction", spec.sample_initial_states(rng, n)), ("xmc_mass", spec.sample_xmc(rng, n))):
+        in_d = np.all((X >= D_lo) & (X <= D_hi), 1)
+        v = np.concatenate([bounds.true_value(X[i:i + 65536]) for i in range(0, n, 65536)])
+        out[name] = float(np.mean(in_d & (v <= level)))
+    w = np.maximum(np.abs(spec.box_lower), np.abs(spec.box_upper))
+    t_max = float(np.min(np.minimum(np.abs(D_lo), D_hi) / w))
+    corners = np.array(np.meshgrid(*[[-1.0, 1.0]] * spec.num_states)).reshape(spec.num_states, -1).T
+    probe = np.concatenate([corners, rng.uniform(-1, 1, (4000, spec.num_states))])
+    lo, hi = 0.0, t_max
+    for _ in range(40):  # the largest factor whose probes stay below the level
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if bounds.true_value(probe * (mid * w)).max() <= level else (lo, mid)
+    out["inner_box_half_widths"], out["inner_box_proved"] = None, False
+    deadline = time.perf_counter() + seconds
+    for f in (1.0, 0.95, 0.9, 0.8, 0.65, 0.5, 0.35, 0.2, 0.1, 0.05):
+        t = f * lo
+        if t <= 0:
+            break
+        left = deadline - time.perf_counter()
+        if left <= 0:
+            break
+        if v_at_most(bounds, -t * w, t * w, level, left) is True:
+            out["inner_box_half_widths"], out["inner_box_proved"] = (t * w).tolist(), True
+            break
+    return out
+
+
+# ----------------------------------------------------------------------------- a lander
+def lyapunov_equation_P(policy: PolicyNetwork) -> Optional[np.ndarray]:
+    """P with A^T P + P A = -I for the closed loop's Jacobian A at hover, or None when A
+    is not Hurwitz."""
+    from scipy.linalg import solve_continuous_lyapunov
+
+    A = closed_loop_jacobian(policy, policy.spec).numpy()
+    if np.linalg.eigvals(A).real.max() >= 0:
+        return None
+    P = solve_continuous_lyapunov(A.T, -np.eye(A.shape[0]))
+    return 0.5 * (P + P.T)
+
+
+def verify_lander(policy: PolicyNetwork, nnlf: NeuralLyapunov, settings: VerificationSettings,
+                  tolerances: LandingTolerances, domain_lower: np.ndarray, domain_upper: np.ndarray,
+                  sdp_P: Optional[np.ndarray] = None, checkpoint_dir: Optional[Path] = None,
+                  progress: bool = True, log: Callable[[str], None] = print) -> dict:
+    """{candidate: record} for the candidates in ``settings.candidates``, each with an
+    equal share of ``settings.budget_minutes``.
+
+    Args:
+        policy, nnlf: the trained policy and NNLF.
+        tolerances: the landing tolerances the inner set must lie in.
+        domain_lower, domain_upper: the box D [state units].
+        sdp_P: the SOS stage's best quadratic on expert pairs (None: not available).
+        checkpoint_dir: where each candidate's queue is checkpointed (None: nowhere).
+    """
+    settings.validate()
+    spec = policy.spec
+    per = 60.0 * settings.budget_minutes / len(settings.candidates)
+    P_lyap = lyapunov_equation_P(policy)
+    made = {
+        "nnlf": (nnlf, None),
+        "quadratic_half": (QuadraticLyapunov(num_states=spec.num_states), None),
+        "quadratic_lyapunov": (QuadraticLyapunov(P_lyap, spec.num_states) if P_lyap is not None else None,
+                               "the closed loop's linearisation at hover is not Hurwitz"),
+        "quadratic_sdp": (_sdp_candidate(sdp_P, spec), "the SOS stage found no best quadratic (its SDP failed "
+                                                       "or the stage did not run)"),
+    }
+    out = {}
+    for name in settings.candidates:
+        candidate, why_not = made[name]
+        if candidate is None:
+            out[name] = {"candidate": name, "sound": False, "level": 0.0, "reason": why_not, "boxes": 0,
+                         "seconds": 0.0, "budget_seconds": per, "domain_lower": list(map(float, domain_lower)),
+                         "domain_upper": list(map(float, domain_upper))}
+            continue
+        problem = CandidateProblem(name, candidate, policy, spec, np.asarray(domain_lower, float),
+                                   np.asarray(domain_upper, float), tolerances)
+        ck = Path(checkpoint_dir) / f"verify_{name}.ckpt" if checkpoint_dir is not None else None
+        size_share = 0.1
+        rec = verify_candidate(problem, settings, per * (1 - size_share), ck, progress, log)
+        if rec["sound"]:
+            graph = CandidateGraph(candidate)
+            bounds = ClosedLoopBounds(graph, policy, spec, _branching_map(graph, policy, spec)[0])
+            rec.update(describe_verified_set(bounds, problem, rec["level"], settings, per * size_share))
+            rec["sampled_check"] = sampled_check(bounds, problem, rec["level"], rec["inner_level"],
+                                                 settings.check_samples, settings.seed + 1)
+        else:
+            rec.update({"box_fraction": 0.0, "xmc_mass": 0.0, "inner_box_half_widths": None, "inner_box_proved": False})
+        if isinstance(candidate, QuadraticLyapunov):
+            rec["P"] = candidate.P.numpy().tolist()
+        rec["budget_seconds"] = per
+        out[name] = rec
+        log(f"[{spec.name}] verify {name}: {'sound' if rec['sound'] else 'not sound'}, level {rec['level']:.4g}, "
+            f"inner {rec.get('inner_level', float('nan')):.3g}, {rec['boxes']} boxes in {rec['seconds']:.0f} s")
+    return out
+
+
+def _sdp_candidate(P, spec) -> Optional[QuadraticLyapunov]:
+    if P is None:
+        return None
+    P = np.asarray(P, float)
+    P = 0.5 * (P + P.T)
+    if P.shape != (spec.num_states, spec.num_states) or np.linalg.eigvalsh(P).min() <= 0:
+        return None
+    return QuadraticLyapunov(P, spec.num_states)
+
+
+def sampled_check(bounds: ClosedLoopBounds, problem: CandidateProblem, level: float, rho: float, count: int,
+                  seed: int = 11, per_ray: int = 10, chunk: int = 65536) -> dict:
+    """An independent sampled cross-check of a proved set {rho <= V <= level}: directions
+    uniform on the sphere of the branching coordinates, and along each, ``per_ray``
+    independent radii R U^(1/n) with R where the ray first leaves {V <= level} (or D);
+    ``count`` states in all. Returns how many fell in the set and how many of those have
+    V_dot >= 0, which a proof admits none of."""
+    spec = problem.spec
+    n = spec.num_states
+    rng = np.random.default_rng(seed)
+    T = bounds.T.numpy()
+    D_lo, D_hi = problem.domain_lower, problem.domain_upper
+    inside = violations = 0
+    worst = -math.inf
+    rays = max(1, count // per_ray)
+    for start in range(0, rays, chunk):
+        m = min(chunk, rays - start)
+        u = rng.normal(size=(m, n))
+        u /= np.linalg.norm(u, axis=1, keepdims=True)
+        step = u @ T.T  # x per unit of z along each ray
+        with np.errstate(divide="ignore", invalid="ignore"):
+            reach = np.where(step > 0, D_hi / step, np.where(step < 0, D_lo / step, np.inf)).min(1)
+        # The first radius where V exceeds the level: a geometric scan, then bisection.
+        grid = reach[:, None] * np.geomspace(1e-4, 1.0, 32)[None]
+        v = bounds.true_value((step[:, None, :] * grid[..., None]).reshape(-1, n)).reshape(m, -1)
+        above = v > level
+        k = np.where(above.any(1), above.argmax(1), grid.shape[1] - 1)
+        lo = np.where(k > 0, grid[np.arange(m), np.maximum(k - 1, 0)], 0.0)
+        hi = np.where(above.any(1), grid[np.arange(m), k], reach)
+        for _ in range(20):
+            mid = 0.5 * (lo + hi)
+            up = bounds.true_value(step * mid[:, None]) > level
+            lo, hi = np.where(up, lo, mid), np.where(up, mid, hi)
+        radius = hi[:, None] * rng.uniform(size=(m, per_ray)) ** (1 / n)
+        x = (step[:, None, :] * radius[..., None]).reshape(-1, n)
+        v, vd = bounds.true_values(x)
+        keep = (v >= rho) & (v <= level) & np.all((x >= D_lo) & (x <= D_hi), 1)
+        inside += int(keep.sum())
+        violations += int((keep & (vd >= 0)).sum())
+        if keep.any():
+            worst = max(worst, float(vd[keep].max()))
+    return {"samples": int(rays * per_ray), "directions": int(rays), "inside": inside, "violations": violations,
+            "worst_vdot": worst}

@@ -1,0 +1,171 @@
+"""Soundness of the verifier: every enclosure holds on sampled points of random boxes, a
+planted violation is never verified, and a proved set survives a dense independent sample."""
+
+import itertools
+
+import numpy as np
+import pytest
+import torch
+
+from certification.enclosures import AffineForm, box_qp_upper, sum_of_products
+from certification.lyapunov import QuadraticLyapunov, closed_loop_jacobian
+from certification.verification import (CandidateProblem, VerificationSettings, lyapunov_equation_P,
+                                        verify_candidate, verify_lander)
+from controllers.policy import PolicyNetwork
+from landers import LandingTolerances, get_spec
+
+BOXES = 10_000
+D, N = 6, 3
+F64 = torch.float64
+
+
+def _random_inputs(seed: int, count: int = 2):
+    """``count`` affine inputs over the same 10^4 boxes, whose scales span four decades,
+    and their values at sampled points: 16 random points and the 64 corners of each box."""
+    g = torch.Generator().manual_seed(seed)
+    s = torch.rand(16, BOXES, D, generator=g, dtype=F64) * 2 - 1
+    corners = torch.tensor(list(itertools.product([-1.0, 1.0], repeat=D)), dtype=F64)
+    s = torch.cat([s, corners[:, None, :].expand(-1, BOXES, -1)])
+    out = []
+    for _ in range(count):
+        scale = 10.0 ** (torch.rand(BOXES, 1, 1, generator=g, dtype=F64) * 4 - 3)
+        center = torch.randn(BOXES, N, generator=g, dtype=F64) * 2
+        matrix = torch.randn(BOXES, N, D, generator=g, dtype=F64) * scale
+        out += [AffineForm.affine_input(center, matrix), center[None] + torch.einsum("bnd,sbd->sbn", matrix, s)]
+    return out
+
+
+def _encloses(form, true) -> int:
+    lo, hi = form.bounds()
+    return int(((true < lo[None]) | (true > hi[None])).sum())
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_each_operation_encloses_sampled_values(seed):
+    x, X, y, Y = _random_inputs(seed)
+    W = torch.randn(4, N, dtype=F64, generator=torch.Generator().manual_seed(seed))
+    b = torch.randn(4, dtype=F64)
+    lo_u, hi_u = torch.tensor([-0.5, 0.0, -2.0], dtype=F64), torch.tensor([0.7, 20.0, 2.0], dtype=F64)
+    cases = {
+        "matmul": (x.matmul(W, b), X @ W.T + b),
+        "tanh": (x.tanh(), torch.tanh(X)),
+        "sin": (x.sin(), torch.sin(X)),
+        "cos": (x.cos(), torch.cos(X)),
+        "clip": (x.clip(lo_u, hi_u), torch.minimum(torch.maximum(X, lo_u), hi_u)),
+        "product": (x * y, X * Y),
+        "square": (x.square(), X * X),
+        "add, scale, constant": (x + y.scale(-2.5) - 1.5, X - 2.5 * Y - 1.5),
+        "sum": (x.sum(), X.sum(-1, keepdim=True)),
+        "tanh layer, then 1 - h^2 times a layer": (
+            (1.0 - x.matmul(W, b).tanh().square()) * y.matmul(W),
+            (1 - torch.tanh(X @ W.T + b) ** 2) * (Y @ W.T)),
+    }
+    for name, (form, true) in cases.items():
+        assert _encloses(form, true) == 0, name
+    # Quadratic forms at the outputs: both the interval and the dual bounds.
+    h = x.matmul(W, b).tanh()
+    H = torch.tanh(X @ W.T + b)
+    for name, q, true in (("sum of squares", sum_of_products(h, h), (H * H).sum(-1)),
+                          ("sum of products", sum_of_products(h, y.matmul(W)), (H * (Y @ W.T)).sum(-1))):
+        for lo, hi in (q.interval_bounds(), q.bounds()):
+            assert int(((true < lo[None]) | (true > hi[None])).sum()) == 0, name
+
+
+def test_box_qp_bound_holds_and_is_exact_in_one_dimension():
+    g = torch.Generator().manual_seed(3)
+    gv = torch.randn(BOXES, D, generator=g, dtype=F64)
+    A = torch.randn(BOXES, D, D, generator=g, dtype=F64)
+    Hm = 0.5 * (A + A.transpose(1, 2))
+    ub = box_qp_upper(gv, Hm)
+    s = torch.cat([torch.rand(64, BOXES, D, generator=g, dtype=F64) * 2 - 1,
+                   torch.tensor(list(itertools.product([-1.0, 1.0], repeat=D)), dtype=F64)[:, None].expand(-1, BOXES, -1)])
+    vals = torch.einsum("sbd,bd->sb", s, gv) + torch.einsum("sbd,bde,sbe->sb", s, Hm, s)
+    assert bool((vals <= ub[None]).all())
+    # One coordinate, a concave quadratic: the bound reaches the exact maximum, 0.09 at s = 0.3,
+    # to within the multipliers' search (the interval bound of the same form gives 0.6).
+    g1, h1 = torch.tensor([[0.6]], dtype=F64), torch.tensor([[[-1.0]]], dtype=F64)
+    assert 0.09 <= float(box_qp_upper(g1, h1)[0]) < 0.09 + 1e-5
+
+
+def _pd_policy(bump: float = 0.0) -> PolicyNetwork:
+    """A point-mass PD law u = u_eq - (x_pos + 2 v) per axis through tanh(0.01 x) units, and,
+    with ``bump``, a planted push of ``bump`` N upward on the slab 2 < z < 3 m (the
+    closed loop is not decreasing there)."""
+    p = PolicyNetwork("point-mass", hidden=(8,), pin_equilibrium=True).double()
+    eps, K = 0.01, np.hstack([-np.eye(3), -2 * np.eye(3)])
+    W1 = np.zeros((8, 6))
+    W1[:6] = eps * np.eye(6)
+    b1 = np.zeros(8)
+    W1[6, 2] = W1[7, 2] = 20.0
+    b1[6], b1[7] = -20.0 * 2.0, -20.0 * 3.0
+    W2 = np.zeros((3, 8))
+    W2[:, :6] = K / eps
+    W2[2, 6], W2[2, 7] = 0.5 * bump, -0.5 * bump
+    with torch.no_grad():
+        p.net[0].weight.copy_(torch.as_tensor(W1))
+        p.net[0].bias.copy_(torch.as_tensor(b1))
+        p.net[2].weight.copy_(torch.as_tensor(W2))
+        p.net[2].bias.zero_()
+    return p
+
+
+def _problem(policy, name="quadratic_lyapunov"):
+    spec = get_spec("point-mass")
+    P = lyapunov_equation_P(policy)
+    return CandidateProblem(name, QuadraticLyapunov(P, 6), policy, spec, spec.domain_lower, spec.domain_upper,
+                            LandingTolerances())
+
+
+@pytest.fixture(scope="module")
+def planted():
+    policy = _pd_policy(bump=6.0)
+    rec = verify_candidate(_problem(policy), VerificationSettings(check_samples=0), 25.0, progress=False)
+    return policy, rec
+
+
+def test_planted_violation_is_never_verified(planted):
+    policy, rec = planted
+    spec = policy.spec
+    P = lyapunov_equation_P(policy)
+    # The violations: states in the slab where V_dot > 0 on the true loop.
+    rng = np.random.default_rng(0)
+    X = rng.uniform(spec.domain_lower, spec.domain_upper, (400_000, 6))
+    X[:, 2] = rng.uniform(2.0, 3.0, len(X))
+    X[:, 3:] *= 0.2
+    with torch.no_grad():
+        xt = torch.as_tensor(X)
+        from landers.torch_twin import torch_dynamics
+
+        f = torch_dynamics(spec, xt, policy.clipped(xt)).numpy()
+    v = np.einsum("ij,jk,ik->i", X, P, X)
+    vd = 2 * np.einsum("ij,jk,ik->i", X, P, f)
+    assert (vd > 0).sum() > 1000, "the planted bump must break the decrease"
+    assert rec["sound"], rec.get("reason")
+    assert rec["level"] < v[vd > -rec["delta"]].min(), "a proved set contains a planted violation"
+    assert rec["counterexample"] is not None and rec["counterexample"]["V_dot"] > -rec["delta"]
+
+
+def test_proved_set_survives_a_dense_independent_sample(planted):
+    from certification.verification import CandidateGraph, ClosedLoopBounds, _branching_map, sampled_check
+
+    policy, rec = planted
+    problem = _problem(policy)
+    graph = CandidateGraph(problem.candidate)
+    bounds = ClosedLoopBounds(graph, policy, problem.spec, _branching_map(graph, policy, problem.spec)[0])
+    check = sampled_check(bounds, problem, rec["level"], rec["inner_level"], 1_000_000)
+    assert check["inside"] > 10_000 and check["violations"] == 0 and check["worst_vdot"] < 0
+
+
+def test_without_the_bump_the_level_is_higher_and_a_growing_candidate_fails(planted):
+    _, bumped = planted
+    clean = _pd_policy(bump=0.0)
+    rec = verify_candidate(_problem(clean), VerificationSettings(check_samples=0), 15.0, progress=False)
+    assert rec["sound"] and rec["level"] > bumped["level"]
+    out = verify_lander(clean, None, VerificationSettings(candidates=("quadratic_half",), budget_minutes=0.2,
+                                                          check_samples=0, sample_states=1000),
+                        LandingTolerances(), clean.spec.domain_lower, clean.spec.domain_upper, progress=False,
+                        log=lambda m: None)
+    half = out["quadratic_half"]
+    A = closed_loop_jacobian(clean, clean.spec).numpy()
+    if np.linalg.eigvalsh(A + A.T).max() > 0:  # 1/2 x^T x grows along some direction near the target
+        assert not half["sound"] and half["growth_rate"] > 0
