@@ -366,7 +366,7 @@ class QuadraticForm:
     def tightened_upper(self, hi: torch.Tensor, where: torch.Tensor | None = None) -> torch.Tensor:
         """``hi`` lowered by the dual bound on the boxes ``where`` (all when None)."""
         idx = torch.arange(len(hi)) if where is None else torch.nonzero(where)[:, 0]
-        if len(idx) == 0:
+        if len(idx) == 0 or self.g.shape[-1] == 0:  # nothing to tighten, or plain intervals
             return hi
         err = ELEMENTWISE_MARGIN * (self.c[idx].abs() + self.r[idx])
         up = self.c[idx] + box_qp_upper(self.g[idx], self.H[idx]) + self.r[idx] + err

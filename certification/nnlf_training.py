@@ -129,7 +129,8 @@ class ConstrainedSettings:
     growth_rate_target: float = 0.5
     """As NnlfSettings.growth_rate_target [-]."""
     near_target_share: float = 0.0
-    """As NnlfSettings.near_target_share, for the episodes' fresh X_MC states [-]."""
+    """As NnlfSettings.near_target_share, for the episodes' fresh X_MC states; the
+    policy's controls at those states are detached, so they shape the NNLF only [-]."""
     near_target_decades: float = 3.0
 
     def validate(self) -> None:
@@ -178,14 +179,22 @@ def growth_rate_penalty(V: NeuralLyapunov, A: torch.Tensor, target_fraction: flo
     return torch.relu((gamma - target_fraction * best) / abs(best)).float()
 
 
+def near_target_rows(batch: int, share: float) -> int:
+    """How many rows of each batch of ``batch`` states are scaled towards the target."""
+    return int(round(share * batch))
+
+
 def xmc_batch(spec: LanderSpec, rng: np.random.Generator, count: int, near_share: float = 0.0,
-              decades: float = 3.0) -> np.ndarray:
-    """X_MC states, the first round(near_share * count) scaled towards the target by
-    log-uniform factors 10^-U(0, decades) (no extra draws when near_share is 0)."""
+              decades: float = 3.0, batch: int | None = None) -> np.ndarray:
+    """X_MC states; in each run of ``batch`` rows (default: all ``count``) the first
+    near_target_rows(batch, near_share) are scaled towards the target by log-uniform
+    factors 10^-U(0, decades). No extra draws are made when near_share is 0."""
     x = spec.sample_xmc(rng, count)
-    k = int(round(near_share * count))
+    batch = batch or count
+    k = near_target_rows(batch, near_share)
     if k:
-        x[:k] *= 10.0 ** (-rng.uniform(0.0, decades, (k, 1)))
+        rows = np.nonzero(np.arange(count) % batch < k)[0]
+        x[rows] *= 10.0 ** (-rng.uniform(0.0, decades, (len(rows), 1)))
     return x
 
 
@@ -356,14 +365,18 @@ def _constrained_episode(V, policy, spec, s: ConstrainedSettings, opt, Xt, Ut, e
     rollout and hover terms). Returns the rollout terms of the last batch (or {})."""
     rng = np.random.default_rng([s.seed, 1000 + ep])
     gen = torch.Generator().manual_seed(s.seed * 100003 + ep)
-    xmc = torch.as_tensor(xmc_batch(spec, rng, s.samples_per_episode, s.near_target_share, s.near_target_decades),
-                          dtype=torch.float32)
+    xmc = torch.as_tensor(xmc_batch(spec, rng, s.samples_per_episode, s.near_target_share, s.near_target_decades,
+                                    s.batch_size), dtype=torch.float32)
+    k = near_target_rows(s.batch_size, s.near_target_share)
     last = {}
     for i in range(0, len(xmc), s.batch_size):
         x = xmc[i:i + s.batch_size]
         idx = torch.randint(len(Xt), (min(s.batch_size, len(Xt)),), generator=gen)
         mse = policy.imitation_loss(Xt[idx], Ut[idx])
-        r, _ = normalised_vdot(V, spec, x, policy.clipped(x))
+        u = policy.clipped(x)
+        if k:  # the near-target states shape the NNLF only: no gradient from them reaches the policy
+            u = torch.cat([u[:k].detach(), u[k:]])
+        r, _ = normalised_vdot(V, spec, x, u)
         loss = mse + lam * penalty(r, s.margin)
         if s.rollout_weight > 0:
             roll, terminal, excess = rollout.sampled_loss(policy, s.rollout_batch_size, gen)
@@ -371,6 +384,9 @@ def _constrained_episode(V, policy, spec, s: ConstrainedSettings, opt, Xt, Ut, e
             last = {"rollout_terminal": float(terminal.detach()), "rollout_fuel_excess": float(excess.detach())}
         if s.hover_stability_margin > 0 or s.growth_rate_weight > 0:
             A = closed_loop_jacobian(policy, spec, create_graph=s.hover_stability_margin > 0)
+            if not bool(torch.isfinite(A).all()):
+                raise FloatingPointError(f"constrained training diverged at episode {ep}: the closed loop's "
+                                         "Jacobian at hover is not finite; lower constrained.policy_learning_rate")
         if s.hover_stability_margin > 0:
             loss = loss + torch.relu(torch.linalg.eigvals(A).real.max() + s.hover_stability_margin).to(loss.dtype)
         if s.growth_rate_weight > 0:  # the NNLF's term: A is detached inside

@@ -63,7 +63,19 @@ def _solver(name: str):
     return ScsSolver() if name == "scs" else ClarabelSolver()
 
 
-def best_quadratic_on_pairs(spec, X: np.ndarray, F: np.ndarray, solver: str = "clarabel", max_pairs: int = 4000) -> dict:
+def _solve(name: str, prog, max_iterations: int | None = None):
+    """Solves ``prog`` with the named open-source solver (its iteration cap when given)."""
+    from pydrake.solvers import SolverOptions
+
+    solver = _solver(name)
+    options = SolverOptions()
+    if max_iterations is not None:
+        options.SetOption(solver.solver_id(), "max_iter" if name == "clarabel" else "max_iters", int(max_iterations))
+    return solver.Solve(prog, None, options)
+
+
+def best_quadratic_on_pairs(spec, X: np.ndarray, F: np.ndarray, solver: str = "clarabel", max_pairs: int = 4000,
+                            max_iterations: int | None = None) -> dict:
     """SDP over P: min sum_i t_i s.t. 2 x_i^T P f_i <= t_i, t_i >= 0, P >= I, trace P <= n * 100.
 
     Then: the share of pairs with x^T P f <= 0, and whether some P >= I satisfies all
@@ -103,13 +115,13 @@ def best_quadratic_on_pairs(spec, X: np.ndarray, F: np.ndarray, solver: str = "c
 
     start = time.perf_counter()
     prog, P = program(True)
-    res = _solver(solver).Solve(prog)
+    res = _solve(solver, prog, max_iterations)
     Pv, frac = None, float("nan")
     if res.is_success():
         Pv = res.GetSolution(P)
         frac = float(np.mean(np.einsum("ij,jk,ik->i", Xs, Pv, Fs) <= 1e-9))
     feas_prog, Pf = program(False)
-    feas = _solver(solver).Solve(feas_prog)
+    feas = _solve(solver, feas_prog, max_iterations)
     if feas.is_success():
         # The L1 optimum can leave slacks at solver-tolerance size (counted as violations);
         # the feasibility solution is then the better P, and both are judged the same way.
@@ -230,7 +242,7 @@ def roa_certificate(policy, spec, degree: int = 1, radius: float = 0.5, multipli
         eps = 1e-6
         expr = -Vdot - lam.ToExpression() * (rho - V) - eps * (x @ x)
         prog.AddSosConstraint(expr)
-        res = _solver(solver).Solve(prog)
+        res = _solve(solver, prog)
         status = res.get_solution_result()
         if not res.is_success() and status not in (SolutionResult.kInfeasibleConstraints,
                                                    SolutionResult.kDualInfeasible):

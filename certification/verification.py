@@ -137,8 +137,11 @@ class CandidateGraph:
 class ClosedLoopBounds:
     """Sound bounds of V and V_dot over boxes of the coordinates z, x = T z."""
 
-    def __init__(self, graph: CandidateGraph, policy: PolicyNetwork, spec: LanderSpec, T: torch.Tensor):
-        self.graph, self.spec = graph, spec
+    def __init__(self, graph: CandidateGraph, policy: PolicyNetwork, spec: LanderSpec, T: torch.Tensor,
+                 intervals_only: bool = False):
+        """``intervals_only``: plain interval arithmetic (the same operations with no box
+        coordinates), the baseline benchmarks/verification.py compares against."""
+        self.graph, self.spec, self.intervals_only = graph, spec, intervals_only
         self.T = T.to(DTYPE)
         self.layers = [(torch.as_tensor(W, dtype=DTYPE), torch.as_tensor(b, dtype=DTYPE))
                        for W, b in policy.affine_layers()]
@@ -152,6 +155,8 @@ class ClosedLoopBounds:
         xm = T[None] * zr[:, None, :]
         rad = xm.abs().sum(-1)
         err = 1e-15 * (xc.abs() + rad)
+        if self.intervals_only:
+            return AffineForm.constant(xc, 0, rad + err), xc - rad - err, xc + rad + err
         return AffineForm.affine_input(xc, xm), xc - rad - err, xc + rad + err
 
     def thrust(self, x: AffineForm) -> AffineForm:

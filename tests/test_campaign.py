@@ -106,12 +106,20 @@ def test_cli_rejects_other_settings_and_keeps_data(tmp_path, root):
 
 def test_expert_json(root):
     env = dict(os.environ, PYTHONPATH=str(root))
-    r = _cli("expert", "--lander", "point-mass", "--x0", "1,2,10,0.5,0.2,-0.3", "--nodes", "40", "--json", env=env)
+    x0 = [1.0, 2.0, 10.0, 0.5, 0.2, -0.3]
+    r = _cli("expert", "--lander", "point-mass", "--x0", ",".join(map(str, x0)), "--nodes", "40", "--json", env=env)
     assert r.returncode == 0, r.stderr
     data = json.loads(r.stdout)
-    assert data["success"] and len(data["states"]) == 40 and len(data["controls"][0]) == 3
-    for key in ("cost", "t_final", "times", "iterations", "solve_seconds", "max_defect"):
-        assert key in data
+    assert data["success"] and data["reason"] == "ok" and data["lander"] == "point-mass"
+    t, X, U = np.array(data["times"]), np.array(data["states"]), np.array(data["controls"])
+    assert X.shape == (40, 6) and U.shape == (40, 3) and t.shape == (40,)
+    np.testing.assert_allclose(X[0], x0, atol=1e-9)  # starts where asked ...
+    assert np.abs(X[-1]).max() < 1e-6  # ... and lands at the target
+    assert np.all(np.diff(t) > 0) and t[0] == 0 and data["t_final"] == pytest.approx(t[-1])
+    assert np.all(U >= [-20 - 1e-6, -20 - 1e-6, -1e-6]) and np.all(U <= 20 + 1e-6)
+    cost = np.trapezoid(np.sqrt((U ** 2).sum(1) + 0.1), t)  # the smoothed fuel integral it minimised
+    assert data["cost"] == pytest.approx(cost, rel=1e-9)
+    assert data["iterations"] > 0 and data["max_defect"] < 1e-5 and data["solve_seconds"] > 0
 
 
 def test_more_trajectories_extend_a_folder_and_keep_solved_files(tmp_path):

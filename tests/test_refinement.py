@@ -81,16 +81,29 @@ def test_refinement_lowers_the_rollout_loss(tiny_clone):
     assert res.policy.equilibrium_error() < 1e-6  # the hover pin survives the refinement
 
 
-def test_constrained_rollout_term_needs_its_objective_and_runs(tiny_clone):
+def test_constrained_rollout_term_needs_its_objective_and_pulls_the_rollouts(tiny_clone):
+    """Co-training with the rollout term ends with a lower rollout loss on a fixed draw of
+    starts than the same co-training without it."""
     spec, recs, X, U, clone = tiny_clone
-    V = make_nnlf(spec, NnlfSettings(layers=(16, 16, 16)))
-    s = ConstrainedSettings(max_episodes=2, samples_per_episode=400, batch_size=200, validation_samples=400,
-                            rollout_weight=1.0, rollout_batch_size=16)
+    starts = ExpertStarts(spec, recs)
+    objective = RolloutObjective(spec, starts, RefinementSettings())
+    s = ConstrainedSettings(max_episodes=5, samples_per_episode=800, batch_size=200, validation_samples=400,
+                            rollout_weight=1.0, rollout_batch_size=32, policy_learning_rate=2e-3)
     with pytest.raises(ValueError, match="rollout_weight"):
-        constrained_training(V, clone, spec, X, U, X, U, s, progress=False)
-    objective = RolloutObjective(spec, ExpertStarts(spec, recs), RefinementSettings())
-    out = constrained_training(V, clone, spec, X, U, X, U, s, progress=False, rollout=objective)
-    assert len(out["episodes"]) == 2 and np.isfinite(out["episodes"][-1]["rollout_terminal"])
+        constrained_training(make_nnlf(spec, NnlfSettings(layers=(16, 16, 16))), clone, spec, X, U, X, U, s,
+                             progress=False)
+    draw = starts.draw(256, torch.Generator().manual_seed(99))
+    losses = {}
+    for weight in (0.0, 1.0):
+        policy = type(clone)("point-mass", clone.hidden, pin_equilibrium=True)
+        policy.load_state_dict(clone.state_dict())
+        out = constrained_training(make_nnlf(spec, NnlfSettings(layers=(16, 16, 16))), policy, spec, X, U, X, U,
+                                   ConstrainedSettings(**{**s.__dict__, "rollout_weight": weight}), progress=False,
+                                   rollout=objective if weight else None)
+        assert len(out["episodes"]) == 5
+        with torch.no_grad():
+            losses[weight] = float(objective.loss(policy, *draw)[0])
+    assert losses[1.0] < 0.95 * losses[0.0], losses
 
 
 def test_bad_closed_loop_setting_names_the_field():

@@ -23,33 +23,64 @@ def tiny_run(tmp_path_factory, root):
 
 
 def test_report_has_every_section(tiny_run):
+    from certification.certificates import clopper_pearson_lower
+    from certification.lyapunov import NeuralLyapunov, batched_vdot
+    from controllers.campaign import TrajectoryDataset
+
     rep = json.loads((tiny_run / "report.json").read_text())
     for lander in ("point-mass", "rigid-body"):
         r = rep[lander]
+        d = tiny_run / lander
+        ds = TrajectoryDataset(d / "data")
+        Xt, Ut, ids = ds.pairs("test")
+        # The step-1 certificate is what the files say, by trajectory and by state.
+        vd = batched_vdot(NeuralLyapunov.load(d / "nnlf_step1.pt"), ds.spec, Xt, Ut)
+        c = r["certificates"]["nnlf_expert_test"]
+        assert c["sampling_unit"] == "trajectory" and c["total"] == len(set(ids.tolist()))
+        assert c["states"] == len(Xt) and c["states_satisfied"] == int((vd <= 0).sum())
+        assert c["satisfied"] == sum(bool(np.all(vd[ids == i] <= 0)) for i in set(ids.tolist()))
+        assert c["test_trajectories"] == ds.split_status("test")
         for key in ("quadratic_expert_test", "nnlf_expert_test", "nnlf_mc_test", "nnlf_closed_loop"):
             c = r["certificates"][key]
-            assert 0 <= c["fraction"] <= 1 and c["total"] > 0 and c["lower_bound_95"] <= c["fraction"]
-            assert c["distribution"] and "worst_vdot" in c and c["level"] in ("I", "II", "none")
+            assert c["fraction"] == c["satisfied"] / c["total"]
+            assert c["lower_bound_95"] == pytest.approx(clopper_pearson_lower(c["satisfied"], c["total"]), abs=1e-12)
+            assert c["level"] == ("II" if c["lower_bound_95"] >= c["p_satisfy"] else "none")
+        assert r["certificates"]["nnlf_mc_test"]["sampling_unit"] == "state"
+        mc = r["monte_carlo"]
+        assert r["certificates"]["nnlf_closed_loop"]["sampling_unit"] == "trajectory"
+        assert r["certificates"]["nnlf_closed_loop"]["total"] == mc["landings"] == 6
+        rows = json.loads((d / "monte_carlo.json").read_text())["rows"]
+        assert mc["landed"] == sum(row["landed"] for row in rows)
+        assert mc["fuel_gap_samples"] == sum(np.isfinite(row["fuel_gap_pct"]) for row in rows)
         assert r["policy"]["equilibrium_error"] < 1e-9
         assert np.isfinite(r["policy"]["open_loop_test_mse_refined"]) and r["policy"]["constrained_rollout_weight"] == 1.0
-        for key in ("landings", "landed", "landed_fraction", "landed_lower_95", "fuel_gap_median_pct", "fuel_gap_p95_pct",
-                    "fuel_gap_median_ci95", "fuel_gap_samples"):
-            assert key in r["monte_carlo"]
-        assert np.isfinite(r["local_linearisation"]["nnlf_growth_rate"]) and len(r["local_linearisation"]["closed_loop_eigenvalues_real"]) == 6
-        for key in ("quadratic_expert_best_fraction", "roa_rho", "roa_surrogate_error", "solver"):
-            assert key in r["sos"]
-        assert r["sos"]["roa_rho"] >= 0
+        loc = r["local_linearisation"]
+        assert loc["nnlf_locally_decreasing"] == (loc["nnlf_growth_rate"] < 0)
+        assert loc["best_possible_growth_rate"] == pytest.approx(2 * max(loc["closed_loop_eigenvalues_real"]))
+        sos = r["sos"]
+        assert sos["roa_caveat"] == "surrogate only, not a certificate of the true loop"
+        assert sos["roa_rho"] == 0 or sos["roa_check_samples"] > 0
+        for name in ("nnlf", "quadratic_lyapunov", "quadratic_sdp", "quadratic_half"):
+            v = r["verification"][name]
+            assert v["domain_lower"] == list(ds.spec.domain_lower) and v["sound"] in (True, False)
+            if v["sound"]:  # a proved set: its own cross-check found nothing, and its levels are ordered
+                assert v["level"] > v["inner_level"] > 0 and v["delta"] > 0 and v["inner_within_tolerance"]
+                assert v["sampled_check"]["violations"] == 0
+            else:
+                assert v["reason"]
     md = (tiny_run / "report.md").read_text()
-    for needle in ("74.8 %", "Monte Carlo", "SOS", "figures/vdot_nnlf_mc_test.png", "Stage timings", "## Settings"):
+    for needle in ("74.8 %", "Monte Carlo", "surrogate only, not a certificate of the true loop", "### Verified",
+                   "figures/vdot_nnlf_mc_test.png", "Stage timings", "## Settings", "sampling unit"):
         assert needle in md
-    for fig in ("vdot_quadratic_expert_test.png", "training_curves.png", "monte_carlo_histories.png", "sos_vs_nnlf_coverage.png"):
+    for fig in ("vdot_quadratic_expert_test.png", "training_curves.png", "monte_carlo_histories.png",
+                "sos_vs_nnlf_coverage.png", "verified_sets.png"):
         assert (tiny_run / "point-mass" / "figures" / fig).stat().st_size > 1000
 
 
 def test_rerun_is_cached_and_report_rebuilds(tiny_run, root):
     r = _cli(root, "run", "--lander", "point-mass", "--out", str(tiny_run), "--config", str(root / "tests" / "tiny.yaml"))
     assert r.returncode == 0, r.stderr[-2000:]
-    assert r.stderr.count(": cached") >= 6 and ": running" not in r.stderr
+    assert r.stderr.count(": cached") >= 8 and ": running" not in r.stderr
     (tiny_run / "report.md").unlink()
     assert _cli(root, "report", str(tiny_run)).returncode == 0
     assert (tiny_run / "report.md").exists()
@@ -108,3 +139,39 @@ def test_per_lander_trajectory_counts(tmp_path):
         cfg.write_text(f"data:\n  trajectories_by_lander: {bad}\n")
         with pytest.raises(PinpointError, match=needle):
             load_settings("quick", str(cfg))
+
+
+def test_settings_rebuild_from_settings_json(tiny_run, root):
+    from pinpoint.settings import load_settings, settings_from_record
+
+    record = json.loads((tiny_run / "settings.json").read_text())
+    assert settings_from_record(record) == load_settings("quick", str(root / "tests" / "tiny.yaml"))
+
+
+def test_train_certify_simulate_sos_verify_from_the_cli(tiny_run, root, tmp_path):
+    """Each stage command on its own, on the tiny run's point-mass dataset."""
+    run = tmp_path / "RUN2"
+    cfg = str(root / "tests" / "tiny.yaml")
+    r = _cli(root, "train", "--data", str(tiny_run / "point-mass" / "data"), "--out", str(run), "--config", cfg,
+             "--terminal-data", str(tiny_run / "point-mass" / "data_terminal"))
+    assert r.returncode == 0, r.stderr[-2000:]
+    d = run / "point-mass"
+    for f in ("policy_pretrained.pt", "policy_refined.pt", "nnlf_step1.pt", "nnlf_step2.pt", "policy.pt", "nnlf.pt"):
+        assert (d / f).stat().st_size > 1000
+    # The same data and settings give the same networks as the full run's.
+    import torch
+    a = torch.load(d / "policy.pt", weights_only=True)["state_dict"]
+    b = torch.load(tiny_run / "point-mass" / "policy.pt", weights_only=True)["state_dict"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    for args, out in ((["certify"], "certificates.json"), (["simulate", "--landings", "3"], "monte_carlo.json"),
+                      (["sos"], "sos.json"), (["verify", "--budget-minutes", "0.1"], "verification.json")):
+        r = _cli(root, *args, str(run))
+        assert r.returncode == 0, (args, r.stderr[-2000:])
+        assert (d / out).exists()
+    rep = json.loads((run / "report.json").read_text())["point-mass"]
+    assert rep["monte_carlo"]["landings"] == 3 and set(rep["verification"]) == {
+        "nnlf", "quadratic_lyapunov", "quadratic_sdp", "quadratic_half"}
+    assert rep["verification"]["nnlf"]["budget_seconds"] == pytest.approx(6 / 4)
+    for bad in (["verify", str(run), "--budget-minutes", "0"], ["verify", str(tmp_path / "none")]):
+        r = _cli(root, *bad)
+        assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr

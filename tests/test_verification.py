@@ -169,3 +169,33 @@ def test_without_the_bump_the_level_is_higher_and_a_growing_candidate_fails(plan
     A = closed_loop_jacobian(clean, clean.spec).numpy()
     if np.linalg.eigvalsh(A + A.T).max() > 0:  # 1/2 x^T x grows along some direction near the target
         assert not half["sound"] and half["growth_rate"] > 0
+
+
+def test_adversarial_search_finds_the_planted_violation():
+    from certification.certificates import adversarial_search
+
+    policy = _pd_policy(bump=6.0)
+    spec = policy.spec
+    V = QuadraticLyapunov(lyapunov_equation_P(policy), 6)
+    starts = spec.sample_initial_states(np.random.default_rng(1), 4000) * 0.5
+    lo, hi = spec.domain_lower * 0.5, spec.domain_upper * 0.5
+    found = adversarial_search(V, policy, spec, starts, lo, hi, steps=60)
+    clean = adversarial_search(V, _pd_policy(bump=0.0), spec, starts, lo, hi, steps=60)
+    assert found["worst_vdot"] > 0 and 1.9 < found["state"][2] < 3.1  # in the bump's slab
+    assert clean["worst_vdot"] < found["worst_vdot"]
+
+
+def test_sos_region_of_a_near_linear_loop_is_its_lyapunov_ellipsoid():
+    """The PD law is almost linear, so its degree-1 surrogate is the law itself: the SOS
+    program must certify the whole fit box for the P of A^T P + P A = -I."""
+    from scipy.linalg import solve_continuous_lyapunov
+
+    from certification.sos import SURROGATE_CAVEAT, roa_certificate
+
+    policy = _pd_policy(bump=0.0)
+    spec = policy.spec
+    roa = roa_certificate(policy, spec, degree=1, radius=0.05, solver="scs", check_samples=5000)
+    A = closed_loop_jacobian(policy, spec).numpy()
+    np.testing.assert_allclose(roa["P"], solve_continuous_lyapunov(A.T, -np.eye(6)), rtol=1e-3, atol=1e-6)
+    assert roa["roa_rho"] == pytest.approx(roa["roa_rho_box_limit"], rel=1e-6)
+    assert roa["check_positive_vdot_true_closed_loop"] == 0 and roa["caveat"] == SURROGATE_CAVEAT

@@ -32,3 +32,7 @@ monte_carlo:
   landings: 6
 sos:
   check_samples: 2000
+verification:
+  budget_minutes: 0.3
+  check_samples: 20000
+  sample_states: 5000

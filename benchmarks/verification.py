@@ -1,0 +1,77 @@
+"""Throughput and tightness of the verifier's bounds (certification.verification) on the
+point-mass NNLF graph: the enclosures (affine forms, quadratic outputs) against plain
+interval arithmetic over the same boxes, and boxes per second inside the branch and
+bound, all measured in one run.
+
+    python benchmarks/verification.py [RUN]     (default RUN: runs/quick; needs
+                                                 RUN/point-mass/policy.pt and nnlf.pt)
+
+Without a run folder, an untrained policy and NNLF of the paper's sizes stand in.
+"""
+
+import os
+import platform
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from certification.lyapunov import NeuralLyapunov, default_input_scale
+from certification.verification import (CandidateGraph, CandidateProblem, ClosedLoopBounds, VerificationSettings,
+                                        _branching_map, verify_candidate)
+from controllers.policy import PolicyNetwork
+from landers import LandingTolerances, get_spec
+from throughput import timeit  # benchmarks/throughput.py: median of reps after a warm-up
+
+
+def main():
+    run = Path(sys.argv[1] if len(sys.argv) > 1 else "runs/quick") / "point-mass"
+    spec = get_spec("point-mass")
+    if (run / "policy.pt").exists() and (run / "nnlf.pt").exists():
+        policy, V, source = PolicyNetwork.load(run / "policy.pt"), NeuralLyapunov.load(run / "nnlf.pt"), str(run)
+    else:
+        torch.manual_seed(0)
+        policy = PolicyNetwork("point-mass", u_mean=spec.hover_thrust, u_std=np.full(3, 4.0))
+        V, source = NeuralLyapunov(input_scale=default_input_scale(spec)), "untrained stand-ins"
+    graph = CandidateGraph(V)
+    T, gamma = _branching_map(graph, policy, spec)
+    enclosures = ClosedLoopBounds(graph, policy, spec, T)
+    intervals = ClosedLoopBounds(graph, policy, spec, T, intervals_only=True)
+    # Boxes like those the search meets: centres at whitened radius 10^-3..10^0, sides a
+    # quarter of their distance to the target.
+    rng = np.random.default_rng(0)
+    B = 1024
+    u = rng.normal(size=(B, 6))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    radius = 10.0 ** rng.uniform(-3, 0, (B, 1))
+    zc, zr = torch.as_tensor(u * radius), torch.as_tensor(np.repeat(radius / 4 / np.sqrt(6), 6, 1))
+    samples = torch.as_tensor(rng.uniform(-1, 1, (64, B, 6)))
+    xs = ((zc[None] + zr[None] * samples) @ T.T).reshape(-1, 6).numpy()
+    _, vd = enclosures.true_values(xs)
+    vd_max = vd.reshape(64, B).max(0)
+    print(f"verifier bounds, point-mass NNLF {V.widths} and policy 6-100-100-3 ({source})")
+    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch "
+          f"{torch.__version__}, {torch.get_num_threads()} threads; batch {B} boxes; local growth rate {gamma:.3g} 1/s")
+    print(f"{'bounds':<34} {'boxes/s':>10} {'V_dot upper - sampled max (median)':>36} {'proved V_dot < 0':>17}")
+    rows = []
+    for name, b in (("enclosures (this verifier)", enclosures), ("interval arithmetic", intervals)):
+        with torch.no_grad():
+            seconds = timeit(lambda: b.evaluate(zc, zr, True, 0.0, 0.0), reps=3)
+            out = b.evaluate(zc, zr, True, 0.0, 0.0)
+        gap = out["Vd_hi"].numpy() - vd_max
+        rows.append((name, B / seconds, np.median(gap), np.mean(out["Vd_hi"].numpy() < 0)))
+    for name, rate, gap, proved in rows:
+        print(f"{name:<34} {rate:>10.0f} {gap:>36.3g} {100 * proved:>16.1f}%")
+    print(f"ratio enclosures / intervals: {rows[0][1] / rows[1][1]:.2f}x the time per box, "
+          f"{rows[1][2] / max(rows[0][2], 1e-300):.3g}x tighter")
+    # Inside the branch and bound (the whole search: splitting, pruning, refutation).
+    problem = CandidateProblem("nnlf", V, policy, spec, spec.domain_lower, spec.domain_upper, LandingTolerances())
+    rec = verify_candidate(problem, VerificationSettings(check_samples=0), 60.0, progress=False)
+    print(f"branch and bound, 60 s budget: {rec.get('boxes', 0)} boxes in {rec.get('seconds', 0):.1f} s = "
+          f"{rec.get('boxes', 0) / max(rec.get('seconds', 1e-9), 1e-9):.0f} boxes/s (target >= 1000); "
+          f"sound {rec['sound']}, level {rec.get('level', 0):.4g}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,49 @@
+"""Closed-loop Monte Carlo: the landing judgement on hand-made logs, and rows that line up
+with their initial states."""
+
+import numpy as np
+import pytest
+
+from certification.monte_carlo import ClosedLoopSimulator, MonteCarloSettings, evaluate_landing, run_monte_carlo
+from landers import LandingTolerances, get_spec
+
+
+def test_evaluate_landing_on_hand_made_logs():
+    spec = get_spec("point-mass")
+    t = np.linspace(0.0, 4.0, 5)  # 0, 1, 2, 3, 4 s
+    X = np.zeros((5, 6))
+    X[:3, 2] = [10.0, 1.0, 0.2]  # z reaches 0 at t = 3 s and stays
+    U = np.tile([0.0, 0.0, 10.0], (5, 1))
+    row = evaluate_landing(spec, LandingTolerances(), t, X, U)
+    assert row["landed"] and row["time_to_land"] == 3.0 and row["fuel"] == pytest.approx(30.0)
+    X[-1, 3] = 0.2  # still moving at the end: not landed
+    row = evaluate_landing(spec, LandingTolerances(), t, X, U)
+    assert not row["landed"] and np.isnan(row["time_to_land"]) and row["final_velocity_error"] == pytest.approx(0.2)
+    rb = get_spec("rigid-body")
+    Xr = np.zeros((5, 6))
+    Xr[1, 2] = np.deg2rad(60)  # beyond the 50 deg limit once: never landed, whatever the end
+    row = evaluate_landing(rb, LandingTolerances(), t, Xr, U[:, :2])
+    assert not row["landed"] and row["max_tilt"] == pytest.approx(np.deg2rad(60))
+    Xr[1, 2] = np.deg2rad(3)  # inside the 5 deg tolerance
+    row = evaluate_landing(rb, LandingTolerances(), t, Xr, U[:, :2])
+    assert row["landed"] and row["time_to_land"] == 0.0
+
+
+def test_monte_carlo_rows_line_up_with_their_initial_states(tmp_path):
+    from tests.test_verification import _pd_policy
+
+    policy = _pd_policy(bump=0.0).float()
+    policy.save(tmp_path / "policy.pt")
+    from certification.lyapunov import NeuralLyapunov
+
+    NeuralLyapunov(6, (8, 8, 8)).save(tmp_path / "nnlf.pt")
+    s = MonteCarloSettings(landings=7, expert_fuel_landings=0, min_horizon=4.0)
+    res = run_monte_carlo(tmp_path / "policy.pt", tmp_path / "nnlf.pt", s, workers=2, progress=False)
+    x0s = policy.spec.sample_initial_states(np.random.default_rng(s.seed), 7)
+    sim = ClosedLoopSimulator(policy)
+    for i in (0, 3, 6):
+        assert res.rows[i]["x0"] == x0s[i].tolist()
+        _, X, _ = sim.simulate(x0s[i], 3 * s.min_horizon)
+        assert res.rows[i]["final_position_error"] == pytest.approx(np.linalg.norm(X[-1, :3]), rel=1e-9)
+        np.testing.assert_array_equal(res.histories[i][1][0], x0s[i])
+    assert res.certificate["total"] == 7 and res.summary["expert_fuel_cache"] == "unused"
