@@ -185,10 +185,51 @@ def vdot_policy(candidate: nn.Module, policy, x: torch.Tensor) -> torch.Tensor:
     return vdot(candidate, policy.spec, x, policy.clipped(x))
 
 
+NEAR_TARGET = 1e-3
+"""Below this distance from the target, in initial-box half-widths (max norm),
+closed_loop_field integrates the field's derivative instead of evaluating it directly."""
+
+_GAUSS_NODES = np.array([0.0694318442029737, 0.3300094782075719, 0.6699905217924281, 0.9305681557970263])
+_GAUSS_WEIGHTS = np.array([0.1739274225843399, 0.3260725774156601, 0.3260725774156601, 0.1739274225843399])
+
+
+def closed_loop_field(policy, x: torch.Tensor) -> torch.Tensor:
+    """F(x) = f(x, clip(pi(x))) for a batch, accurate near the target too.
+
+    Evaluated directly, F loses its relative precision as x -> 0: pi(x) - u_eq and thrust
+    minus gravity are differences of numbers near u_eq, so their rounding error stays
+    ~1e-15 N while F shrinks with |x|. For a stiff loop, V_dot = grad V . F is itself a
+    small difference of large terms, and in float64 its sign is lost below |x| ~ 1e-10
+    box half-widths (README). Within NEAR_TARGET of the target, F is therefore computed as
+    F(0) + int_0^1 DF(t x) x dt, the integral by 4-point Gauss-Legendre quadrature of
+    forward-mode directional derivatives, which carry no such cancellation; there F is
+    smooth (the thrust is not saturated at hover) and the quadrature error is below
+    1e-20 of |F|."""
+    from torch.func import jvp
+
+    spec = policy.spec
+
+    def field(z):
+        return torch_dynamics(spec, z, policy.clipped(z))
+
+    out = field(x)
+    scale = torch.as_tensor(np.maximum(np.abs(spec.box_lower), np.abs(spec.box_upper)), dtype=x.dtype)
+    near = (x.abs() / scale).amax(-1) < NEAR_TARGET
+    if bool(near.any()):
+        xn = x[near]
+        acc = field(torch.zeros_like(xn[:1])).expand_as(xn).clone()
+        for t, w in zip(_GAUSS_NODES, _GAUSS_WEIGHTS):
+            acc = acc + float(w) * jvp(field, (float(t) * xn,), (xn,))[1]
+        out = out.clone()
+        out[near] = acc
+    return out
+
+
 def batched_vdot(candidate, spec, X: np.ndarray, U: Optional[np.ndarray] = None, policy=None,
                  batch: int = 65536, dtype=torch.float64) -> np.ndarray:
     """V_dot over a large array in batches, float64 by default, no gradients; the
-    candidate and the policy are evaluated on copies in ``dtype`` (the modules keep theirs).
+    candidate and the policy are evaluated on copies in ``dtype`` (the modules keep theirs),
+    and the closed loop's field by closed_loop_field, accurate near the target.
 
     Args:
         candidate: a Lyapunov candidate (value_and_derivative).
@@ -202,6 +243,8 @@ def batched_vdot(candidate, spec, X: np.ndarray, U: Optional[np.ndarray] = None,
     with torch.no_grad():
         for i in range(0, len(X), batch):
             x = torch.as_tensor(X[i:i + batch], dtype=dtype)
-            u = pol.clipped(x) if pol is not None else torch.as_tensor(U[i:i + batch], dtype=dtype)
-            out.append(vdot(cand, spec, x, u).numpy())
+            if pol is not None:  # the closed loop, accurate near the target (closed_loop_field)
+                out.append(cand.value_and_derivative(x, closed_loop_field(pol, x))[1].numpy())
+            else:
+                out.append(vdot(cand, spec, x, torch.as_tensor(U[i:i + batch], dtype=dtype)).numpy())
     return np.concatenate(out) if out else np.zeros(0)

@@ -319,8 +319,13 @@ def run_monte_carlo(policy_path: Path, nnlf_path: Path, s: MonteCarloSettings, w
     return MonteCarloResult(summary, cert, rows, [(r[1], r[2], r[3]) for r in results], Xall, vd)
 
 
-def torch_rollout(policy: PolicyNetwork, x0s: np.ndarray, horizon: float, dt: float = 0.002) -> np.ndarray:
-    """Batched RK4 rollout in torch (the comparison in benchmarks/monte_carlo.py)."""
+def torch_rollout(policy: PolicyNetwork, x0s: np.ndarray, horizon: float, dt: float = 0.002,
+                  record_every: int = 0):
+    """Batched RK4 rollouts of the saturated closed loop in torch, float64, no gradients.
+
+    Returns the final states [B, n_x], or with ``record_every`` > 0 also the states every
+    that many steps [T, B, n_x] (x0 first). The Monte Carlo's figures of merit come from
+    Drake's Simulator; this is its fast twin for training data and benchmarks."""
     import torch
 
     from landers.torch_twin import torch_dynamics
@@ -328,12 +333,17 @@ def torch_rollout(policy: PolicyNetwork, x0s: np.ndarray, horizon: float, dt: fl
     spec = policy.spec
     p = in_dtype(policy, torch.float64)
     x = torch.as_tensor(x0s, dtype=torch.float64)
+    f = lambda z: torch_dynamics(spec, z, p.clipped(z))
+    record = [x.clone()] if record_every else None
     with torch.no_grad():
-        for _ in range(int(round(horizon / dt))):
-            f = lambda z: torch_dynamics(spec, z, p.clipped(z))
+        for k in range(int(round(horizon / dt))):
             k1 = f(x)
             k2 = f(x + 0.5 * dt * k1)
             k3 = f(x + 0.5 * dt * k2)
             k4 = f(x + dt * k3)
             x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+            if record_every and (k + 1) % record_every == 0:
+                record.append(x.clone())
+    if record_every:
+        return x.numpy(), torch.stack(record).numpy()
     return x.numpy()

@@ -29,7 +29,7 @@ import torch
 from certification.lyapunov import NeuralLyapunov, closed_loop_jacobian, default_input_scale, local_growth_rate
 from controllers.files import atomic_torch_save, safe_torch_load
 from controllers.policy import PolicyNetwork
-from controllers.training_loop import Deadline, progress_bar
+from controllers.training_loop import BestWeights, Deadline, progress_bar
 from landers.errors import InputError, raise_first_bad
 from landers.spec import LanderSpec
 from landers.torch_twin import torch_dynamics
@@ -55,28 +55,11 @@ class NnlfSettings:
     batch_size: int = 10000
     """States per Adam step [-]."""
     seed: int = 0
-    growth_rate_weight: float = 0.0
-    """Weight of the local-decay term in step 2 (beyond the paper; 0 gives the paper's loss):
-    relu((gamma - target) / |gamma_best|), gamma the NNLF's local growth rate at hover
-    (certification.lyapunov.local_growth_rate) with the closed loop's Jacobian detached,
-    so that only the NNLF moves. gamma < 0 is what makes V_dot < 0 near the target, where
-    every landing ends."""
-    growth_rate_target: float = 0.5
-    """target = growth_rate_target * gamma_best, gamma_best = 2 max Re eig(A) < 0 the
-    fastest local decay any quadratic form can show [-]."""
-    near_target_share: float = 0.0
-    """Share of each step-2 X_MC batch scaled towards the target by 10^-U(0, near_target_decades) [-]."""
-    near_target_decades: float = 3.0
-    """Decades of the near-target scaling [-]."""
 
     def validate(self) -> None:
         """Raises InputError naming the first bad field."""
         widths = [int(w) for w in self.layers]
         raise_first_bad("nnlf", self, [
-            ("growth_rate_weight", self.growth_rate_weight >= 0, "must be >= 0 (0: the paper's loss)"),
-            ("growth_rate_target", 0 < self.growth_rate_target < 1, "must be in (0, 1)"),
-            ("near_target_share", 0 <= self.near_target_share < 1, "must be in [0, 1)"),
-            ("near_target_decades", self.near_target_decades > 0, "must be > 0"),
             ("layers", len(widths) >= 1 and all(b >= a for a, b in zip([6, *widths], widths)),
              "must be widths that do not shrink from the 6 states (e.g. [100, 200, 300])"),
             ("eps", self.eps > 0, "must be > 0"),
@@ -123,23 +106,10 @@ class ConstrainedSettings:
     seed: int = 0
     max_minutes: float = 600.0
     """Wall-clock cap [min]; the run stops after the episode that crosses it."""
-    growth_rate_weight: float = 0.0
-    """As NnlfSettings.growth_rate_weight, on every co-training step; the Jacobian is
-    detached, so the term moves the NNLF and never the policy (0: the paper's loss)."""
-    growth_rate_target: float = 0.5
-    """As NnlfSettings.growth_rate_target [-]."""
-    near_target_share: float = 0.0
-    """As NnlfSettings.near_target_share, for the episodes' fresh X_MC states; the
-    policy's controls at those states are detached, so they shape the NNLF only [-]."""
-    near_target_decades: float = 3.0
 
     def validate(self) -> None:
         """Raises InputError naming the first bad field."""
         raise_first_bad("constrained", self, [
-            ("growth_rate_weight", self.growth_rate_weight >= 0, "must be >= 0 (0: the paper's loss)"),
-            ("growth_rate_target", 0 < self.growth_rate_target < 1, "must be in (0, 1)"),
-            ("near_target_share", 0 <= self.near_target_share < 1, "must be in [0, 1)"),
-            ("near_target_decades", self.near_target_decades > 0, "must be > 0"),
             ("max_episodes", self.max_episodes >= 0, "must be >= 0"),
             ("batch_size", self.batch_size >= 1, "must be >= 1"),
             ("samples_per_episode", self.samples_per_episode >= self.batch_size, "must be >= constrained.batch_size"),
@@ -179,23 +149,129 @@ def growth_rate_penalty(V: NeuralLyapunov, A: torch.Tensor, target_fraction: flo
     return torch.relu((gamma - target_fraction * best) / abs(best)).float()
 
 
-def near_target_rows(batch: int, share: float) -> int:
-    """How many rows of each batch of ``batch`` states are scaled towards the target."""
-    return int(round(share * batch))
+@dataclasses.dataclass
+class LocalDecaySettings:
+    """The NNLF's last stage, with the final policy frozen (beyond the paper; YAML section
+    ``local_decay``): V alone is trained until it decays near the target too, where every
+    landing ends and where X_MC has almost no states.
+
+    Loss: the V_dot penalty on batches mixing X_MC, X_MC scaled towards the target, and
+    states of the final closed loop (torch RK4 rollouts from the initial-condition box,
+    seeded apart from the Monte Carlo), plus growth_rate_weight * relu((gamma - target) /
+    |gamma_best|), gamma the NNLF's local growth rate at hover (Lyapunov's indirect
+    method: gamma < 0 proves V_dot < 0 on a neighbourhood of the target). Every term moves
+    the NNLF only. The weights kept are those with the fewest violations on fresh
+    validation states, among those with gamma < 0 when any has it."""
+
+    steps: int = 0
+    """Adam steps (0: none; the constrained stage's NNLF is the final one, the paper's pipeline)."""
+    learning_rate: float = 3e-4
+    batch_size: int = 4000
+    margin: float = 0.2
+    """Margin on the normalised derivative r [-]."""
+    growth_rate_weight: float = 1.0
+    growth_rate_target: float = 0.5
+    """target = growth_rate_target * gamma_best, gamma_best = 2 max Re eig(A) < 0 the
+    fastest local decay any quadratic form can show [-]."""
+    near_target_share: float = 0.3
+    """Share of each batch: X_MC states scaled by 10^-U(0, near_target_decades) [-]."""
+    near_target_decades: float = 3.0
+    rollout_share: float = 0.3
+    """Share of each batch: states of closed-loop rollouts of the final policy [-]."""
+    rollouts: int = 512
+    """Rollouts from the initial-condition box in the pool (and as many for validation)."""
+    rollout_horizon: float = 30.0
+    """Rollout length [s] (RK4, 0.02 s steps, a state kept every 0.1 s)."""
+    validation_every: int = 50
+    seed: int = 0
+
+    def validate(self) -> None:
+        raise_first_bad("local_decay", self, [
+            ("steps", self.steps >= 0, "must be >= 0 (0: off)"),
+            ("learning_rate", self.learning_rate > 0, "must be > 0"),
+            ("batch_size", self.batch_size >= 10, "must be >= 10"),
+            ("margin", self.margin >= 0, "must be >= 0"),
+            ("growth_rate_weight", self.growth_rate_weight >= 0, "must be >= 0"),
+            ("growth_rate_target", 0 < self.growth_rate_target < 1, "must be in (0, 1)"),
+            ("near_target_share", 0 <= self.near_target_share < 1, "must be in [0, 1)"),
+            ("near_target_decades", self.near_target_decades > 0, "must be > 0"),
+            ("rollout_share", 0 <= self.rollout_share < 1 - self.near_target_share,
+             "must be >= 0, with near_target_share below 1"),
+            ("rollouts", self.rollouts >= 1, "must be >= 1"),
+            ("rollout_horizon", self.rollout_horizon > 0, "must be > 0 s"),
+            ("validation_every", self.validation_every >= 1, "must be >= 1"),
+        ])
 
 
-def xmc_batch(spec: LanderSpec, rng: np.random.Generator, count: int, near_share: float = 0.0,
-              decades: float = 3.0, batch: int | None = None) -> np.ndarray:
-    """X_MC states; in each run of ``batch`` rows (default: all ``count``) the first
-    near_target_rows(batch, near_share) are scaled towards the target by log-uniform
-    factors 10^-U(0, decades). No extra draws are made when near_share is 0."""
-    x = spec.sample_xmc(rng, count)
-    batch = batch or count
-    k = near_target_rows(batch, near_share)
-    if k:
-        rows = np.nonzero(np.arange(count) % batch < k)[0]
-        x[rows] *= 10.0 ** (-rng.uniform(0.0, decades, (len(rows), 1)))
-    return x
+def closed_loop_pool(policy: PolicyNetwork, spec: LanderSpec, count: int, horizon: float,
+                     rng: np.random.Generator) -> np.ndarray:
+    """States of ``count`` closed-loop rollouts from the initial-condition box, every 0.1 s."""
+    from certification.monte_carlo import torch_rollout
+
+    _, states = torch_rollout(policy, spec.sample_initial_states(rng, count), horizon, dt=0.02, record_every=5)
+    return states.reshape(-1, spec.num_states)
+
+
+def _decay_batch(spec, s: LocalDecaySettings, rng, pool: np.ndarray) -> np.ndarray:
+    n_near = int(round(s.near_target_share * s.batch_size))
+    n_roll = int(round(s.rollout_share * s.batch_size))
+    x = spec.sample_xmc(rng, s.batch_size - n_roll)
+    x[:n_near] *= 10.0 ** (-rng.uniform(0.0, s.near_target_decades, (n_near, 1)))
+    return np.concatenate([x, pool[rng.integers(len(pool), size=n_roll)]])
+
+
+def train_local_decay(V: NeuralLyapunov, policy: PolicyNetwork, spec: LanderSpec, s: LocalDecaySettings,
+                      progress: bool = True) -> dict:
+    """Trains V alone (the policy frozen) as LocalDecaySettings says; returns the log
+    {"log": [...], "best_step", "growth_rate", "validation"}."""
+    s.validate()
+    torch.manual_seed(s.seed)
+    rng = np.random.default_rng([s.seed, 31])
+    pool = closed_loop_pool(policy, spec, s.rollouts, s.rollout_horizon, np.random.default_rng([s.seed, 32]))
+    val_roll = torch.as_tensor(closed_loop_pool(policy, spec, s.rollouts, s.rollout_horizon,
+                                                np.random.default_rng([s.seed, 33])), dtype=torch.float32)
+    val_xmc = torch.as_tensor(spec.sample_xmc(np.random.default_rng([s.seed, 34]), 20000), dtype=torch.float32)
+    A = closed_loop_jacobian(policy, spec).detach()
+    for p in policy.parameters():
+        p.requires_grad_(False)
+    opt = torch.optim.Adam(V.parameters(), lr=s.learning_rate)
+
+    def evaluate(step):
+        with torch.no_grad():
+            gamma = float(local_growth_rate(V, None, None, jacobian=A.double()))
+            bad = {k: float((normalised_vdot(V, spec, x, policy.clipped(x))[1] > 0).double().mean())
+                   for k, x in (("xmc", val_xmc), ("closed_loop", val_roll))}
+        return {"step": step, "growth_rate": gamma, "violations_xmc": bad["xmc"],
+                "violations_closed_loop": bad["closed_loop"]}
+
+    def score(e):
+        return e["violations_xmc"] + e["violations_closed_loop"] + (1.0 if e["growth_rate"] >= 0 else 0.0)
+
+    log = [evaluate(0)]
+    best = BestWeights(V, score(log[0]), 0)
+    try:
+        with progress_bar(s.steps, "NNLF local decay (policy frozen)", progress, unit="step") as bar:
+            for step in range(1, s.steps + 1):
+                x = torch.as_tensor(_decay_batch(spec, s, rng, pool), dtype=torch.float32)
+                with torch.no_grad():
+                    u = policy.clipped(x)
+                r, _ = normalised_vdot(V, spec, x, u)
+                loss = penalty(r, s.margin) + s.growth_rate_weight * growth_rate_penalty(V, A, s.growth_rate_target)
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+                if step % s.validation_every == 0 or step == s.steps:
+                    log.append(evaluate(step))
+                    best.offer(score(log[-1]), step)
+                    bar.set_postfix(gamma=f"{log[-1]['growth_rate']:.3g}",
+                                    bad=f"{log[-1]['violations_closed_loop']:.2e}", refresh=False)
+                bar.update(1)
+    finally:
+        for p in policy.parameters():
+            p.requires_grad_(True)
+    best.restore()
+    return {"log": log, "best_step": best.step, "growth_rate": float(local_growth_rate(V, None, None,
+                                                                                        jacobian=A.double()))}
 
 
 def make_nnlf(spec: LanderSpec, s: NnlfSettings) -> NeuralLyapunov:
@@ -223,19 +299,14 @@ def pretrain_on_policy(V: NeuralLyapunov, policy: PolicyNetwork, spec: LanderSpe
     rng = np.random.default_rng([s.seed, 17])
 
     def draw():
-        x = torch.as_tensor(xmc_batch(spec, rng, s.batch_size, s.near_target_share, s.near_target_decades),
-                            dtype=torch.float32)
+        x = torch.as_tensor(spec.sample_xmc(rng, s.batch_size), dtype=torch.float32)
         with torch.no_grad():
             return x, policy.clipped(x)
 
-    extra = None
-    if s.growth_rate_weight > 0:
-        A = closed_loop_jacobian(policy, spec).detach()
-        extra = lambda: s.growth_rate_weight * growth_rate_penalty(V, A, s.growth_rate_target)
     for p in policy.parameters():
         p.requires_grad_(False)
     try:
-        return _penalty_steps(V, spec, s, s.policy_steps, "NNLF step 2 (X_MC, policy)", draw, progress, extra)
+        return _penalty_steps(V, spec, s, s.policy_steps, "NNLF step 2 (X_MC, policy)", draw, progress)
     finally:
         for p in policy.parameters():
             p.requires_grad_(True)
@@ -365,32 +436,24 @@ def _constrained_episode(V, policy, spec, s: ConstrainedSettings, opt, Xt, Ut, e
     rollout and hover terms). Returns the rollout terms of the last batch (or {})."""
     rng = np.random.default_rng([s.seed, 1000 + ep])
     gen = torch.Generator().manual_seed(s.seed * 100003 + ep)
-    xmc = torch.as_tensor(xmc_batch(spec, rng, s.samples_per_episode, s.near_target_share, s.near_target_decades,
-                                    s.batch_size), dtype=torch.float32)
-    k = near_target_rows(s.batch_size, s.near_target_share)
+    xmc = torch.as_tensor(spec.sample_xmc(rng, s.samples_per_episode), dtype=torch.float32)
     last = {}
     for i in range(0, len(xmc), s.batch_size):
         x = xmc[i:i + s.batch_size]
         idx = torch.randint(len(Xt), (min(s.batch_size, len(Xt)),), generator=gen)
         mse = policy.imitation_loss(Xt[idx], Ut[idx])
-        u = policy.clipped(x)
-        if k:  # the near-target states shape the NNLF only: no gradient from them reaches the policy
-            u = torch.cat([u[:k].detach(), u[k:]])
-        r, _ = normalised_vdot(V, spec, x, u)
+        r, _ = normalised_vdot(V, spec, x, policy.clipped(x))
         loss = mse + lam * penalty(r, s.margin)
         if s.rollout_weight > 0:
             roll, terminal, excess = rollout.sampled_loss(policy, s.rollout_batch_size, gen)
             loss = loss + s.rollout_weight * roll
             last = {"rollout_terminal": float(terminal.detach()), "rollout_fuel_excess": float(excess.detach())}
-        if s.hover_stability_margin > 0 or s.growth_rate_weight > 0:
-            A = closed_loop_jacobian(policy, spec, create_graph=s.hover_stability_margin > 0)
+        if s.hover_stability_margin > 0:
+            A = closed_loop_jacobian(policy, spec, create_graph=True)
             if not bool(torch.isfinite(A).all()):
                 raise FloatingPointError(f"constrained training diverged at episode {ep}: the closed loop's "
                                          "Jacobian at hover is not finite; lower constrained.policy_learning_rate")
-        if s.hover_stability_margin > 0:
             loss = loss + torch.relu(torch.linalg.eigvals(A).real.max() + s.hover_stability_margin).to(loss.dtype)
-        if s.growth_rate_weight > 0:  # the NNLF's term: A is detached inside
-            loss = loss + s.growth_rate_weight * growth_rate_penalty(V, A, s.growth_rate_target)
         opt.zero_grad()
         loss.backward()
         opt.step()

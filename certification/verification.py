@@ -509,8 +509,9 @@ def _branch_and_bound(bounds: ClosedLoopBounds, s: _Search, problem: CandidatePr
             now = time.perf_counter()
             s.seconds = base_seconds + (now - start)
             level = min(s.level_cap, float(s.v_lo.min()) if len(s.v_lo) else s.level_cap)
-            bar.n = min(int(now - start), bar.total)
-            bar.set_postfix(level=f"{level:.4g}", queue=len(s.v_lo), boxes=s.boxes, refresh=True)
+            if int(now - start) > bar.n:  # one refresh a second
+                bar.update(min(int(now - start), bar.total) - bar.n)
+                bar.set_postfix(level=f"{level:.4g}", queue=len(s.v_lo), boxes=s.boxes)
             if checkpoint is not None and now - last_save > settings.checkpoint_seconds:
                 _save_checkpoint(checkpoint, key, s, fixed)
                 last_save = now

@@ -54,7 +54,12 @@ class PolicyNetwork(nn.Module):
         self.register_buffer("x_std", buf(x_std, n, 1.0))
         self.register_buffer("u_mean", buf(u_mean, m, 0.0))
         self.register_buffer("u_std", buf(u_std, m, 1.0))
+        # Kept in files for their format; the pin itself takes u_eq from the spec in float64
+        # (hover_thrust_in): a float32 copy of m g = 9.81 N is 9.8100004 N, which in a
+        # float64 closed loop leaves 4e-7 m/s^2 of thrust beyond hover and moves the
+        # equilibrium off the target.
         self.register_buffer("u_eq", torch.as_tensor(spec.hover_thrust, dtype=torch.float32))
+        self._hover = tuple(float(v) for v in spec.hover_thrust)
 
     @property
     def spec(self) -> LanderSpec:
@@ -64,8 +69,12 @@ class PolicyNetwork(nn.Module):
         y = self.net((x - self.x_mean) / self.x_std)
         if self.pin_equilibrium:
             y0 = self.net((-self.x_mean / self.x_std)[None])
-            y = y - y0 + ((self.u_eq - self.u_mean) / self.u_std)[None]
+            y = y - y0 + ((self.hover_thrust_in(x) - self.u_mean) / self.u_std)[None]
         return y
+
+    def hover_thrust_in(self, like: torch.Tensor) -> torch.Tensor:
+        """u_eq [N] from the spec, in the dtype and on the device of ``like``."""
+        return torch.as_tensor(self._hover, dtype=like.dtype, device=like.device)
 
     def imitation_loss(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Mean squared error to the expert's controls u [N] in normalised output units
@@ -87,7 +96,7 @@ class PolicyNetwork(nn.Module):
         p = in_dtype(self, torch.float64)
         with torch.no_grad():
             u0 = p(torch.zeros(1, self.spec.num_states, dtype=torch.float64))[0]
-        return float((u0 - p.u_eq).abs().max())
+        return float((u0 - p.hover_thrust_in(u0)).abs().max())
 
     def affine_layers(self) -> list[tuple[np.ndarray, np.ndarray]]:
         """(W, b) of each layer in float64 with normalisation and the hover pin folded in,
@@ -101,7 +110,7 @@ class PolicyNetwork(nn.Module):
             with torch.no_grad():
                 net64 = in_dtype(self.net, torch.float64)
                 y0 = net64(torch.as_tensor(-xm / xs)[None])[0].numpy()
-            bs[-1] = bs[-1] - y0 + (self.u_eq.double().cpu().numpy() - um) / us
+            bs[-1] = bs[-1] - y0 + (np.array(self._hover) - um) / us
         bs[0] = bs[0] - Ws[0] @ (xm / xs)
         Ws[0] = Ws[0] / xs[None, :]
         Ws[-1] = us[:, None] * Ws[-1]

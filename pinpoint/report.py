@@ -53,11 +53,53 @@ def _value_table(title: str, rows: list) -> list:
     return [f"### {title}", "", "| | value |", "|---|---|", *(f"| {k} | {v} |" for k, v in rows), ""]
 
 
+def summary_lines(rep: dict) -> list:
+    """At most ten lines: what was proved, what was only sampled, what failed or fell short."""
+    certified, sampled, failed = [], [], []
+    for lander, r in rep.items():
+        if not isinstance(r, dict):
+            continue
+        ver = r.get("verification", {})
+        proved = [f"{CANDIDATE_NAMES.get(n, n)} (X_MC mass {_pct(v.get('xmc_mass'))})" for n, v in ver.items()
+                  if v.get("sound")]
+        if proved:
+            certified.append(f"{lander}: " + "; ".join(proved))
+        not_proved = [n for n, v in ver.items() if not v.get("sound")]
+        if not_proved:
+            failed.append(f"{lander}: not proved: {', '.join(not_proved)}")
+        certs, mc = r.get("certificates", {}), r.get("monte_carlo")
+        bits = []
+        if "nnlf_mc_test" in certs:
+            bits.append(f"X_MC P(V̇ ≤ 0) {_pct(certs['nnlf_mc_test']['fraction'])}")
+        if "nnlf_closed_loop" in certs:
+            c = certs["nnlf_closed_loop"]
+            bits.append(f"simulated states {_pct(c.get('state_fraction', c['fraction']))}")
+        if mc:
+            bits.append(f"landed {mc['landed']}/{mc['landings']}, median fuel gap {_f(mc.get('fuel_gap_median_pct'), '{:.2f}')} %")
+        loc = r.get("local_linearisation")
+        if loc:
+            bits.append(f"γ = {_f(loc['nnlf_growth_rate'], '{:.3g}')} 1/s")
+            if not loc["nnlf_locally_decreasing"]:
+                failed.append(f"{lander}: the NNLF grows near the target (γ ≥ 0)")
+        if bits:
+            sampled.append(f"{lander}: " + ", ".join(bits))
+        sos = r.get("sos")
+        if sos and sos.get("quadratic_sdp_solved") is False:
+            failed.append(f"{lander}: the quadratic SDP failed ({sos.get('quadratic_sdp_status')})")
+        if r.get("dataset", {}).get("failures"):
+            failed.append(f"{lander}: {r['dataset']['failures']} expert trajectories without a validated solution")
+    lines = [f"- **Proved** (sound bounds, true closed loop): {' | '.join(certified) or 'nothing'}",
+             f"- **Sampled only** (estimates, not guarantees): {' | '.join(sampled) or '—'}",
+             "- **SOS regions hold for a polynomial surrogate only**, not for the true loop."]
+    lines += [f"- **Failed or fell short**: {f}" for f in failed[:7]]
+    return lines[:10]
+
+
 def write_report(run_dir: Path) -> Path:
     run_dir = Path(run_dir)
     rep = json.loads((run_dir / "report.json").read_text()) if (run_dir / "report.json").exists() else {}
     meta = json.loads((run_dir / "settings.json").read_text()) if (run_dir / "settings.json").exists() else {}
-    L = ["# Pinpoint study report", ""]
+    L = ["# Pinpoint study report", "", "## Summary", "", *summary_lines(rep), ""]
     if meta:
         L += [f"Command: `{' '.join(meta.get('command', []))}`  ", f"Preset: **{meta.get('settings', {}).get('preset', '?')}**  ",
               "Software: " + ", ".join(f"{k} {v}" for k, v in meta.get("software", {}).items()), ""]

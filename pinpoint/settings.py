@@ -14,7 +14,7 @@ from pathlib import Path
 
 from certification.certificates import CertificateSettings
 from certification.monte_carlo import MonteCarloSettings
-from certification.nnlf_training import ConstrainedSettings, NnlfSettings
+from certification.nnlf_training import ConstrainedSettings, LocalDecaySettings, NnlfSettings
 from certification.sos import SosSettings
 from certification.verification import VerificationSettings
 from controllers.cloning import ImitationSettings
@@ -79,6 +79,7 @@ class StudySettings:
     refinement: RefinementSettings = dataclasses.field(default_factory=RefinementSettings)
     nnlf: NnlfSettings = dataclasses.field(default_factory=NnlfSettings)
     constrained: ConstrainedSettings = dataclasses.field(default_factory=ConstrainedSettings)
+    local_decay: LocalDecaySettings = dataclasses.field(default_factory=LocalDecaySettings)
     certificates: CertificateSettings = dataclasses.field(default_factory=CertificateSettings)
     monte_carlo: MonteCarloSettings = dataclasses.field(default_factory=MonteCarloSettings)
     sos: SosSettings = dataclasses.field(default_factory=SosSettings)
@@ -119,6 +120,7 @@ def preset(name: str) -> StudySettings:
         s.constrained.max_minutes = 30.0
         s.refinement.steps = 600
         s.constrained.rollout_weight = 0.5
+        s.local_decay.steps = 600
         s.certificates.xmc_test_samples = 100000
         s.monte_carlo.landings = 200
         s.monte_carlo.expert_fuel_landings = 60

@@ -18,7 +18,8 @@ import numpy as np
 from certification.certificates import adversarial_search, sampled_certificate, xmc_support_box
 from certification.lyapunov import (NeuralLyapunov, QuadraticLyapunov, batched_vdot, closed_loop_jacobian,
                                     local_growth_rate)
-from certification.nnlf_training import constrained_training, make_nnlf, pretrain_on_expert, pretrain_on_policy
+from certification.nnlf_training import (constrained_training, make_nnlf, pretrain_on_expert, pretrain_on_policy,
+                                         train_local_decay)
 from controllers.campaign import CampaignSettings, TrajectoryDataset, run_campaign
 from controllers.cloning import policy_mse, train_policy
 from controllers.files import read_json, software_versions, write_json_atomic
@@ -230,14 +231,33 @@ def stage_constrained(run: Run, lander: str, s: StudySettings, pairs: TrainingPa
         out = constrained_training(V, policy, pairs.spec, pairs.X, pairs.U, pairs.Xv, pairs.Uv, s.constrained,
                                    checkpoint=checkpoint, rollout=objective)
         policy.save(d / "policy.pt", {"converged": out["converged"]})
-        V.save(d / "nnlf.pt")
+        V.save(d / "nnlf_constrained.pt")
         write_json_atomic(d / "constrained_log.json", out)
         return {"converged": out["converged"], "episodes": len(out["episodes"]), "checkpoint": out["checkpoint"]}
 
-    rec = run.stage(lander, "train.constrained", key, ["policy.pt", "nnlf.pt"], fn, log)
+    rec = run.stage(lander, "train.constrained", key, ["policy.pt", "nnlf_constrained.pt"], fn, log)
     for old in d.glob("constrained_checkpoint_*.pt"):
         old.unlink()
     return rec
+
+
+def stage_local_decay(run: Run, lander: str, s: StudySettings, upstream: dict, log: Log = print) -> dict:
+    """The NNLF's last stage with the final policy frozen -> nnlf.pt, the NNLF every later
+    stage judges (local_decay.steps = 0: the constrained stage's NNLF as it is)."""
+    d = run.lander_dir(lander)
+
+    def fn():
+        V = NeuralLyapunov.load(d / "nnlf_constrained.pt")
+        out = {"log": [], "best_step": 0}
+        if s.local_decay.steps > 0:
+            policy = PolicyNetwork.load(d / "policy.pt")
+            out = train_local_decay(V, policy, policy.spec, s.local_decay)
+        V.save(d / "nnlf.pt")
+        write_json_atomic(d / "local_decay_log.json", out)
+        return {"best_step": out["best_step"]}
+
+    key = {"constrained": upstream["key"], "local_decay": dataclasses.asdict(s.local_decay)}
+    return run.stage(lander, "train.local_decay", key, ["nnlf.pt"], fn, log)
 
 
 def stage_train(run: Run, lander: str, s: StudySettings, data: Path, log: Log = print,
@@ -257,6 +277,7 @@ def stage_train(run: Run, lander: str, s: StudySettings, data: Path, log: Log = 
         policy_file = "policy_refined.pt"
     nnlf = stage_nnlf(run, lander, s, pairs, policy_file, upstream, log)
     con = stage_constrained(run, lander, s, pairs, policy_file, nnlf, log)
+    stage_local_decay(run, lander, s, con, log)
     post = PolicyNetwork.load(d / "policy.pt")
     run.update_report(lander, "policy", {
         "open_loop_test_mse": policy_mse(post, pairs.Xt, pairs.Ut),
@@ -276,6 +297,11 @@ def stage_train(run: Run, lander: str, s: StudySettings, data: Path, log: Log = 
 
 
 # ----------------------------------------------------------------------------- certificates
+def _final_key(run: Run, lander: str) -> Optional[str]:
+    """The key of the last training stage (the final policy and NNLF)."""
+    return run.key(lander, "train.local_decay")
+
+
 def stage_certify(run: Run, lander: str, s: StudySettings, data: Path, log: Log = print) -> None:
     """Sampled certificates: the quadratic and the NNLF (step 1) on expert test pairs (unit:
     the trajectory), the final NNLF on an independent X_MC test sample (unit: the state)
@@ -323,7 +349,7 @@ def stage_certify(run: Run, lander: str, s: StudySettings, data: Path, log: Log 
         figures.open_loop_figure(figs / "open_loop_policy_test.png", ds, policy)
         return {}
 
-    key = {"train": run.key(lander, "train.constrained"), "cert": dataclasses.asdict(cs)}
+    key = {"train": _final_key(run, lander), "cert": dataclasses.asdict(cs)}
     run.stage(lander, "certify", key, ["certificates.json"], fn, log)
     run.update_report(lander, "certificates", read_json(d / "certificates.json"))
     run.update_report(lander, "local_linearisation", local_linearisation(d))
@@ -371,7 +397,7 @@ def stage_simulate(run: Run, lander: str, s: StudySettings, workers: int, log: L
                            "NNLF on simulated closed-loop states")
         return {}
 
-    key = {"train": run.key(lander, "train.constrained"), "mc": dataclasses.asdict(mc), "expert": dataclasses.asdict(s.data.expert)}
+    key = {"train": _final_key(run, lander), "mc": dataclasses.asdict(mc), "expert": dataclasses.asdict(s.data.expert)}
     run.stage(lander, "simulate", key, ["monte_carlo.json"], fn, log)
     out = read_json(d / "monte_carlo.json")
     run.update_report(lander, "monte_carlo", out["summary"])
@@ -412,7 +438,7 @@ def stage_sos(run: Run, lander: str, s: StudySettings, data: Path, log: Log = pr
         figures.coverage_figure(d / "figures" / "sos_vs_nnlf_coverage.png", spec, roa, xmc, vd_xmc)
         return {}
 
-    key = {"train": run.key(lander, "train.constrained"), "sos": dataclasses.asdict(s.sos), "data": run.key(lander, "data")}
+    key = {"train": _final_key(run, lander), "sos": dataclasses.asdict(s.sos), "data": run.key(lander, "data")}
     run.stage(lander, "sos", key, ["sos.json"], fn, log)
     out = read_json(d / "sos.json")
     best, roa = out["best_quadratic"], out["roa"]
@@ -466,7 +492,7 @@ def stage_verify(run: Run, lander: str, s: StudySettings, log: Log = print,
         figures.verified_sets_figure(d / "figures" / "verified_sets.png", spec, out, V, states)
         return {}
 
-    key = {"train": run.key(lander, "train.constrained"), "verification": dataclasses.asdict(vs),
+    key = {"train": _final_key(run, lander), "verification": dataclasses.asdict(vs),
            "sos": run.key(lander, "sos"), "tolerances": dataclasses.asdict(tolerances)}
     run.stage(lander, "verify", key, ["verification.json"], fn, log)
     run.update_report(lander, "verification", read_json(d / "verification.json"))

@@ -112,19 +112,11 @@ def test_damaged_model_file_is_one_line(tmp_path, root):
 
 
 def test_damaged_checkpoint_restarts_the_stage(tmp_path):
-    from certification.nnlf_training import ConstrainedSettings, NnlfSettings, constrained_training, make_nnlf
-    from landers import get_spec
-    from tests.test_learning import _policy
+    from certification.nnlf_training import ConstrainedSettings, constrained_training
+    from tests.test_learning import small_constrained_problem
 
-    spec = get_spec("point-mass")
-    rng = np.random.default_rng(0)
-    X = spec.sample_initial_states(rng, 200)
-    U = np.tile(spec.hover_thrust, (200, 1)) - X[:, :3] - 2 * X[:, 3:]
+    spec, X, U, fresh = small_constrained_problem(200)
     s = ConstrainedSettings(max_episodes=2, samples_per_episode=400, batch_size=200, validation_samples=300)
-
-    def fresh():
-        torch.manual_seed(0)
-        return _policy(), make_nnlf(spec, NnlfSettings(layers=(8, 8, 8)))
 
     p1, v1 = fresh()
     clean = constrained_training(v1, p1, spec, X, U, X, U, s, checkpoint=tmp_path / "a.pt", progress=False)

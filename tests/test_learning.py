@@ -36,6 +36,24 @@ def test_hover_pin_and_drake_controller_equal_torch(name):
     np.testing.assert_allclose(np.array(got), ref, atol=1e-9, rtol=0)
 
 
+@pytest.mark.parametrize("name", ["point-mass", "rigid-body"])
+def test_hover_pin_holds_in_float64(name):
+    """The closed loop's field vanishes at the target in float64, in torch and in the Drake
+    controller: the pin takes u_eq from the spec, not from a float32 copy (9.8100004 N)."""
+    from controllers.policy import in_dtype
+
+    spec = get_spec(name)
+    p = in_dtype(_policy(name), torch.float64)
+    zero = torch.zeros(1, 6, dtype=torch.float64)
+    with torch.no_grad():
+        F0 = torch_dynamics(spec, zero, p.clipped(zero))
+    assert float(F0.abs().max()) < 1e-13
+    c = make_policy_controller(_policy(name))
+    ctx = c.CreateDefaultContext()
+    c.GetInputPort("state").FixValue(ctx, np.zeros(6))
+    np.testing.assert_allclose(c.GetOutputPort("thrust").Eval(ctx), spec.hover_thrust, atol=1e-12, rtol=0)
+
+
 def test_exports_leave_the_torch_policy_as_it_was():
     """Drake export, the hover check and the test MSE must not convert the module in place
     (nn.Module.to does): a float32 policy stays float32 and gives the same outputs."""
@@ -121,16 +139,24 @@ def test_median_interval_order_statistics():
     assert 0.95 <= hits / 1000 <= 0.995  # exponential(1) median is ln 2
 
 
-def test_constrained_training_resumes_identically(tmp_path):
+def small_constrained_problem(pairs: int = 300):
+    """(spec, X, U, fresh): PD-law pairs of the point mass, and a function giving the same
+    fresh (policy, NNLF) each call, for co-training tests."""
     spec = get_spec("point-mass")
     rng = np.random.default_rng(0)
-    X = spec.sample_initial_states(rng, 300)
-    U = np.tile(spec.hover_thrust, (300, 1)) - X[:, :3] - 2 * X[:, 3:]
-    s = ConstrainedSettings(max_episodes=4, samples_per_episode=600, batch_size=300, validation_samples=500)
+    X = spec.sample_initial_states(rng, pairs)
+    U = np.tile(spec.hover_thrust, (pairs, 1)) - X[:, :3] - 2 * X[:, 3:]
 
     def fresh():
         torch.manual_seed(0)
         return _policy(), make_nnlf(spec, NnlfSettings(layers=(10, 12, 14)))
+
+    return spec, X, U, fresh
+
+
+def test_constrained_training_resumes_identically(tmp_path):
+    spec, X, U, fresh = small_constrained_problem()
+    s = ConstrainedSettings(max_episodes=4, samples_per_episode=600, batch_size=300, validation_samples=500)
 
     p1, v1 = fresh()
     full = constrained_training(v1, p1, spec, X, U, X, U, s, checkpoint=tmp_path / "a.pt", progress=False)

@@ -36,3 +36,9 @@ verification:
   budget_minutes: 0.3
   check_samples: 20000
   sample_states: 5000
+local_decay:
+  steps: 20
+  batch_size: 500
+  rollouts: 16
+  rollout_horizon: 5.0
+  validation_every: 10
