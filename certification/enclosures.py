@@ -113,7 +113,26 @@ class AffineForm:
     @staticmethod
     def stack(forms: list) -> "AffineForm":
         """Concatenates forms along the quantity axis."""
+        forms = _aligned(*forms)
         return AffineForm(torch.cat([f.coef for f in forms], -1), torch.cat([f.r for f in forms], -1))
+
+    def padded(self, d: int) -> "AffineForm":
+        """The same enclosure over d >= self.d coordinates (the new ones with zero weight)."""
+        if d == self.d:
+            return self
+        B, K, n = self.coef.shape
+        coef = torch.cat([self.coef, torch.zeros(B, d - self.d, n, dtype=self.coef.dtype)], 1)
+        return AffineForm(coef, self.r)
+
+    def with_fresh_symbols(self) -> "AffineForm":
+        """Each quantity's remainder becomes a coordinate of its own, e_i in [-1, 1]
+        appended after the existing ones: r_i e_i. Later operations then carry these
+        errors with their signs, as they carry the box's coordinates, instead of adding
+        their absolute sizes (which a layer multiplies by |W|). Forms made earlier are
+        padded with zero weights where they meet this one."""
+        B, K, n = self.coef.shape
+        fresh = torch.diag_embed(self.r)  # [B, n, n]: symbol j moves quantity j by r_j
+        return AffineForm(torch.cat([self.coef, fresh], 1), torch.zeros_like(self.r))
 
     # ------------------------------------------------------------------ linear operations
     def matmul(self, W: torch.Tensor, b: torch.Tensor | None = None) -> "AffineForm":
@@ -142,8 +161,9 @@ class AffineForm:
 
     def __add__(self, other):
         if isinstance(other, AffineForm):
-            err = ELEMENTWISE_MARGIN * (self.magnitude() + other.magnitude())
-            return AffineForm(self.coef + other.coef, self.r + other.r + err)
+            a, b = _aligned(self, other)
+            err = ELEMENTWISE_MARGIN * (a.magnitude() + b.magnitude())
+            return AffineForm(a.coef + b.coef, a.r + b.r + err)
         return self.add_constant(other)
 
     __radd__ = __add__
@@ -186,6 +206,8 @@ class AffineForm:
     # ------------------------------------------------------------------ products
     def product(self, other: "AffineForm") -> "AffineForm":
         """Elementwise x * y: the affine terms exactly, the bilinear rest enclosed."""
+        if self is not other and self.d != other.d:
+            return AffineForm.product(*_aligned(self, other))
         cx, cy = self.c, other.c
         gx, gy = self.g, other.g
         plus = (gx + gy).abs().sum(1)
@@ -384,9 +406,20 @@ class QuadraticForm:
         return self.g.abs() + self.H.abs().sum(-1) + torch.diagonal(self.H, dim1=1, dim2=2).abs()
 
 
+def _aligned(*forms: AffineForm) -> list:
+    """The forms over the same number of coordinates (fresh symbols are appended in order,
+    so a form with fewer coordinates has zero weight on the later ones)."""
+    d = max(f.d for f in forms)
+    return [f.padded(d) for f in forms]
+
+
 def sum_of_products(x: AffineForm, y: AffineForm) -> QuadraticForm:
     """sum_i x_i y_i with the quadratic terms kept: the exact polynomial product of the
     affine parts, and the remainders enclosed."""
+    same = x is y
+    x, y = _aligned(x, y)
+    if same:
+        y = x
     cx, cy, gx, gy = x.c, y.c, x.g, y.g
     c = (cx * cy).sum(-1)
     g = (cx[:, None] * gy + cy[:, None] * gx).sum(-1)

@@ -67,8 +67,10 @@ class VerificationSettings:
     delta_fraction: float = 0.01
     """delta = delta_fraction * |gamma| * rho, gamma < 0 the candidate's local growth
     rate [1/s]: the margin (b) asks for, as a small share of the decay at the inner level."""
-    inner_search_share: float = 0.1
-    """Share of a candidate's budget for the bounds behind (a) and (c) [-]."""
+    inner_search_share: float = 0.05
+    """Share of a candidate's budget for the bound behind (c) [-]."""
+    boundary_search_share: float = 0.15
+    """Share of a candidate's budget kept for proving (a) at the level reached [-]."""
     checkpoint_seconds: float = 30.0
     """How often the branch-and-bound queue is written to disk [s]."""
     sample_states: int = 100000
@@ -86,6 +88,8 @@ class VerificationSettings:
             ("batch_boxes", self.batch_boxes >= 1, "must be >= 1"),
             ("delta_fraction", 0 < self.delta_fraction < 1, "must be in (0, 1)"),
             ("inner_search_share", 0 < self.inner_search_share < 1, "must be in (0, 1)"),
+            ("boundary_search_share", 0 < self.boundary_search_share < 1 - self.inner_search_share,
+             "must be in (0, 1 - inner_search_share)"),
             ("checkpoint_seconds", self.checkpoint_seconds > 0, "must be > 0"),
             ("sample_states", self.sample_states >= 1, "must be >= 1"),
             ("check_samples", self.check_samples >= 0, "must be >= 0"),
@@ -164,7 +168,9 @@ class ClosedLoopBounds:
         for W, b in self.layers[:-1]:
             h = h.matmul(W, b).tanh()
         W, b = self.layers[-1]
-        return h.matmul(W, b).clip(self.u_lo, self.u_hi)
+        # The policy's relaxation errors become symbols of their own, so that V's layers
+        # carry them with their signs (a layer would otherwise multiply them by |W|).
+        return h.matmul(W, b).clip(self.u_lo, self.u_hi).with_fresh_symbols()
 
     def evaluate(self, zc: torch.Tensor, zr: torch.Tensor, with_vdot: bool = True, rho: float = 0.0,
                  delta: float = 0.0, in_state_coordinates: bool = False) -> dict:
@@ -193,7 +199,7 @@ class ClosedLoopBounds:
         v_hi = V.tightened_upper(v_hi, (v_hi >= rho) & (v_lo < rho))
         v_lo = V.tightened_lower(v_lo, vd_hi > -delta)
         out["V_lo"], out["V_hi"], out["Vd_hi"] = v_lo, v_hi, vd_hi
-        out["score"] = Vd.sensitivity()  # split where V_dot's enclosure varies most
+        out["score"] = Vd.sensitivity()[:, :zc.shape[1]]  # split where V_dot's enclosure varies most
         self.boxes_bounded += len(zc)
         return out
 
@@ -235,17 +241,20 @@ def _evaluate_np(bounds: ClosedLoopBounds, zc: np.ndarray, zr: np.ndarray, with_
 
 
 def minimum_of_v(bounds: ClosedLoopBounds, lower: np.ndarray, upper: np.ndarray, seconds: float,
-                 relative_gap: float = 1e-3, chunk: int = 1024) -> dict:
+                 relative_gap: float = 1e-3, chunk: int = 1024, stop_above: float = math.inf) -> dict:
     """A sound lower bound of min V over the union of the state boxes [lower_i, upper_i]
     (best-first branch and bound on V's lower bound, in state coordinates; a split halves
-    the side that is longest in whitened units). Returns {"lower": the bound,
-    "upper_sample": the least V seen at a box centre, "boxes", "converged": gap reached}."""
+    the side that is longest in whitened units). It stops at the time limit, when the
+    bound is within ``relative_gap`` of the least V seen, or once the bound exceeds
+    ``stop_above`` (all a caller needing V > stop_above asks). Returns {"lower": the bound,
+    "upper_sample": the least V seen at a box centre, "boxes", "seconds", "converged"}."""
     scale = np.abs(torch.linalg.inv(bounds.T).numpy()).sum(0)  # whitened length per state unit
     c_q, r_q = 0.5 * (lower + upper), 0.5 * (upper - lower)
     lo_q = _evaluate_np(bounds, c_q, r_q, False, chunk, in_state_coordinates=True)["V_lo"]
     best = float(bounds.true_value(c_q).min())
     start, boxes = time.perf_counter(), len(c_q)
-    while len(lo_q) and time.perf_counter() - start < seconds and best - lo_q.min() > relative_gap * abs(best):
+    while (len(lo_q) and time.perf_counter() - start < seconds and best - lo_q.min() > relative_gap * abs(best)
+           and lo_q.min() <= stop_above):
         k = min(chunk // 2, len(lo_q))
         sel = np.argpartition(lo_q, k - 1)[:k]
         keep = np.ones(len(lo_q), bool)
@@ -258,8 +267,8 @@ def minimum_of_v(bounds: ClosedLoopBounds, lower: np.ndarray, upper: np.ndarray,
         live = lo_q <= best  # a box whose lower bound exceeds a value seen cannot hold the minimum
         lo_q, c_q, r_q = lo_q[live], c_q[live], r_q[live]
     lower_bound = min(float(lo_q.min()), best) if len(lo_q) else best
-    return {"lower": lower_bound, "upper_sample": best, "boxes": boxes,
-            "converged": bool(best - lower_bound <= relative_gap * abs(best))}
+    return {"lower": lower_bound, "upper_sample": best, "boxes": boxes, "seconds": time.perf_counter() - start,
+            "converged": bool(best - lower_bound <= relative_gap * abs(best) or lower_bound > stop_above)}
 
 
 def v_at_most(bounds: ClosedLoopBounds, lower: np.ndarray, upper: np.ndarray, level: float, seconds: float,
@@ -368,7 +377,7 @@ def _key(problem: CandidateProblem, settings: VerificationSettings) -> str:
         h.update(t.detach().cpu().double().numpy().tobytes())
     h.update(np.concatenate([problem.domain_lower, problem.domain_upper]).tobytes())
     h.update(repr((problem.name, problem.spec.name, dataclasses.asdict(problem.tolerances), settings.delta_fraction,
-                   settings.inner_search_share, settings.batch_boxes)).encode())
+                   settings.inner_search_share, settings.batch_boxes, settings.seed)).encode())
     return h.hexdigest()[:20]
 
 
@@ -392,53 +401,56 @@ def verify_candidate(problem: CandidateProblem, settings: VerificationSettings, 
               "tolerances": dataclasses.asdict(problem.tolerances)}
     key = _key(problem, settings)
     ck = _load_checkpoint(checkpoint, key)
+    f_lo, f_hi = _faces(D_lo, D_hi)
     if ck is not None:
-        rho, c_boundary, inner, delta = ck["rho"], ck["c_boundary"], ck["inner"], ck["delta"]
+        rho, c_sample, inner, delta = ck["rho"], ck["c_sample"], ck["inner"], ck["delta"]
         search: _Search = ck["search"]
         log(f"{problem.name}: resuming at {search.boxes} boxes, {search.seconds:.0f} s")
     else:
-        side = settings.inner_search_share * budget_seconds / 2
         # (c): rho below min V over the faces of the tolerance box T inscribed in the landing
         # tolerances (inside D). The main search then drops a box with V < rho only when it
         # lies inside T: a box with V < rho everywhere cannot cross T's faces.
         t_lo, t_hi = _tolerance_box(problem)
-        f_lo, f_hi = _faces(t_lo, t_hi)
-        inner = minimum_of_v(bounds, f_lo, f_hi, side)
+        t_faces = _faces(t_lo, t_hi)
+        inner = minimum_of_v(bounds, *t_faces, settings.inner_search_share * budget_seconds)
         rho = inner["lower"] * (1 - 1e-9)
-        # (a): c below min V over D's boundary.
-        f_lo, f_hi = _faces(D_lo, D_hi)
-        boundary = minimum_of_v(bounds, f_lo, f_hi, side)
-        c_boundary = boundary["lower"] * (1 - 1e-9)
-        inner = {"inner": inner, "boundary": boundary}
+        # (a) is proved after the search, for the level it reaches; until then the least V
+        # sampled on D's faces caps that level (no larger one can satisfy (a)).
+        c_sample = _least_sampled_on_faces(bounds, f_lo, f_hi, settings.seed)
+        inner = {"inner": inner}
         delta = settings.delta_fraction * max(-gamma, 0.0) * max(rho, 0.0)
         z_half = np.abs(torch.linalg.inv(T).numpy()) @ np.maximum(np.abs(D_lo), np.abs(D_hi))
         zc, zr = np.zeros((1, spec.num_states)), z_half[None]
-        search = _Search(zc, zr, np.zeros(1), np.zeros(1, int), c_boundary, None, 0, 0, 0.0,
+        search = _Search(zc, zr, np.zeros(1), np.zeros(1, int), c_sample, None, 0, 0, 0.0,
                          np.full(64, -np.inf), -np.inf)
         first = _evaluate_np(bounds, zc, zr, True, settings.batch_boxes)
         search.v_lo, search.dims = first["V_lo"], np.argmax(first["score"], 1)
         search.seconds = time.perf_counter() - start
-    record.update({"inner_level": float(rho), "boundary_level": float(c_boundary), "delta": float(delta),
-                   "inner_search": inner["inner"], "boundary_search": inner["boundary"]})
-    if not (rho > 0 and delta > 0 and c_boundary > rho):
+    record.update({"inner_level": float(rho), "boundary_sampled_level": float(c_sample), "delta": float(delta),
+                   "inner_search": inner["inner"]})
+    if not (rho > 0 and delta > 0 and c_sample > rho):
         why = ("the candidate grows near the target (local growth rate >= 0), so no margin delta > 0 exists there"
                if gamma >= 0 else "no positive inner level inside the landing tolerances" if not rho > 0
-               else "the boundary of D is not above the inner level")
-        record.update({"level": 0.0, "reason": why,
-                       "boxes": int(search.boxes + inner["inner"]["boxes"] + inner["boundary"]["boxes"]),
+               else "V on the boundary of D comes below the inner level")
+        record.update({"level": 0.0, "reason": why, "boxes": int(search.boxes + inner["inner"]["boxes"]),
                        "seconds": time.perf_counter() - start, "inner_within_tolerance": bool(rho > 0)})
         return record
-    edges = _time_bins(rho, c_boundary)
-    remaining = budget_seconds - search.seconds
+    edges = _time_bins(rho, c_sample)
+    boundary_share = settings.boundary_search_share * budget_seconds
+    remaining = budget_seconds - search.seconds - boundary_share
     _branch_and_bound(bounds, search, problem, settings, rho, delta, edges, remaining, checkpoint, key,
-                      {"rho": rho, "c_boundary": c_boundary, "inner": inner, "delta": delta}, progress)
+                      {"rho": rho, "c_sample": c_sample, "inner": inner, "delta": delta}, progress)
     c_cert = min(search.level_cap, float(search.v_lo.min()) if len(search.v_lo) else search.level_cap)
-    c = c_cert * (1 - 1e-9)
+    # (a) for that level: V > c on every face of D, or the largest level the bounds allow.
+    boundary = minimum_of_v(bounds, f_lo, f_hi, max(boundary_share, budget_seconds - (time.perf_counter() - start)),
+                            stop_above=c_cert)
+    c = min(c_cert, boundary["lower"]) * (1 - 1e-9)
     sound = bool(c > rho)
     record.update({
-        "sound": sound, "level": float(c), "boxes": int(search.boxes + inner["inner"]["boxes"] + inner["boundary"]["boxes"]),
+        "sound": sound, "level": float(c), "boundary_level": float(boundary["lower"]), "boundary_search": boundary,
+        "boxes": int(search.boxes + inner["inner"]["boxes"] + boundary["boxes"]),
         "verified_boxes": int(search.verified),
-        "queue": int(len(search.v_lo)), "seconds": float(search.seconds),
+        "queue": int(len(search.v_lo)), "seconds": float(search.seconds + boundary["seconds"]),
         "boxes_per_second": search.boxes / max(search.seconds, 1e-9),
         "counterexample": search.counterexample,
         "inner_within_tolerance": bool(rho > 0),
@@ -448,6 +460,14 @@ def verify_candidate(problem: CandidateProblem, settings: VerificationSettings, 
         "reason": None if sound else "the proved level did not rise above the inner level within the budget",
     })
     return record
+
+
+def _least_sampled_on_faces(bounds: ClosedLoopBounds, f_lo: np.ndarray, f_hi: np.ndarray, seed: int,
+                            per_face: int = 4096) -> float:
+    """The least V at uniform samples of the faces: an upper bound of min V over them."""
+    rng = np.random.default_rng([seed, 5])
+    x = np.concatenate([rng.uniform(lo, hi, (per_face, len(lo))) for lo, hi in zip(f_lo, f_hi)])
+    return float(bounds.true_value(x).min())
 
 
 def _branch_and_bound(bounds: ClosedLoopBounds, s: _Search, problem: CandidateProblem,
@@ -550,7 +570,7 @@ def _load_checkpoint(path: Optional[Path], key: str) -> Optional[dict]:
     search = _Search(ck["zc"].numpy(), ck["zr"].numpy(), ck["v_lo"].numpy(), ck["dims"].numpy(), st["level_cap"],
                      st["counterexample"], st["boxes"], st["verified"], st["seconds"], ck["bins"].numpy(),
                      st["vd_max_verified"])
-    return {"search": search, "rho": st["rho"], "c_boundary": st["c_boundary"], "inner": st["inner"],
+    return {"search": search, "rho": st["rho"], "c_sample": st["c_sample"], "inner": st["inner"],
             "delta": st["delta"]}
 
 
