@@ -56,6 +56,14 @@ class AffineForm:
         self.coef, self.r = coef, r
         self._spread = self._bounds = None  # computed once: the forms are never changed
 
+    def _new(self, coef: torch.Tensor, r: torch.Tensor) -> "AffineForm":
+        """A form of this kind over the same coordinates."""
+        return AffineForm(coef, r)
+
+    def _constant_like(self, value: torch.Tensor, radius: torch.Tensor | None = None) -> "AffineForm":
+        """A constant of this kind over the same coordinates."""
+        return AffineForm.constant(value, self.d, radius)
+
     # ------------------------------------------------------------------ construction
     @staticmethod
     def affine_input(center: torch.Tensor, matrix: torch.Tensor) -> "AffineForm":
@@ -108,7 +116,7 @@ class AffineForm:
         return self._bounds
 
     def column(self, i: int) -> "AffineForm":
-        return AffineForm(self.coef[:, :, i:i + 1], self.r[:, i:i + 1])
+        return self._new(self.coef[:, :, i:i + 1], self.r[:, i:i + 1])
 
     @staticmethod
     def stack(forms: list) -> "AffineForm":
@@ -122,7 +130,7 @@ class AffineForm:
             return self
         B, K, n = self.coef.shape
         coef = torch.cat([self.coef, torch.zeros(B, d - self.d, n, dtype=self.coef.dtype)], 1)
-        return AffineForm(coef, self.r)
+        return self._new(coef, self.r)
 
     def with_fresh_symbols(self) -> "AffineForm":
         """Each quantity's remainder becomes a coordinate of its own, e_i in [-1, 1]
@@ -132,7 +140,7 @@ class AffineForm:
         padded with zero weights where they meet this one."""
         B, K, n = self.coef.shape
         fresh = torch.diag_embed(self.r)  # [B, n, n]: symbol j moves quantity j by r_j
-        return AffineForm(torch.cat([self.coef, fresh], 1), torch.zeros_like(self.r))
+        return self._new(torch.cat([self.coef, fresh], 1), torch.zeros_like(self.r))
 
     # ------------------------------------------------------------------ linear operations
     def matmul(self, W: torch.Tensor, b: torch.Tensor | None = None) -> "AffineForm":
@@ -143,33 +151,33 @@ class AffineForm:
         if b is not None:
             coef[:, 0] += b
             r = r + ELEMENTWISE_MARGIN * b.abs()
-        return AffineForm(coef, r)
+        return self._new(coef, r)
 
     def scale(self, a) -> "AffineForm":
         """a * y for a float, a tensor [n] (per quantity) or [B, n]."""
         if isinstance(a, (int, float)):
-            return AffineForm(self.coef * a, (self.r + ELEMENTWISE_MARGIN * self.magnitude()) * abs(a))
+            return self._new(self.coef * a, (self.r + ELEMENTWISE_MARGIN * self.magnitude()) * abs(a))
         a = torch.as_tensor(a, dtype=DTYPE)
         a2 = a[None] if a.dim() == 1 else a
-        return AffineForm(self.coef * a2[:, None, :], (self.r + ELEMENTWISE_MARGIN * self.magnitude()) * a2.abs())
+        return self._new(self.coef * a2[:, None, :], (self.r + ELEMENTWISE_MARGIN * self.magnitude()) * a2.abs())
 
     def add_constant(self, a) -> "AffineForm":
         coef = self.coef.clone()
         coef[:, 0] = coef[:, 0] + a
         a_abs = abs(a) if isinstance(a, (int, float)) else torch.as_tensor(a, dtype=DTYPE).abs()
-        return AffineForm(coef, self.r + ELEMENTWISE_MARGIN * (self.c.abs() + a_abs))
+        return self._new(coef, self.r + ELEMENTWISE_MARGIN * (self.c.abs() + a_abs))
 
     def __add__(self, other):
         if isinstance(other, AffineForm):
             a, b = _aligned(self, other)
             err = ELEMENTWISE_MARGIN * (a.magnitude() + b.magnitude())
-            return AffineForm(a.coef + b.coef, a.r + b.r + err)
+            return self._new(a.coef + b.coef, a.r + b.r + err)
         return self.add_constant(other)
 
     __radd__ = __add__
 
     def __neg__(self):
-        return AffineForm(-self.coef, self.r)
+        return self._new(-self.coef, self.r)
 
     def __sub__(self, other):
         return self + (-other)
@@ -190,7 +198,7 @@ class AffineForm:
     def sum(self) -> "AffineForm":
         """The sum over the quantity axis (n -> 1)."""
         err = _gamma(self.n) * self.magnitude().sum(-1, keepdim=True)
-        return AffineForm(self.coef.sum(-1, keepdim=True), self.r.sum(-1, keepdim=True) + err)
+        return self._new(self.coef.sum(-1, keepdim=True), self.r.sum(-1, keepdim=True) + err)
 
     def narrowed(self, lo: torch.Tensor, hi: torch.Tensor) -> "AffineForm":
         """Per quantity, this form, or the constant enclosure of a known range [lo, hi]
@@ -200,14 +208,14 @@ class AffineForm:
         use = (hi - lo) < w
         if not use.any():
             return self
-        const = AffineForm.constant(0.5 * (lo + hi), self.d, 0.5 * (hi - lo) * (1 + 1e-15))
-        return AffineForm(torch.where(use[:, None], const.coef, self.coef), torch.where(use, const.r, self.r))
+        const = self._constant_like(0.5 * (lo + hi), 0.5 * (hi - lo) * (1 + 1e-15))
+        return self._new(torch.where(use[:, None], const.coef, self.coef), torch.where(use, const.r, self.r))
 
     # ------------------------------------------------------------------ products
     def product(self, other: "AffineForm") -> "AffineForm":
         """Elementwise x * y: the affine terms exactly, the bilinear rest enclosed."""
         if self is not other and self.d != other.d:
-            return AffineForm.product(*_aligned(self, other))
+            return type(self).product(*_aligned(self, other))
         cx, cy = self.c, other.c
         gx, gy = self.g, other.g
         plus = (gx + gy).abs().sum(1)
@@ -222,7 +230,7 @@ class AffineForm:
         yl, yh = other.bounds()
         corners = torch.stack([xl * yl, xl * yh, xh * yl, xh * yh])
         pad = ELEMENTWISE_MARGIN * corners.abs().amax(0)
-        return AffineForm(coef, r).narrowed(corners.amin(0) - pad, corners.amax(0) + pad)
+        return self._new(coef, r).narrowed(corners.amin(0) - pad, corners.amax(0) + pad)
 
     def square(self) -> "AffineForm":
         return self.product(self)
@@ -232,7 +240,7 @@ class AffineForm:
         """alpha y + [beta_lo, beta_hi] (valid over y's range)."""
         out = self.scale(alpha).add_constant(0.5 * (beta_lo + beta_hi))
         rad = 0.5 * (beta_hi - beta_lo) + ELEMENTWISE_MARGIN * (beta_lo.abs() + beta_hi.abs())
-        return AffineForm(out.coef, out.r + rad)
+        return self._new(out.coef, out.r + rad)
 
     def _relax(self, f, lo, hi, alpha, critical) -> tuple[torch.Tensor, torch.Tensor]:
         """Exact extremes of f(y) - alpha y over [lo, hi], padded for rounding; the
@@ -263,7 +271,7 @@ class AffineForm:
                 best = out
             else:
                 keep = (out.r + alpha.abs() * self.spread()) < (best.r + best.spread())
-                best = AffineForm(torch.where(keep[:, None], out.coef, best.coef), torch.where(keep, out.r, best.r))
+                best = self._new(torch.where(keep[:, None], out.coef, best.coef), torch.where(keep, out.r, best.r))
         return best
 
     def tanh(self) -> "AffineForm":
@@ -305,8 +313,8 @@ class AffineForm:
         lo, hi = self.bounds()
         wide = (hi - lo) > 4 * math.pi
         if wide.any():  # beyond two periods: just [-1, 1]
-            const = AffineForm.constant(torch.zeros_like(lo), self.d, torch.ones_like(lo) * (1 + 1e-15))
-            out = AffineForm(torch.where(wide[:, None], const.coef, out.coef), torch.where(wide, const.r, out.r))
+            const = self._constant_like(torch.zeros_like(lo), torch.ones_like(lo) * (1 + 1e-15))
+            out = self._new(torch.where(wide[:, None], const.coef, out.coef), torch.where(wide, const.r, out.r))
         return out
 
     def clip(self, lower: torch.Tensor, upper: torch.Tensor) -> "AffineForm":
@@ -325,10 +333,248 @@ class AffineForm:
         # f - alpha y is piecewise linear: its extremes are at the ends and the two kinks.
         b_lo, b_hi = self._relax(f, lo, hi, alpha, lambda a: [L, U])
         relaxed = self._enclose(alpha, b_lo, b_hi)
-        fixed = AffineForm.constant(torch.where(hi <= L, L, U), self.d)
+        fixed = self._constant_like(torch.where(hi <= L, L, U))
         coef = torch.where(inside[:, None], self.coef, torch.where(const[:, None], fixed.coef, relaxed.coef))
         r = torch.where(inside, self.r, torch.where(const, fixed.r, relaxed.r))
-        return AffineForm(coef, r)
+        return self._new(coef, r)
+
+
+class TaylorForm(AffineForm):
+    """Second-order enclosures c + g^T s + sum_{i<=j<b} a_ij s_i s_j + [-r, r].
+
+    The first b coordinates are the box's, with terms up to degree two; any later ones are
+    fresh symbols (with_fresh_symbols) that enter linearly. ``coef`` [B, 1 + d + b(b+1)/2,
+    n] holds c, g (all d coordinates) and the packed a (upper triangle, row by row).
+    Products keep every term up to degree two in the box's coordinates and enclose the
+    rest; tanh, sin and cos are expanded to second order around the middle of their
+    input's range with a Lagrange remainder (or relaxed linearly where that is narrower).
+    Where a quantity is the square of another, as 1 - h^2 in a network's tangent is, an
+    affine form would push that square into its radius and let the next layer multiply it
+    by |W|; here it is carried exactly."""
+
+    __slots__ = ("_d", "_b", "_range", "_sums")
+
+    def __init__(self, coef: torch.Tensor, r: torch.Tensor, d: int, b: int | None = None):
+        super().__init__(coef, r)
+        self._d, self._b = d, d if b is None else b
+        self._range = self._sums = None
+
+    def _abs_sums(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(sum |g| over the box's coordinates, over the symbols, sum |a|) [B, n], once."""
+        if self._sums is None:
+            absolute = self.coef.abs()
+            d, b = self._d, self._b
+            self._sums = (absolute[:, 1:1 + b].sum(1), absolute[:, 1 + b:1 + d].sum(1), absolute[:, 1 + d:].sum(1))
+        return self._sums
+
+    def _new(self, coef, r) -> "TaylorForm":
+        return TaylorForm(coef, r, self._d, self._b)
+
+    def _constant_like(self, value, radius=None) -> "TaylorForm":
+        return TaylorForm.constant(value, self._d, radius, self._b)
+
+    @staticmethod
+    def affine_input(center: torch.Tensor, matrix: torch.Tensor) -> "TaylorForm":
+        B, n = center.shape
+        d = matrix.shape[-1]
+        coef = torch.zeros(B, 1 + d + d * (d + 1) // 2, n, dtype=DTYPE)
+        coef[:, 0] = center
+        coef[:, 1:1 + d] = matrix.transpose(1, 2)
+        return TaylorForm(coef, torch.zeros_like(center), d)
+
+    @staticmethod
+    def constant(value: torch.Tensor, d: int, radius: torch.Tensor | None = None,
+                 b: int | None = None) -> "TaylorForm":
+        b = d if b is None else b
+        B, n = value.shape
+        coef = torch.zeros(B, 1 + d + b * (b + 1) // 2, n, dtype=DTYPE)
+        coef[:, 0] = value
+        return TaylorForm(coef, torch.zeros_like(value) if radius is None else radius, d, b)
+
+    @staticmethod
+    def stack(forms: list) -> "TaylorForm":
+        forms = _aligned(*forms)
+        f0 = forms[0]
+        return TaylorForm(torch.cat([f.coef for f in forms], -1), torch.cat([f.r for f in forms], -1), f0.d, f0._b)
+
+    def padded(self, d: int) -> "TaylorForm":
+        if d == self._d:
+            return self
+        B, K, n = self.coef.shape
+        zeros = torch.zeros(B, d - self._d, n, dtype=self.coef.dtype)
+        coef = torch.cat([self.coef[:, :1 + self._d], zeros, self.coef[:, 1 + self._d:]], 1)
+        return TaylorForm(coef, self.r, d, self._b)
+
+    def with_fresh_symbols(self) -> "TaylorForm":
+        """As AffineForm.with_fresh_symbols: each radius becomes a linear symbol of its own."""
+        n = self.n
+        coef = torch.cat([self.coef[:, :1 + self._d], torch.diag_embed(self.r), self.coef[:, 1 + self._d:]], 1)
+        return TaylorForm(coef, torch.zeros_like(self.r), self._d + n, self._b)
+
+    @property
+    def d(self) -> int:
+        return self._d
+
+    @property
+    def g(self) -> torch.Tensor:
+        return self.coef[:, 1:1 + self._d]
+
+    @property
+    def a(self) -> torch.Tensor:
+        """The packed second-order coefficients in the box's coordinates [B, b(b+1)/2, n]."""
+        return self.coef[:, 1 + self._d:]
+
+    def _poly_range(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(lo, hi) of the polynomial part without c: each box coordinate's g_j s_j +
+        a_jj s_j^2 by its exact range, the cross terms by +-|a_ij|, the symbols by +-|g|."""
+        if self._range is None:
+            _, _, diag = _packed_indices(self._b)
+            g, a = self.g[:, :self._b], self.a
+            ad = a[:, diag]
+            e1, e2 = g + ad, -g + ad
+            lo, hi = torch.minimum(e1, e2), torch.maximum(e1, e2)
+            safe = torch.where(ad != 0, ad, torch.ones_like(ad))
+            inside = (ad != 0) & ((g / (2 * safe)).abs() <= 1)
+            vertex = -g * g / (4 * safe)
+            lo = torch.where(inside, torch.minimum(lo, vertex), lo).sum(1)
+            hi = torch.where(inside, torch.maximum(hi, vertex), hi).sum(1)
+            Gb, Ge, A = self._abs_sums()
+            off = A - ad.abs().sum(1) + Ge
+            err = ELEMENTWISE_MARGIN * (Gb + Ge + A)
+            self._range = (lo - off - err, hi + off + err)
+        return self._range
+
+    def spread(self) -> torch.Tensor:
+        """Half the width of the polynomial part's range [B, n]."""
+        lo, hi = self._poly_range()
+        return 0.5 * (hi - lo)
+
+    def narrowed(self, lo: torch.Tensor, hi: torch.Tensor) -> "TaylorForm":
+        """As AffineForm.narrowed, judged by the cheap width bound sum |g| + sum |a| + r."""
+        Gb, Ge, A = self._abs_sums()
+        use = (hi - lo) < Gb + Ge + A + self.r
+        if not use.any():
+            return self
+        const = self._constant_like(0.5 * (lo + hi), 0.5 * (hi - lo) * (1 + 1e-15))
+        return self._new(torch.where(use[:, None], const.coef, self.coef), torch.where(use, const.r, self.r))
+
+    def magnitude(self) -> torch.Tensor:
+        Gb, Ge, A = self._abs_sums()
+        return self.c.abs() + Gb + Ge + A + self.r
+
+    def bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
+        if self._bounds is None:
+            qlo, qhi = self._poly_range()
+            c = self.c
+            err = ELEMENTWISE_MARGIN * (c.abs() + self.r)
+            self._bounds = (c + qlo - self.r - err, c + qhi + self.r + err)
+        return self._bounds
+
+    def product(self, other: "TaylorForm") -> "TaylorForm":
+        """Elementwise x * y up to degree two in the box's coordinates; the higher terms,
+        the symbols' products and the remainders' are enclosed in the radius."""
+        if self is not other and self.d != other.d:
+            return TaylorForm.product(*_aligned(self, other))
+        b = self._b
+        cx, cy, gx, gy, ax, ay = self.c, other.c, self.g, other.g, self.a, other.a
+        coef = torch.cat([(cx * cy)[:, None], cx[:, None] * gy + cy[:, None] * gx,
+                          cx[:, None] * ay + cy[:, None] * ax + _packed_outer(gx[:, :b], gy[:, :b], b)], 1)
+        Gxb, Gxe, Ax = self._abs_sums()
+        Gyb, Gye, Ay = other._abs_sums()
+        Px, Py = cx.abs() + Gxb + Gxe + Ax, cy.abs() + Gyb + Gye + Ay
+        symbols = Gxb * Gye + Gxe * Gyb + Gxe * Gye
+        r = ((Gxb + Gxe) * Ay + Ax * (Gyb + Gye) + Ax * Ay + symbols + self.r * Py + other.r * Px
+             + self.r * other.r + ELEMENTWISE_MARGIN * (self.magnitude() * other.magnitude()))
+        xl, xh = self.bounds()
+        yl, yh = other.bounds()
+        corners = torch.stack([xl * yl, xl * yh, xh * yl, xh * yh])
+        pad = ELEMENTWISE_MARGIN * corners.abs().amax(0)
+        return self._new(coef, r).narrowed(corners.amin(0) - pad, corners.amax(0) + pad)
+
+    def _second_order(self, lo, hi, f0, f1, f2, m3) -> "TaylorForm":
+        """f(y) = f0 + f1 (y - p) + f2 (y - p)^2 + R, p = (lo + hi) / 2, |R| <= m3 |y - p|^3 / 6."""
+        w = 0.5 * (hi - lo)
+        delta = self.add_constant(-0.5 * (lo + hi))
+        out = (delta.scale(f1) + delta.square().scale(f2)).add_constant(f0)
+        return self._new(out.coef, out.r + m3 / 6.0 * w ** 3 + ELEMENTWISE_MARGIN * (f0.abs() + 1.0))
+
+    def _pick(self, first: "TaylorForm", second: "TaylorForm") -> "TaylorForm":
+        """Per quantity, the narrower of two enclosures."""
+        lo1, hi1 = first.bounds()
+        lo2, hi2 = second.bounds()
+        use = (hi1 - lo1) <= (hi2 - lo2)
+        return self._new(torch.where(use[:, None], first.coef, second.coef), torch.where(use, first.r, second.r))
+
+    def tanh(self) -> "TaylorForm":
+        lo, hi = self.bounds()
+        t = torch.tanh(0.5 * (lo + hi))
+        # tanh''' = -2 + 8 t^2 - 6 t^4 in t = tanh(y); over [lo, hi], s = t^2 spans [s_lo, s_hi].
+        tl, th = torch.tanh(lo), torch.tanh(hi)
+        s_lo = torch.where((lo <= 0) & (hi >= 0), torch.zeros_like(lo), torch.minimum(tl * tl, th * th))
+        s_hi = torch.maximum(tl * tl, th * th)
+
+        def third(q):
+            return (-2 + 8 * q - 6 * q * q).abs()
+
+        m3 = torch.maximum(third(s_lo), third(s_hi))
+        m3 = torch.where((s_lo <= 2 / 3) & (s_hi >= 2 / 3), torch.maximum(m3, torch.full_like(m3, 2 / 3)), m3)
+        taylor = self._second_order(lo, hi, t, 1 - t * t, -t * (1 - t * t), m3 * (1 + 1e-12) + 1e-15)
+        return self._pick_wide(lo, hi, taylor, AffineForm.tanh)
+
+    def sin(self) -> "TaylorForm":
+        lo, hi = self.bounds()
+        p = 0.5 * (lo + hi)
+        taylor = self._second_order(lo, hi, torch.sin(p), torch.cos(p), -0.5 * torch.sin(p), torch.ones_like(p))
+        return self._pick_wide(lo, hi, taylor, AffineForm.sin)
+
+    def cos(self) -> "TaylorForm":
+        lo, hi = self.bounds()
+        p = 0.5 * (lo + hi)
+        taylor = self._second_order(lo, hi, torch.cos(p), -torch.sin(p), -0.5 * torch.cos(p), torch.ones_like(p))
+        return self._pick_wide(lo, hi, taylor, AffineForm.cos)
+
+    WIDE = 0.25
+    """Inputs narrower than this everywhere keep the expansion (its remainder, ~ w^3, is
+    then far below a relaxation's ~ w^2) without computing the relaxation to compare."""
+
+    def _pick_wide(self, lo, hi, taylor: "TaylorForm", relaxation) -> "TaylorForm":
+        if bool(((hi - lo) < self.WIDE).all()):
+            return taylor
+        return self._pick(taylor, relaxation(self))
+
+    def to_quadratic(self) -> "QuadraticForm":
+        """The scalar form (n = 1) as a QuadraticForm over all d coordinates."""
+        I, J, _ = _packed_indices(self._b)
+        B = self.coef.shape[0]
+        a = self.a[..., 0]
+        H = torch.zeros(B, self._d, self._d, dtype=DTYPE)
+        off = I != J
+        H[:, I[off], J[off]] = 0.5 * a[:, off]
+        H[:, J[off], I[off]] = 0.5 * a[:, off]
+        H[:, I[~off], I[~off]] = a[:, ~off]
+        return QuadraticForm(self.c[:, 0], self.g[..., 0], H, self.r[:, 0])
+
+
+_PACKED = {}
+
+
+def _packed_indices(d: int):
+    """(I, J, diagonal positions) of the packed upper triangle of a d x d matrix."""
+    if d not in _PACKED:
+        I, J = torch.triu_indices(d, d)
+        _PACKED[d] = (I, J, torch.nonzero(I == J)[:, 0])
+    return _PACKED[d]
+
+
+def _packed_outer(gx: torch.Tensor, gy: torch.Tensor, d: int) -> torch.Tensor:
+    """The packed coefficients of (g_x^T s)(g_y^T s): [B, d(d+1)/2, n]."""
+    I, J, _ = _packed_indices(d)
+    full = gx[:, :, None] * gy[:, None, :]  # [B, d, d, n]
+    full = full + full.transpose(1, 2)
+    out = full[:, I, J]
+    diag = I == J
+    out[:, diag] = 0.5 * out[:, diag]
+    return out
 
 
 class EnclosureMath:
@@ -415,7 +661,12 @@ def _aligned(*forms: AffineForm) -> list:
 
 def sum_of_products(x: AffineForm, y: AffineForm) -> QuadraticForm:
     """sum_i x_i y_i with the quadratic terms kept: the exact polynomial product of the
-    affine parts, and the remainders enclosed."""
+    affine parts (for second-order forms, everything up to degree two), the rest enclosed,
+    and the interval sum of the factors' ranges as a second bound."""
+    if isinstance(x, TaylorForm):
+        q = (x.square() if x is y else x.product(y)).sum().to_quadratic()
+        q.known = _interval_sum_of_products(x, y)
+        return q
     same = x is y
     x, y = _aligned(x, y)
     if same:
@@ -429,8 +680,12 @@ def sum_of_products(x: AffineForm, y: AffineForm) -> QuadraticForm:
     n = x.n
     r = (x.r * (cy.abs() + sy) + y.r * (cx.abs() + sx) + x.r * y.r).sum(-1)
     r = r + (_gamma(n) + ELEMENTWISE_MARGIN) * (x.magnitude() * y.magnitude()).sum(-1)
-    # Interval arithmetic on the same sum, exact for squares at 0: far from the target,
-    # where the factors are wide, it is often the narrower of the two.
+    return QuadraticForm(c, g, H, r, _interval_sum_of_products(x, y))
+
+
+def _interval_sum_of_products(x: AffineForm, y: AffineForm) -> tuple[torch.Tensor, torch.Tensor]:
+    """Interval arithmetic on sum_i x_i y_i, exact for squares at 0: far from the target,
+    where the factors are wide, it is often narrower than the forms' product."""
     xl, xh = x.bounds()
     yl, yh = y.bounds()
     if x is y:
@@ -440,8 +695,8 @@ def sum_of_products(x: AffineForm, y: AffineForm) -> QuadraticForm:
     else:
         corners = torch.stack([xl * yl, xl * yh, xh * yl, xh * yh])
         p_lo, p_hi = corners.amin(0), corners.amax(0)
-    pad = (_gamma(n) + ELEMENTWISE_MARGIN) * (p_lo.abs() + p_hi.abs()).sum(-1)
-    return QuadraticForm(c, g, H, r, (p_lo.sum(-1) - pad, p_hi.sum(-1) + pad))
+    pad = (_gamma(x.n) + ELEMENTWISE_MARGIN) * (p_lo.abs() + p_hi.abs()).sum(-1)
+    return p_lo.sum(-1) - pad, p_hi.sum(-1) + pad
 
 
 def box_qp_upper(g: torch.Tensor, H: torch.Tensor, iterations: int = 30) -> torch.Tensor:

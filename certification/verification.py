@@ -41,7 +41,7 @@ import numpy as np
 import torch
 
 from certification.lyapunov import NeuralLyapunov, QuadraticLyapunov, closed_loop_jacobian, growth_rates
-from certification.enclosures import DTYPE, AffineForm, EnclosureMath, QuadraticForm, sum_of_products
+from certification.enclosures import DTYPE, AffineForm, EnclosureMath, QuadraticForm, TaylorForm, sum_of_products
 from controllers.files import atomic_torch_save, safe_torch_load
 from controllers.policy import PolicyNetwork, in_dtype
 from controllers.training_loop import progress_bar
@@ -142,10 +142,11 @@ class ClosedLoopBounds:
     """Sound bounds of V and V_dot over boxes of the coordinates z, x = T z."""
 
     def __init__(self, graph: CandidateGraph, policy: PolicyNetwork, spec: LanderSpec, T: torch.Tensor,
-                 intervals_only: bool = False):
-        """``intervals_only``: plain interval arithmetic (the same operations with no box
+                 intervals_only: bool = False, order: int = 2):
+        """``order``: 2 for second-order enclosures (TaylorForm), 1 for affine forms;
+        ``intervals_only``: plain interval arithmetic (the same operations with no box
         coordinates), the baseline benchmarks/verification.py compares against."""
-        self.graph, self.spec, self.intervals_only = graph, spec, intervals_only
+        self.graph, self.spec, self.intervals_only, self.order = graph, spec, intervals_only, order
         self.T = T.to(DTYPE)
         self.layers = [(torch.as_tensor(W, dtype=DTYPE), torch.as_tensor(b, dtype=DTYPE))
                        for W, b in policy.affine_layers()]
@@ -154,14 +155,15 @@ class ClosedLoopBounds:
         self.policy64 = in_dtype(policy, DTYPE)
         self.boxes_bounded = 0
 
-    def _state(self, zc: torch.Tensor, zr: torch.Tensor, T: torch.Tensor):
+    def _state(self, zc: torch.Tensor, zr: torch.Tensor, T: torch.Tensor, order: int):
         xc = zc @ T.T
         xm = T[None] * zr[:, None, :]
         rad = xm.abs().sum(-1)
         err = 1e-15 * (xc.abs() + rad)
         if self.intervals_only:
             return AffineForm.constant(xc, 0, rad + err), xc - rad - err, xc + rad + err
-        return AffineForm.affine_input(xc, xm), xc - rad - err, xc + rad + err
+        form = TaylorForm if order == 2 else AffineForm
+        return form.affine_input(xc, xm), xc - rad - err, xc + rad + err
 
     def thrust(self, x: AffineForm) -> AffineForm:
         h = x
@@ -182,7 +184,8 @@ class ClosedLoopBounds:
         fall below rho, and V's lower bound of the boxes left open. With
         ``in_state_coordinates`` the boxes are in x itself (T = I)."""
         T = torch.eye(self.T.shape[0], dtype=DTYPE) if in_state_coordinates else self.T
-        x, x_lo, x_hi = self._state(zc, zr, T)
+        # V alone has no tangent chain for second-order terms to help: affine forms suffice.
+        x, x_lo, x_hi = self._state(zc, zr, T, self.order if with_vdot else 1)
         out = {"x_lo": x_lo, "x_hi": x_hi}
         if not with_vdot:
             out["V_lo"], out["V_hi"] = self.graph.value(x).bounds()
@@ -191,7 +194,7 @@ class ClosedLoopBounds:
         u = self.thrust(x)
         xs = [x.column(i) for i in range(self.spec.num_states)]
         us = [u.column(j) for j in range(self.spec.num_controls)]
-        f = AffineForm.stack(self.spec.derivatives(xs, us, self.spec.parameters, EnclosureMath))
+        f = type(x).stack(self.spec.derivatives(xs, us, self.spec.parameters, EnclosureMath))
         V, Vd = self.graph.value_and_derivative(x, f)
         v_lo, v_hi = V.interval_bounds()
         _, vd_hi = Vd.interval_bounds()
@@ -349,12 +352,17 @@ def _branching_map(graph: CandidateGraph, policy: PolicyNetwork, spec: LanderSpe
     """(T, gamma): the branching coordinates x = T z, and the candidate's local growth
     rate gamma [1/s] (V_dot <= gamma V on the linearisation at the target).
 
-    z = R^T L^T x with Q = L L^T the candidate's local quadratic form and R the
-    eigenvectors of L^-1 (Q A + A^T Q) L^-T: then V = |z|^2 + O(|z|^4) and, on the
-    linearisation, V_dot = sum_k rate_k z_k^2, so near the target both forms are diagonal
-    in the branching coordinates and their interval bounds are nearly exact."""
+    For a quadratic candidate, z = R^T L^T x with Q = L L^T and R the eigenvectors of
+    L^-1 (Q A + A^T Q) L^-T: then V = |z|^2 exactly and, on the linearisation, V_dot =
+    sum_k rate_k z_k^2, so both forms are diagonal in z and their bounds nearly exact,
+    however thin the ellipsoids. For the NNLF, whose bounds far from the target are loose,
+    z = diag(Q)^(1/2) x only rescales the states: a box in z is then a box in x, and one
+    that misses D is seen to miss it (a rotated box's interval hull often is not); the
+    dual bound of the quadratic forms takes care of their cross terms."""
     rates, R, L = growth_rates(graph.Q, closed_loop_jacobian(policy, spec).to(DTYPE))
-    return torch.linalg.inv(L.T) @ R, float(rates[-1])
+    if graph.kind == "quadratic":
+        return torch.linalg.inv(L.T) @ R, float(rates[-1])
+    return torch.diag(1.0 / torch.sqrt(torch.diagonal(graph.Q))), float(rates[-1])
 
 
 # ----------------------------------------------------------------------------- one candidate
@@ -386,80 +394,164 @@ def verify_candidate(problem: CandidateProblem, settings: VerificationSettings, 
                      log: Callable[[str], None] = lambda m: None) -> dict:
     """Proves (a)-(c) for the largest level c it reaches within ``budget_seconds``.
 
+    The search runs in rounds of growing ambition: round k aims at the level
+    target_k = rho 4^(k+1) inside the box D_k = t_k D, the smallest scaling of D whose
+    faces (sampled) keep V above 2 target_k, so that a small set is not searched for over
+    all of D, where V's bounds are loose. Each round that proves its target hands on to
+    the next; the result is the largest level proved, with the box it was proved in. A
+    checkpoint of the current round's queue is written every ``settings.checkpoint_seconds``
+    and at the end; a rerun with the same problem and a larger budget continues from it.
+
     Returns the ``verification.<candidate>`` record of report.json (see the module
-    docstring and the README for each field). A checkpoint of the queue is written every
-    ``settings.checkpoint_seconds`` and at the end; a rerun with the same problem and a
-    larger budget continues from it."""
+    docstring and the README for each field)."""
     spec, pol = problem.spec, problem.policy
     start = time.perf_counter()
     graph = CandidateGraph(problem.candidate)
     T, gamma = _branching_map(graph, pol, spec)
     bounds = ClosedLoopBounds(graph, pol, spec, T)
     D_lo, D_hi = problem.domain_lower.astype(float), problem.domain_upper.astype(float)
-    record = {"candidate": problem.name, "sound": False, "domain_lower": D_lo.tolist(), "domain_upper": D_hi.tolist(),
+    record = {"candidate": problem.name, "sound": False, "level": 0.0, "full_domain_lower": D_lo.tolist(),
+              "full_domain_upper": D_hi.tolist(), "domain_lower": D_lo.tolist(), "domain_upper": D_hi.tolist(),
               "budget_seconds": float(budget_seconds), "growth_rate": gamma,
               "tolerances": dataclasses.asdict(problem.tolerances)}
     key = _key(problem, settings)
-    ck = _load_checkpoint(checkpoint, key)
-    f_lo, f_hi = _faces(D_lo, D_hi)
-    if ck is not None:
-        rho, c_sample, inner, delta = ck["rho"], ck["c_sample"], ck["inner"], ck["delta"]
-        search: _Search = ck["search"]
-        log(f"{problem.name}: resuming at {search.boxes} boxes, {search.seconds:.0f} s")
+    state = _load_checkpoint(checkpoint, key)
+    if state is not None:
+        log(f"{problem.name}: resuming round {state['round']} after {state['seconds']:.0f} s")
     else:
         # (c): rho below min V over the faces of the tolerance box T inscribed in the landing
-        # tolerances (inside D). The main search then drops a box with V < rho only when it
-        # lies inside T: a box with V < rho everywhere cannot cross T's faces.
+        # tolerances (inside D). The search drops a box with V < rho only when it lies
+        # inside T: a box with V < rho everywhere cannot cross T's faces.
         t_lo, t_hi = _tolerance_box(problem)
-        t_faces = _faces(t_lo, t_hi)
-        inner = minimum_of_v(bounds, *t_faces, settings.inner_search_share * budget_seconds)
+        inner = minimum_of_v(bounds, *_faces(t_lo, t_hi), settings.inner_search_share * budget_seconds)
         rho = inner["lower"] * (1 - 1e-9)
-        # (a) is proved after the search, for the level it reaches; until then the least V
-        # sampled on D's faces caps that level (no larger one can satisfy (a)).
-        c_sample = _least_sampled_on_faces(bounds, f_lo, f_hi, settings.seed)
-        inner = {"inner": inner}
-        delta = settings.delta_fraction * max(-gamma, 0.0) * max(rho, 0.0)
-        z_half = np.abs(torch.linalg.inv(T).numpy()) @ np.maximum(np.abs(D_lo), np.abs(D_hi))
-        zc, zr = np.zeros((1, spec.num_states)), z_half[None]
-        search = _Search(zc, zr, np.zeros(1), np.zeros(1, int), c_sample, None, 0, 0, 0.0,
-                         np.full(64, -np.inf), -np.inf)
-        first = _evaluate_np(bounds, zc, zr, True, settings.batch_boxes)
-        search.v_lo, search.dims = first["V_lo"], np.argmax(first["score"], 1)
-        search.seconds = time.perf_counter() - start
-    record.update({"inner_level": float(rho), "boundary_sampled_level": float(c_sample), "delta": float(delta),
-                   "inner_search": inner["inner"]})
-    if not (rho > 0 and delta > 0 and c_sample > rho):
+        state = {"rho": rho, "inner": inner, "delta": settings.delta_fraction * max(-gamma, 0.0) * max(rho, 0.0),
+                 "round": 0, "best": None, "search": None, "scale": None, "target": None, "boxes": 0,
+                 "seconds": time.perf_counter() - start}
+    rho, delta = state["rho"], state["delta"]
+    record.update({"inner_level": float(rho), "delta": float(delta), "inner_search": state["inner"]})
+    if not (rho > 0 and delta > 0):
         why = ("the candidate grows near the target (local growth rate >= 0), so no margin delta > 0 exists there"
-               if gamma >= 0 else "no positive inner level inside the landing tolerances" if not rho > 0
-               else "V on the boundary of D comes below the inner level")
-        record.update({"level": 0.0, "reason": why, "boxes": int(search.boxes + inner["inner"]["boxes"]),
-                       "seconds": time.perf_counter() - start, "inner_within_tolerance": bool(rho > 0)})
+               if gamma >= 0 else "no positive inner level inside the landing tolerances")
+        record.update({"reason": why, "boxes": int(state["inner"]["boxes"]), "seconds": time.perf_counter() - start,
+                       "inner_within_tolerance": bool(rho > 0)})
         return record
-    edges = _time_bins(rho, c_sample)
-    boundary_share = settings.boundary_search_share * budget_seconds
-    remaining = budget_seconds - search.seconds - boundary_share
-    _branch_and_bound(bounds, search, problem, settings, rho, delta, edges, remaining, checkpoint, key,
-                      {"rho": rho, "c_sample": c_sample, "inner": inner, "delta": delta}, progress)
-    c_cert = min(search.level_cap, float(search.v_lo.min()) if len(search.v_lo) else search.level_cap)
-    # (a) for that level: V > c on every face of D, or the largest level the bounds allow.
-    boundary = minimum_of_v(bounds, f_lo, f_hi, max(boundary_share, budget_seconds - (time.perf_counter() - start)),
-                            stop_above=c_cert)
-    c = min(c_cert, boundary["lower"]) * (1 - 1e-9)
-    sound = bool(c > rho)
-    record.update({
-        "sound": sound, "level": float(c), "boundary_level": float(boundary["lower"]), "boundary_search": boundary,
-        "boxes": int(search.boxes + inner["inner"]["boxes"] + boundary["boxes"]),
-        "verified_boxes": int(search.verified),
-        "queue": int(len(search.v_lo)), "seconds": float(search.seconds + boundary["seconds"]),
-        "boxes_per_second": search.boxes / max(search.seconds, 1e-9),
-        "counterexample": search.counterexample,
-        "inner_within_tolerance": bool(rho > 0),
-        "reach_time_simple": float((c - rho) / delta) if sound else None,
-        "reach_time_bound": float(reach_time(rho, c, edges, search.bins)) if sound else None,
-        "converged": bool(len(search.v_lo) == 0 or search.v_lo.min() >= search.level_cap),
-        "reason": None if sound else "the proved level did not rise above the inner level within the budget",
-    })
+    base = state["seconds"]
+    clock = time.perf_counter()
+
+    def left() -> float:
+        return budget_seconds - base - (time.perf_counter() - clock)
+
+    reserve = settings.boundary_search_share * budget_seconds
+    while left() > reserve:
+        if state["search"] is None:  # a new round
+            target = rho * 4.0 ** (state["round"] + 1)
+            scale, c_sample = _domain_scale(bounds, D_lo, D_hi, 2 * target, settings.seed)
+            if state["scale"] is not None and scale <= state["scale"] and c_sample <= state["target"]:
+                break  # nothing larger to aim at: D itself caps the level
+            sub = _scaled(problem, scale)
+            z_half = np.abs(torch.linalg.inv(T).numpy()) @ np.maximum(np.abs(sub.domain_lower), sub.domain_upper)
+            zc, zr = _shell_partition(bounds, sub, rho, z_half)
+            search = _Search(zc, zr, np.zeros(len(zc)), np.zeros(len(zc), int), min(target, c_sample), None, 0, 0,
+                             0.0, np.full(64, -np.inf), -np.inf)
+            ev = _evaluate_np(bounds, zc, zr, True, 2 * settings.batch_boxes, rho, delta)
+            search.v_lo, search.dims = ev["V_lo"], np.argmax(ev["score"], 1)
+            search.boxes = len(zc)
+            state.update({"search": search, "scale": scale, "target": min(target, c_sample), "c_sample": c_sample})
+        sub = _scaled(problem, state["scale"])
+        search = state["search"]
+        edges = _time_bins(rho, max(state["target"], rho * 4))
+        _branch_and_bound(bounds, search, sub, settings, rho, delta, edges, left() - reserve, checkpoint, key,
+                          state, progress)
+        c_cert = min(search.level_cap, float(search.v_lo.min()) if len(search.v_lo) else search.level_cap)
+        done = bool(len(search.v_lo) == 0 or search.v_lo.min() >= search.level_cap)
+        # (a) for the level reached: V > c on every face of this round's box.
+        boundary = minimum_of_v(bounds, *_faces(sub.domain_lower, sub.domain_upper), max(reserve, 0.5 * left()),
+                                stop_above=c_cert)
+        c = min(c_cert, boundary["lower"]) * (1 - 1e-9)
+        state["boxes"] += search.boxes + boundary["boxes"]
+        if c > rho and (state["best"] is None or c > state["best"]["level"]):
+            state["best"] = {
+                "level": float(c), "scale": float(state["scale"]), "domain_lower": sub.domain_lower.tolist(),
+                "domain_upper": sub.domain_upper.tolist(), "boundary_level": float(boundary["lower"]),
+                "verified_boxes": int(search.verified), "counterexample": search.counterexample,
+                "reach_time_simple": float((c - rho) / delta),
+                "reach_time_bound": float(reach_time(rho, c, edges, search.bins)), "round": int(state["round"]),
+                "converged": done}
+        if search.counterexample is not None:
+            state["counterexample"] = search.counterexample
+        if not (done and c >= state["target"] * (1 - 1e-6)):
+            break  # the round fell short of its aim: a larger one would too
+        state["round"] += 1
+        state["search"] = None
+    state["seconds"] = base + (time.perf_counter() - clock)
+    if checkpoint is not None and state["search"] is not None:
+        _save_checkpoint(checkpoint, key, state["search"], state)
+    best = state["best"]
+    record.update({"boxes": int(state["boxes"] + state["inner"]["boxes"]), "seconds": float(state["seconds"]),
+                   "rounds": int(state["round"] + 1), "inner_within_tolerance": True,
+                   "counterexample": state.get("counterexample")})
+    if best is None:
+        record["reason"] = "no level above the inner level was proved within the budget"
+        return record
+    record.update(best)
+    record.update({"sound": True, "boxes_per_second": record["boxes"] / max(record["seconds"], 1e-9), "reason": None})
     return record
+
+
+def _scaled(problem: "CandidateProblem", scale: float) -> "CandidateProblem":
+    """The problem over D scaled by ``scale`` about the target."""
+    return dataclasses.replace(problem, domain_lower=problem.domain_lower * scale,
+                               domain_upper=problem.domain_upper * scale)
+
+
+def _domain_scale(bounds: ClosedLoopBounds, D_lo: np.ndarray, D_hi: np.ndarray, level: float,
+                  seed: int) -> tuple[float, float]:
+    """(t, c): the smallest t in (0, 1] (to 2 %) with the least sampled V on the faces of
+    t D at or above ``level`` (1 when none), and that least sampled V at t."""
+    def least(t):
+        return _least_sampled_on_faces(bounds, *_faces(D_lo * t, D_hi * t), seed, per_face=1024)
+
+    if least(1.0) < level:
+        return 1.0, least(1.0)
+    lo, hi = 0.0, 1.0
+    while hi - lo > 0.02 * hi:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if least(mid) >= level else (mid, hi)
+    return hi, least(hi)
+
+
+def _shell_partition(bounds: ClosedLoopBounds, problem: "CandidateProblem", rho: float, outer: np.ndarray):
+    """The search's first boxes (centres, half-widths) in the branching coordinates: the
+    shells between the cubes of half-width a 3^k and a 3^(k+1), each tiled by its 3^n - 1
+    cubes of half-width a 3^k, out to the half-widths ``outer`` of D's image. The cube of half-width a around the
+    target, the largest one the bounds show lies in {V < rho} inside the tolerance box, is
+    left out: the search would otherwise spend its first hundred splits reaching it, and
+    could not raise the level before."""
+    n = problem.spec.num_states
+    T_lo, T_hi = _tolerance_box(problem)
+    a = math.sqrt(max(rho, 1e-300) / n)
+    for _ in range(60):
+        c0, r0 = np.zeros((1, n)), np.full((1, n), a)
+        ev = _evaluate_np(bounds, c0, r0, False, 1)
+        if ev["V_hi"][0] < rho and np.all(ev["x_lo"][0] > T_lo) and np.all(ev["x_hi"][0] < T_hi):
+            break
+        a *= 0.5
+    else:
+        a = 0.0
+    offsets = np.array(np.meshgrid(*[[-2.0, 0.0, 2.0]] * n)).reshape(n, -1).T
+    offsets = offsets[np.any(offsets != 0, 1)]
+    centres, radii = [], []
+    h = a if a > 0 else outer
+    if a == 0:  # no inner cube: start from one box over everything
+        return np.zeros((1, n)), outer[None].copy()
+    while h < outer.max():
+        c = offsets * h
+        keep = np.all(np.abs(c) - h <= outer, 1)  # boxes that reach D's image
+        centres.append(c[keep])
+        radii.append(np.full((int(keep.sum()), n), h))
+        h *= 3.0
+    return np.concatenate(centres), np.concatenate(radii)
 
 
 def _least_sampled_on_faces(bounds: ClosedLoopBounds, f_lo: np.ndarray, f_hi: np.ndarray, seed: int,
@@ -477,6 +569,9 @@ def _branch_and_bound(bounds: ClosedLoopBounds, s: _Search, problem: CandidatePr
     the time is up; updates ``s`` in place."""
     D_lo, D_hi = problem.domain_lower, problem.domain_upper
     T_lo, T_hi = _tolerance_box(problem)
+    # D's image in the branching coordinates lies in this box: a box beyond it misses D,
+    # which the state-space interval of a rotated box cannot always tell.
+    z_reach = np.abs(torch.linalg.inv(bounds.T).numpy()) @ np.maximum(np.abs(D_lo), np.abs(D_hi))
     start = time.perf_counter()
     base_seconds = s.seconds
     last_save = start
@@ -492,7 +587,8 @@ def _branch_and_bound(bounds: ClosedLoopBounds, s: _Search, problem: CandidatePr
             cc, cr = _split(s.zc[sel], s.zr[sel], s.dims[sel])
             ev = _evaluate_np(bounds, cc, cr, True, 2 * K, rho, delta)
             s.boxes += len(cc)
-            outside_d = np.any(ev["x_hi"] < D_lo, 1) | np.any(ev["x_lo"] > D_hi, 1)
+            outside_d = (np.any(ev["x_hi"] < D_lo, 1) | np.any(ev["x_lo"] > D_hi, 1)
+                         | np.any(np.abs(cc) - cr > z_reach, 1))
             above = ev["V_lo"] > s.level_cap
             inner = (ev["V_hi"] < rho) & np.all((ev["x_lo"] > T_lo) & (ev["x_hi"] < T_hi), 1)
             proved = ev["Vd_hi"] <= -delta
@@ -540,22 +636,24 @@ def _branch_and_bound(bounds: ClosedLoopBounds, s: _Search, problem: CandidatePr
         _save_checkpoint(checkpoint, key, s, fixed)
 
 
-def _save_checkpoint(path: Path, key: str, s: _Search, fixed: dict) -> None:
+def _save_checkpoint(path: Path, key: str, s: _Search, state: dict) -> None:
+    """The current round's queue and the verification's state, atomically."""
     import json
 
+    plain = {k: v for k, v in state.items() if k != "search"}
     atomic_torch_save({
         "format": CHECKPOINT_FORMAT, "key": key,
         "zc": torch.as_tensor(s.zc), "zr": torch.as_tensor(s.zr), "v_lo": torch.as_tensor(s.v_lo),
         "dims": torch.as_tensor(s.dims), "bins": torch.as_tensor(s.bins),
-        "state": json.dumps({"level_cap": s.level_cap, "counterexample": s.counterexample, "boxes": s.boxes,
-                             "verified": s.verified, "seconds": s.seconds, "vd_max_verified": s.vd_max_verified,
-                             **fixed}),
+        "search": json.dumps({"level_cap": s.level_cap, "counterexample": s.counterexample, "boxes": s.boxes,
+                              "verified": s.verified, "seconds": s.seconds, "vd_max_verified": s.vd_max_verified}),
+        "state": json.dumps(plain),
     }, Path(path))
 
 
 def _load_checkpoint(path: Optional[Path], key: str) -> Optional[dict]:
-    """The checkpoint's search when it belongs to this problem; None otherwise (a damaged
-    or foreign file is ignored and later overwritten)."""
+    """The verification's state with its current round's queue when the checkpoint belongs
+    to this problem; None otherwise (a damaged or foreign file is ignored, then replaced)."""
     import json
 
     if path is None or not Path(path).exists():
@@ -566,12 +664,12 @@ def _load_checkpoint(path: Optional[Path], key: str) -> Optional[dict]:
         return None
     if ck.get("key") != key:
         return None
-    st = json.loads(ck["state"])
-    search = _Search(ck["zc"].numpy(), ck["zr"].numpy(), ck["v_lo"].numpy(), ck["dims"].numpy(), st["level_cap"],
-                     st["counterexample"], st["boxes"], st["verified"], st["seconds"], ck["bins"].numpy(),
-                     st["vd_max_verified"])
-    return {"search": search, "rho": st["rho"], "c_sample": st["c_sample"], "inner": st["inner"],
-            "delta": st["delta"]}
+    st = json.loads(ck["search"])
+    state = json.loads(ck["state"])
+    state["search"] = _Search(ck["zc"].numpy(), ck["zr"].numpy(), ck["v_lo"].numpy(), ck["dims"].numpy(),
+                              st["level_cap"], st["counterexample"], st["boxes"], st["verified"], st["seconds"],
+                              ck["bins"].numpy(), st["vd_max_verified"])
+    return state
 
 
 # ----------------------------------------------------------------------------- the set's size
@@ -670,8 +768,9 @@ def verify_lander(policy: PolicyNetwork, nnlf: NeuralLyapunov, settings: Verific
         if rec["sound"]:
             graph = CandidateGraph(candidate)
             bounds = ClosedLoopBounds(graph, policy, spec, _branching_map(graph, policy, spec)[0])
-            rec.update(describe_verified_set(bounds, problem, rec["level"], settings, per * size_share))
-            rec["sampled_check"] = sampled_check(bounds, problem, rec["level"], rec["inner_level"],
+            proved_in = _scaled(problem, rec["scale"])  # the box the set was proved in
+            rec.update(describe_verified_set(bounds, proved_in, rec["level"], settings, per * size_share))
+            rec["sampled_check"] = sampled_check(bounds, proved_in, rec["level"], rec["inner_level"],
                                                  settings.check_samples, settings.seed + 1)
         else:
             rec.update({"box_fraction": 0.0, "xmc_mass": 0.0, "inner_box_half_widths": None, "inner_box_proved": False})

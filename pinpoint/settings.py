@@ -120,7 +120,10 @@ def preset(name: str) -> StudySettings:
         s.constrained.max_minutes = 30.0
         s.refinement.steps = 600
         s.constrained.rollout_weight = 0.5
-        s.local_decay.steps = 600
+        s.local_decay.steps = 1200
+        s.local_decay.rollouts = 1024
+        s.local_decay.rollout_share = 0.45
+        s.local_decay.near_target_share = 0.25
         s.certificates.xmc_test_samples = 100000
         s.monte_carlo.landings = 200
         s.monte_carlo.expert_fuel_landings = 60
