@@ -140,13 +140,15 @@ def penalty(r: torch.Tensor, margin: float) -> torch.Tensor:
 
 
 def growth_rate_penalty(V: NeuralLyapunov, A: torch.Tensor, target_fraction: float) -> torch.Tensor:
-    """relu((gamma - target) / |gamma_best|) for the closed loop's Jacobian A (detached):
+    """log(1 + relu((gamma - target) / |gamma_best|)) for the closed loop's Jacobian A (detached):
     zero once V decays near the target at least ``target_fraction`` as fast as the best
     quadratic form could (gamma_best = 2 max Re eig(A); an unstable A counts as -0.1)."""
     A = A.detach().double()
     best = min(2.0 * float(torch.linalg.eigvals(A).real.max()), -0.1)
     gamma = local_growth_rate(V, None, None, jacobian=A)
-    return torch.relu((gamma - target_fraction * best) / abs(best)).float()
+    # log1p: a growth rate hundreds of times the target must not swamp the V_dot penalty
+    # in the first steps (it tore the rigid body's NNLF apart on X_MC).
+    return torch.log1p(torch.relu((gamma - target_fraction * best) / abs(best))).float()
 
 
 @dataclasses.dataclass
@@ -182,6 +184,10 @@ class LocalDecaySettings:
     """Rollouts from the initial-condition box in the pool (and as many for validation)."""
     rollout_horizon: float = 30.0
     """Rollout length [s] (RK4, 0.02 s steps, a state kept every 0.1 s)."""
+    rollout_floor: float = 1e-4
+    """Rollout states nearer the target than this (max norm, in initial-box half-widths)
+    are left out: there a float32 V_dot is rounding noise, and the growth-rate term and the
+    near-target states train V [-]."""
     validation_every: int = 50
     seed: int = 0
 
@@ -199,17 +205,21 @@ class LocalDecaySettings:
              "must be >= 0, with near_target_share below 1"),
             ("rollouts", self.rollouts >= 1, "must be >= 1"),
             ("rollout_horizon", self.rollout_horizon > 0, "must be > 0 s"),
+            ("rollout_floor", 0 <= self.rollout_floor < 1, "must be in [0, 1)"),
             ("validation_every", self.validation_every >= 1, "must be >= 1"),
         ])
 
 
 def closed_loop_pool(policy: PolicyNetwork, spec: LanderSpec, count: int, horizon: float,
-                     rng: np.random.Generator) -> np.ndarray:
-    """States of ``count`` closed-loop rollouts from the initial-condition box, every 0.1 s."""
+                     rng: np.random.Generator, floor: float = 1e-4) -> np.ndarray:
+    """States of ``count`` closed-loop rollouts from the initial-condition box, every 0.1 s,
+    farther from the target than ``floor`` (max over states, in initial-box half-widths)."""
     from certification.monte_carlo import torch_rollout
 
     _, states = torch_rollout(policy, spec.sample_initial_states(rng, count), horizon, dt=0.02, record_every=5)
-    return states.reshape(-1, spec.num_states)
+    states = states.reshape(-1, spec.num_states)
+    scale = np.maximum(np.abs(spec.box_lower), np.abs(spec.box_upper))
+    return states[(np.abs(states) / scale).max(1) >= floor]
 
 
 def _decay_batch(spec, s: LocalDecaySettings, rng, pool: np.ndarray) -> np.ndarray:
@@ -227,9 +237,11 @@ def train_local_decay(V: NeuralLyapunov, policy: PolicyNetwork, spec: LanderSpec
     s.validate()
     torch.manual_seed(s.seed)
     rng = np.random.default_rng([s.seed, 31])
-    pool = closed_loop_pool(policy, spec, s.rollouts, s.rollout_horizon, np.random.default_rng([s.seed, 32]))
+    pool = closed_loop_pool(policy, spec, s.rollouts, s.rollout_horizon, np.random.default_rng([s.seed, 32]),
+                            s.rollout_floor)
     val_roll = torch.as_tensor(closed_loop_pool(policy, spec, s.rollouts, s.rollout_horizon,
-                                                np.random.default_rng([s.seed, 33])), dtype=torch.float32)
+                                                np.random.default_rng([s.seed, 33]), s.rollout_floor),
+                               dtype=torch.float32)
     val_xmc = torch.as_tensor(spec.sample_xmc(np.random.default_rng([s.seed, 34]), 20000), dtype=torch.float32)
     A = closed_loop_jacobian(policy, spec).detach()
     for p in policy.parameters():

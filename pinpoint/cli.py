@@ -143,6 +143,7 @@ def cmd_train(args) -> int:
     s = load_settings(args.preset, args.config)
     _positive("--workers", args.workers)
     lander = ds.spec.name
+    s = s.for_lander(lander)
     with _locked(run.root, args):
         stages.record_run_metadata(run, s, [lander], sys.argv)
         stages.register_external_data(run, lander, "data", data, _log)
@@ -166,7 +167,7 @@ def _per_lander(args, stage) -> int:
     s = _settings_for(run.root)
     with _locked(run.root, args):
         for lander in landers:
-            stage(run, lander, s)
+            stage(run, lander, s.for_lander(lander))
         write_report(run.root)
     return 0
 
@@ -240,13 +241,14 @@ def cmd_run(args) -> int:
                  + ", ".join(f"{k} {v / 60:.1f}" for k, v in est.items()))
         start = time.perf_counter()
         for lander in landers:
-            data = stages.stage_data(run, lander, s, args.workers, _log)
-            terminal = stages.stage_terminal_data(run, lander, s, args.workers, _log)
-            stages.stage_train(run, lander, s, data, _log, terminal=terminal)
-            stages.stage_certify(run, lander, s, data, _log)
-            stages.stage_simulate(run, lander, s, args.workers, _log)
-            stages.stage_sos(run, lander, s, data, _log)
-            stages.stage_verify(run, lander, s, _log)
+            sl = s.for_lander(lander)
+            data = stages.stage_data(run, lander, sl, args.workers, _log)
+            terminal = stages.stage_terminal_data(run, lander, sl, args.workers, _log)
+            stages.stage_train(run, lander, sl, data, _log, terminal=terminal)
+            stages.stage_certify(run, lander, sl, data, _log)
+            stages.stage_simulate(run, lander, sl, args.workers, _log)
+            stages.stage_sos(run, lander, sl, data, _log)
+            stages.stage_verify(run, lander, sl, _log)
             write_report(run.root)
         out = write_report(run.root)
     _log(f"done in {(time.perf_counter() - start) / 60:.1f} min; report: {out}")

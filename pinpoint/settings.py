@@ -8,6 +8,7 @@ key and type by name; then :meth:`StudySettings.validate` checks every value.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import typing
 from pathlib import Path
@@ -84,6 +85,22 @@ class StudySettings:
     monte_carlo: MonteCarloSettings = dataclasses.field(default_factory=MonteCarloSettings)
     sos: SosSettings = dataclasses.field(default_factory=SosSettings)
     verification: VerificationSettings = dataclasses.field(default_factory=VerificationSettings)
+    by_lander: dict = dataclasses.field(default_factory=dict)
+    """Per-lander overrides, in the same shape as the settings, e.g.
+    {"rigid-body": {"local_decay": {"learning_rate": 1e-4}}}; stages see
+    for_lander(name), the settings with that lander's overrides applied."""
+
+    def for_lander(self, lander: str) -> "StudySettings":
+        """These settings with ``by_lander[lander]`` applied (through apply_overrides)."""
+        name = canonical_lander_name(lander)
+        overrides = {canonical_lander_name(k): v for k, v in self.by_lander.items()}.get(name)
+        if not overrides:
+            return self
+        out = copy.deepcopy(self)
+        apply_overrides(out, overrides, f"by_lander.{name}")
+        out.by_lander = {}
+        out.validate()
+        return out
 
     def validate(self) -> None:
         """Raises InputError naming the first bad setting (section.field)."""
@@ -93,6 +110,10 @@ class StudySettings:
             section = getattr(self, f.name)
             if dataclasses.is_dataclass(section):
                 section.validate()
+        for lander, overrides in self.by_lander.items():
+            canonical_lander_name(lander)
+            if not isinstance(overrides, dict) or "by_lander" in overrides or "preset" in overrides:
+                raise InputError(f"setting by_lander.{lander} must be a mapping of settings sections")
 
 
 def preset(name: str) -> StudySettings:
@@ -124,6 +145,10 @@ def preset(name: str) -> StudySettings:
         s.local_decay.rollouts = 1024
         s.local_decay.rollout_share = 0.45
         s.local_decay.near_target_share = 0.25
+        # The rigid body's NNLF gives up X_MC margin to local decay fast: gentler steps
+        # and more X_MC in its batches (README, "The NNLF near the target").
+        s.by_lander = {"rigid-body": {"local_decay": {"learning_rate": 1e-4, "rollout_share": 0.2,
+                                                      "near_target_share": 0.15}}}
         s.certificates.xmc_test_samples = 100000
         s.monte_carlo.landings = 200
         s.monte_carlo.expert_fuel_landings = 60

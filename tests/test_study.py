@@ -8,6 +8,8 @@ import sys
 import numpy as np
 import pytest
 
+from landers.errors import InputError as PinpointError
+
 
 def _cli(root, *args):
     env = dict(os.environ, PYTHONPATH=str(root), MPLBACKEND="Agg")
@@ -121,7 +123,6 @@ def test_bad_setting_names_the_field(root, tmp_path):
 
 
 def test_per_lander_trajectory_counts(tmp_path):
-    from landers.errors import InputError as PinpointError
     from pinpoint.settings import load_settings, preset
 
     quick = preset("quick")
@@ -175,3 +176,20 @@ def test_train_certify_simulate_sos_verify_from_the_cli(tiny_run, root, tmp_path
     for bad in (["verify", str(run), "--budget-minutes", "0"], ["verify", str(tmp_path / "none")]):
         r = _cli(root, *bad)
         assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_per_lander_overrides(tmp_path):
+    from pinpoint.settings import load_settings
+
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("by_lander:\n  rigid_body:\n    local_decay: {steps: 7}\n    monte_carlo: {landings: 3}\n")
+    s = load_settings("quick", str(cfg))
+    rb, pm = s.for_lander("rigid-body"), s.for_lander("point-mass")
+    assert (rb.local_decay.steps, rb.monte_carlo.landings) == (7, 3)
+    assert (pm.local_decay.steps, pm.monte_carlo.landings) == (s.local_decay.steps, s.monte_carlo.landings)
+    for bad, needle in (("by_lander: {moon: {}}", "unknown lander"),
+                        ("by_lander: {rigid-body: {local_decay: {stepz: 1}}}", "by_lander.rigid-body.local_decay.stepz"),
+                        ("by_lander: {rigid-body: {local_decay: {steps: -1}}}", "local_decay.steps")):
+        cfg.write_text(bad + "\n")
+        with pytest.raises(PinpointError, match=needle):
+            load_settings("quick", str(cfg)).for_lander("rigid-body")
