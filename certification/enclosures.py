@@ -499,10 +499,12 @@ class TaylorForm(AffineForm):
         return self._new(out.coef, out.r + m3 / 6.0 * w ** 3 + ELEMENTWISE_MARGIN * (f0.abs() + 1.0))
 
     def _pick(self, first: "TaylorForm", second: "TaylorForm") -> "TaylorForm":
-        """Per quantity, the narrower of two enclosures."""
+        """Per quantity, the expansion ``first`` unless the relaxation ``second`` is less
+        than half as wide: an expansion keeps how the quantity curves over the box, which
+        the operations after it need, and a slightly narrower relaxation would lose it."""
         lo1, hi1 = first.bounds()
         lo2, hi2 = second.bounds()
-        use = (hi1 - lo1) <= (hi2 - lo2)
+        use = 0.5 * (hi1 - lo1) <= (hi2 - lo2)
         return self._new(torch.where(use[:, None], first.coef, second.coef), torch.where(use, first.r, second.r))
 
     def tanh(self) -> "TaylorForm":

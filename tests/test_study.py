@@ -64,7 +64,8 @@ def test_report_has_every_section(tiny_run):
         assert sos["roa_rho"] == 0 or sos["roa_check_samples"] > 0
         for name in ("nnlf", "quadratic_lyapunov", "quadratic_sdp", "quadratic_half"):
             v = r["verification"][name]
-            assert v["domain_lower"] == list(ds.spec.domain_lower) and v["sound"] in (True, False)
+            assert v["full_domain_lower"] == list(ds.spec.domain_lower) and v["sound"] in (True, False)
+            assert all(lo <= d <= 0 for lo, d in zip(v["full_domain_lower"], v["domain_lower"]))  # D_c within D
             if v["sound"]:  # a proved set: its own cross-check found nothing, and its levels are ordered
                 assert v["level"] > v["inner_level"] > 0 and v["delta"] > 0 and v["inner_within_tolerance"]
                 assert v["sampled_check"]["violations"] == 0
@@ -142,11 +143,15 @@ def test_per_lander_trajectory_counts(tmp_path):
             load_settings("quick", str(cfg))
 
 
-def test_settings_rebuild_from_settings_json(tiny_run, root):
+def test_settings_rebuild_from_settings_json(root, tmp_path):
+    from pinpoint.run_folder import Run
     from pinpoint.settings import load_settings, settings_from_record
+    from pinpoint.stages import record_run_metadata
 
-    record = json.loads((tiny_run / "settings.json").read_text())
-    assert settings_from_record(record) == load_settings("quick", str(root / "tests" / "tiny.yaml"))
+    s = load_settings("quick", str(root / "tests" / "tiny.yaml"))
+    record_run_metadata(Run(tmp_path), s, ["point-mass"], ["pinpoint", "run"])
+    back = settings_from_record(json.loads((tmp_path / "settings.json").read_text()))
+    assert back == s and back.for_lander("rigid-body") == s.for_lander("rigid-body")
 
 
 def test_train_certify_simulate_sos_verify_from_the_cli(tiny_run, root, tmp_path):
