@@ -547,9 +547,13 @@ def _shell_partition(bounds: ClosedLoopBounds, problem: "CandidateProblem", rho:
         return np.zeros((1, n)), outer[None].copy()
     while h < outer.max():
         c = offsets * h
-        keep = np.all(np.abs(c) - h <= outer, 1)  # boxes that reach D's image
-        centres.append(c[keep])
-        radii.append(np.full((int(keep.sum()), n), h))
+        keep = np.all(np.abs(c) - h < outer, 1)  # boxes that reach D's image
+        # Each box cut to the box [-outer, outer] that holds D's image: what is cut off
+        # lies outside D, and a shell cube far wider than D in one coordinate (the
+        # velocities, say) would otherwise cost the search most of its splits.
+        lo, hi = np.maximum(c[keep] - h, -outer), np.minimum(c[keep] + h, outer)
+        centres.append(0.5 * (lo + hi))
+        radii.append(0.5 * (hi - lo))
         h *= 3.0
     return np.concatenate(centres), np.concatenate(radii)
 
@@ -730,8 +734,12 @@ def verify_lander(policy: PolicyNetwork, nnlf: NeuralLyapunov, settings: Verific
                   tolerances: LandingTolerances, domain_lower: np.ndarray, domain_upper: np.ndarray,
                   sdp_P: Optional[np.ndarray] = None, checkpoint_dir: Optional[Path] = None,
                   progress: bool = True, log: Callable[[str], None] = print) -> dict:
-    """{candidate: record} for the candidates in ``settings.candidates``, each with an
-    equal share of ``settings.budget_minutes``.
+    """{candidate: record} for the candidates in ``settings.candidates``.
+
+    The candidates share ``settings.budget_minutes``: each, in the order quadratic_half,
+    quadratic_sdp, quadratic_lyapunov, nnlf (cheapest first), gets an equal share of the
+    time still left, so what a candidate does not need (one that grows near the target is
+    refused in milliseconds) goes to those after it.
 
     Args:
         policy, nnlf: the trained policy and NNLF.
@@ -742,7 +750,8 @@ def verify_lander(policy: PolicyNetwork, nnlf: NeuralLyapunov, settings: Verific
     """
     settings.validate()
     spec = policy.spec
-    per = 60.0 * settings.budget_minutes / len(settings.candidates)
+    total = 60.0 * settings.budget_minutes
+    clock = time.perf_counter()
     P_lyap = lyapunov_equation_P(policy)
     made = {
         "nnlf": (nnlf, None),
@@ -753,7 +762,9 @@ def verify_lander(policy: PolicyNetwork, nnlf: NeuralLyapunov, settings: Verific
                                                        "or the stage did not run)"),
     }
     out = {}
-    for name in settings.candidates:
+    order = [c for c in ("quadratic_half", "quadratic_sdp", "quadratic_lyapunov", "nnlf") if c in settings.candidates]
+    for i, name in enumerate(order):
+        per = max(total - (time.perf_counter() - clock), 0.0) / (len(order) - i)
         candidate, why_not = made[name]
         if candidate is None:
             out[name] = {"candidate": name, "sound": False, "level": 0.0, "reason": why_not, "boxes": 0,
@@ -780,7 +791,7 @@ def verify_lander(policy: PolicyNetwork, nnlf: NeuralLyapunov, settings: Verific
         out[name] = rec
         log(f"[{spec.name}] verify {name}: {'sound' if rec['sound'] else 'not sound'}, level {rec['level']:.4g}, "
             f"inner {rec.get('inner_level', float('nan')):.3g}, {rec['boxes']} boxes in {rec['seconds']:.0f} s")
-    return out
+    return {name: out[name] for name in settings.candidates}
 
 
 def _sdp_candidate(P, spec) -> Optional[QuadraticLyapunov]:
