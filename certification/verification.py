@@ -58,7 +58,7 @@ class VerificationSettings:
     """The sound verification stage (YAML section ``verification``)."""
 
     budget_minutes: float = 3.0
-    """Wall-clock budget per lander [min], shared equally by the candidates."""
+    """Wall-clock budget per lander [min], shared by the candidates (see verify_lander)."""
     candidates: tuple = CANDIDATES
     """Which candidates to verify: nnlf, quadratic_lyapunov (A^T P + P A = -I at hover),
     quadratic_sdp (the SOS stage's best P on expert pairs), quadratic_half (V = x^T x / 2)."""

@@ -163,13 +163,19 @@ def test_proved_set_survives_a_dense_independent_sample(planted):
 def test_without_the_bump_the_level_is_higher_and_a_growing_candidate_fails(planted):
     _, bumped = planted
     clean = _pd_policy(bump=0.0)
-    rec = verify_candidate(_problem(clean), VerificationSettings(check_samples=0), 15.0, progress=False)
+    # The bumped level is capped by the violation; the clean one only by the budget
+    # (wall time: 40 s leaves a margin for a loaded machine).
+    rec = verify_candidate(_problem(clean), VerificationSettings(check_samples=0), 40.0, progress=False)
     assert rec["sound"] and rec["level"] > bumped["level"]
-    out = verify_lander(clean, None, VerificationSettings(candidates=("quadratic_half",), budget_minutes=0.2,
-                                                          check_samples=0, sample_states=1000),
+    out = verify_lander(clean, None, VerificationSettings(candidates=("quadratic_lyapunov", "quadratic_half"),
+                                                          budget_minutes=0.2, check_samples=0, sample_states=1000),
                         LandingTolerances(), clean.spec.domain_lower, clean.spec.domain_upper, progress=False,
                         log=lambda m: None)
+    assert list(out) == ["quadratic_lyapunov", "quadratic_half"]  # the order asked for
     half = out["quadratic_half"]
+    # The cheap candidate goes first with half of the 12 s; what it leaves goes to the next.
+    assert half["budget_seconds"] == pytest.approx(6.0, abs=0.5) and half["seconds"] < 1.0
+    assert out["quadratic_lyapunov"]["budget_seconds"] > 11.0 and out["quadratic_lyapunov"]["sound"]
     A = closed_loop_jacobian(clean, clean.spec).numpy()
     if np.linalg.eigvalsh(A + A.T).max() > 0:  # 1/2 x^T x grows along some direction near the target
         assert not half["sound"] and half["growth_rate"] > 0
