@@ -507,18 +507,34 @@ def _scaled(problem: "CandidateProblem", scale: float) -> "CandidateProblem":
 
 def _domain_scale(bounds: ClosedLoopBounds, D_lo: np.ndarray, D_hi: np.ndarray, level: float,
                   seed: int) -> tuple[float, float]:
-    """(t, c): the smallest t in (0, 1] (to 2 %) with the least sampled V on the faces of
-    t D at or above ``level`` (1 when none), and that least sampled V at t."""
-    def least(t):
+    """(t, c): the smallest t in (0, 1] (to 2 %) with the least V found on the faces of t D
+    at or above ``level`` (1 when none), and that least V at t.
+
+    The bisection uses uniform samples of the faces. For a thin ellipsoid (a quadratic
+    candidate with a condition number of 10^3) they miss the faces' minimum by a factor of
+    several, and the round's box would then sit too close to the level it aims at for (a)
+    to hold there; so at the bisection's t a short branch and bound on V's lower bound
+    looks for smaller values at the box centres it visits, and t grows (V scales as t^2
+    near the target) until none is found below ``level``. Neither is a proof; (a) is proved
+    after the search."""
+    def sampled(t):
         return _least_sampled_on_faces(bounds, *_faces(D_lo * t, D_hi * t), seed, per_face=1024)
 
-    if least(1.0) < level:
-        return 1.0, least(1.0)
+    if sampled(1.0) < level:
+        return 1.0, sampled(1.0)
     lo, hi = 0.0, 1.0
     while hi - lo > 0.02 * hi:
         mid = 0.5 * (lo + hi)
-        lo, hi = (lo, mid) if least(mid) >= level else (mid, hi)
-    return hi, least(hi)
+        lo, hi = (lo, mid) if sampled(mid) >= level else (mid, hi)
+    t, c = hi, sampled(hi)
+    for _ in range(4):
+        found = minimum_of_v(bounds, *_faces(D_lo * t, D_hi * t), 0.25, relative_gap=1e-2, stop_above=level)
+        c = min(c, found["upper_sample"])
+        if c >= level or t >= 1.0:
+            break
+        t = min(1.0, 1.05 * t * math.sqrt(level / max(c, 1e-300)))
+        c = sampled(t)
+    return t, c
 
 
 def _shell_partition(bounds: ClosedLoopBounds, problem: "CandidateProblem", rho: float, outer: np.ndarray):
@@ -711,7 +727,9 @@ def describe_verified_set(bounds: ClosedLoopBounds, problem: CandidateProblem, l
         left = deadline - time.perf_counter()
         if left <= 0:
             break
-        if v_at_most(bounds, -t * w, t * w, level, left) is True:
+        # A third of what is left: an undecided large box must not take the time of the
+        # smaller ones after it, which are easier to prove.
+        if v_at_most(bounds, -t * w, t * w, level, left / 3) is True:
             out["inner_box_half_widths"], out["inner_box_proved"] = (t * w).tolist(), True
             break
     return out
