@@ -177,7 +177,11 @@ def test_train_certify_simulate_sos_verify_from_the_cli(tiny_run, root, tmp_path
     rep = json.loads((run / "report.json").read_text())["point-mass"]
     assert rep["monte_carlo"]["landings"] == 3 and set(rep["verification"]) == {
         "nnlf", "quadratic_lyapunov", "quadratic_sdp", "quadratic_half"}
-    assert rep["verification"]["nnlf"]["budget_seconds"] == pytest.approx(6 / 4)
+    # 6 s shared cheapest first: 1/2 x^T x gets a quarter, the NNLF (last) what is left.
+    ver = rep["verification"]
+    assert ver["quadratic_half"]["budget_seconds"] == pytest.approx(6 / 4, abs=0.05)
+    assert 6 / 4 - 0.05 <= ver["nnlf"]["budget_seconds"] <= 6 - sum(
+        ver[c]["seconds"] for c in ("quadratic_half", "quadratic_sdp", "quadratic_lyapunov")) + 0.05
     for bad in (["verify", str(run), "--budget-minutes", "0"], ["verify", str(tmp_path / "none")]):
         r = _cli(root, *bad)
         assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
