@@ -63,8 +63,8 @@ def main():
         rows.append((name, B / seconds, np.median(gap), np.mean(out["Vd_hi"].numpy() < 0)))
     for name, rate, gap, proved in rows:
         print(f"{name:<34} {rate:>10.0f} {gap:>36.3g} {100 * proved:>16.1f}%")
-    print(f"ratio enclosures / intervals: {rows[0][1] / rows[1][1]:.2f}x the time per box, "
-          f"{rows[1][2] / max(rows[0][2], 1e-300):.3g}x tighter")
+    print(f"interval arithmetic bounds {rows[1][1] / rows[0][1]:.1f}x as many boxes per second; the enclosures' "
+          f"V_dot bound is {rows[1][2] / max(rows[0][2], 1e-300):.3g}x tighter")
     # Inside the branch and bound (the whole search: splitting, pruning, refutation).
     problem = CandidateProblem("nnlf", V, policy, spec, spec.domain_lower, spec.domain_upper, LandingTolerances())
     rec = verify_candidate(problem, VerificationSettings(check_samples=0), 60.0, progress=False)
