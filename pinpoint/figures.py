@@ -147,36 +147,48 @@ def coverage_figure(path: Path, spec, roa: dict, xmc: np.ndarray, vd: np.ndarray
 def verified_sets_figure(path: Path, spec, records: dict, nnlf, rows=None, grid: int = 241) -> None:
     """Slices through the target of the verified sets {V <= c} (every other state at 0),
     in the phase plane and in a position plane, over the Monte Carlo initial states and
-    the domain D. Only sets proved sound are drawn."""
+    the domain D; a second row zooms to the boxes D_c the sets were proved in (dashed),
+    since a proved set is often far smaller than D. Only sets proved sound are drawn."""
     from certification.lyapunov import QuadraticLyapunov
 
     planes = [spec.phase_plane, (spec.position_indices[0], spec.position_indices[-1])]
     colors = {"nnlf": "tab:blue", "quadratic_lyapunov": "tab:orange", "quadratic_sdp": "tab:green",
               "quadratic_half": "tab:purple"}
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.6))
+    sound = {name: rec for name, rec in records.items() if rec.get("sound")}
+    windows = [(spec.domain_lower, spec.domain_upper, "domain D")]
+    if sound:
+        half = np.max([np.maximum(np.abs(rec["domain_lower"]), np.abs(rec["domain_upper"])) for rec in sound.values()], 0)
+        windows.append((-1.15 * half, 1.15 * half, "zoom to the boxes D_c of the proofs"))
+    fig, axes = plt.subplots(len(windows), 2, figsize=(11, 4.6 * len(windows)), squeeze=False)
     x0 = np.array([r["x0"] for r in rows]) if rows else None
-    for ax, (i, j) in zip(axes, planes):
-        lo, hi = spec.domain_lower, spec.domain_upper
-        a = np.linspace(lo[i], hi[i], grid)
-        b = np.linspace(lo[j], hi[j], grid)
-        A, B = np.meshgrid(a, b)
-        X = np.zeros((A.size, spec.num_states))
-        X[:, i], X[:, j] = A.ravel(), B.ravel()
-        if x0 is not None:
-            ax.scatter(x0[:, i], x0[:, j], s=4, c="0.6", label="Monte Carlo initial states", zorder=1)
-        ax.add_patch(plt.Rectangle((lo[i], lo[j]), hi[i] - lo[i], hi[j] - lo[j], fill=False, ls=":", color="k",
-                                   label="domain D"))
-        for name, rec in records.items():
-            if not rec.get("sound"):
-                continue
-            module = nnlf if name == "nnlf" else QuadraticLyapunov(np.array(rec["P"]), spec.num_states)
-            with torch.no_grad():
-                v = in_dtype(module, torch.float64)(torch.as_tensor(X)).numpy().reshape(A.shape)
-            ax.contour(A, B, v, levels=[rec["level"]], colors=colors.get(name, "k"), linewidths=2, zorder=3)
-            ax.plot([], [], color=colors.get(name, "k"), lw=2, label=f"{name}: V ≤ {rec['level']:.3g} (proved)")
-        ax.set_xlabel(f"{spec.state_names[i]} [{spec.state_units[i]}]")
-        ax.set_ylabel(f"{spec.state_names[j]} [{spec.state_units[j]}]")
-        ax.set_title(f"verified sets, slice {spec.state_names[i]}–{spec.state_names[j]} (other states 0)", fontsize=10)
-    axes[0].legend(fontsize=7, loc="upper right")
+    for row, (w_lo, w_hi, what) in zip(axes, windows):
+        for ax, (i, j) in zip(row, planes):
+            A, B = np.meshgrid(np.linspace(w_lo[i], w_hi[i], grid), np.linspace(w_lo[j], w_hi[j], grid))
+            X = np.zeros((A.size, spec.num_states))
+            X[:, i], X[:, j] = A.ravel(), B.ravel()
+            if x0 is not None and what == "domain D":
+                ax.scatter(x0[:, i], x0[:, j], s=4, c="0.6", label="Monte Carlo initial states", zorder=1)
+            lo, hi = spec.domain_lower, spec.domain_upper
+            if what == "domain D":
+                ax.add_patch(plt.Rectangle((lo[i], lo[j]), hi[i] - lo[i], hi[j] - lo[j], fill=False, ls=":",
+                                           color="k", label="domain D"))
+            for name, rec in sound.items():
+                module = nnlf if name == "nnlf" else QuadraticLyapunov(np.array(rec["P"]), spec.num_states)
+                with torch.no_grad():
+                    v = in_dtype(module, torch.float64)(torch.as_tensor(X)).numpy().reshape(A.shape)
+                color = colors.get(name, "k")
+                if v.min() < rec["level"] < v.max():
+                    ax.contour(A, B, v, levels=[rec["level"]], colors=color, linewidths=2, zorder=3)
+                ax.plot([], [], color=color, lw=2, label=f"{name}: V ≤ {rec['level']:.3g} (proved)")
+                if what != "domain D":
+                    c_lo, c_hi = np.asarray(rec["domain_lower"]), np.asarray(rec["domain_upper"])
+                    ax.add_patch(plt.Rectangle((c_lo[i], c_lo[j]), c_hi[i] - c_lo[i], c_hi[j] - c_lo[j], fill=False,
+                                               ls="--", color=color, lw=1, label=f"D_c of {name}"))
+            ax.set_xlim(w_lo[i], w_hi[i])
+            ax.set_ylim(w_lo[j], w_hi[j])
+            ax.set_xlabel(f"{spec.state_names[i]} [{spec.state_units[i]}]")
+            ax.set_ylabel(f"{spec.state_names[j]} [{spec.state_units[j]}]")
+            ax.set_title(f"slice {spec.state_names[i]}–{spec.state_names[j]} (other states 0), {what}", fontsize=10)
+        row[0].legend(fontsize=7, loc="upper right")
     fig.suptitle(f"{spec.name}: sound regions of the true closed loop (branch and bound)", fontsize=11)
     _save(fig, path)
