@@ -159,8 +159,8 @@ class LocalDecaySettings:
 
     Loss: the V_dot penalty on batches mixing X_MC, X_MC scaled towards the target, and
     states of the final closed loop (torch RK4 rollouts from the initial-condition box,
-    seeded apart from the Monte Carlo), plus growth_rate_weight * relu((gamma - target) /
-    |gamma_best|), gamma the NNLF's local growth rate at hover (Lyapunov's indirect
+    seeded apart from the Monte Carlo), plus growth_rate_weight * log(1 + relu((gamma -
+    target) / |gamma_best|)), gamma the NNLF's local growth rate at hover (Lyapunov's indirect
     method: gamma < 0 proves V_dot < 0 on a neighbourhood of the target). Every term moves
     the NNLF only. The weights kept are those with the fewest violations on fresh
     validation states, among those with gamma < 0 when any has it."""
