@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from certification.enclosures import AffineForm, box_qp_upper, sum_of_products
+from certification.enclosures import AffineForm, TaylorForm, box_qp_upper, sum_of_products
 from certification.lyapunov import QuadraticLyapunov, closed_loop_jacobian
 from certification.verification import (CandidateProblem, VerificationSettings, lyapunov_equation_P,
                                         verify_candidate, verify_lander)
@@ -19,9 +19,10 @@ D, N = 6, 3
 F64 = torch.float64
 
 
-def _random_inputs(seed: int, count: int = 2):
-    """``count`` affine inputs over the same 10^4 boxes, whose scales span four decades,
-    and their values at sampled points: 16 random points and the 64 corners of each box."""
+def _random_inputs(seed: int, count: int = 2, form=AffineForm):
+    """``count`` inputs of class ``form`` (affine or second-order) over the same 10^4
+    boxes, whose scales span four decades, and their values at sampled points: 16 random
+    points and the 64 corners of each box."""
     g = torch.Generator().manual_seed(seed)
     s = torch.rand(16, BOXES, D, generator=g, dtype=F64) * 2 - 1
     corners = torch.tensor(list(itertools.product([-1.0, 1.0], repeat=D)), dtype=F64)
@@ -31,7 +32,7 @@ def _random_inputs(seed: int, count: int = 2):
         scale = 10.0 ** (torch.rand(BOXES, 1, 1, generator=g, dtype=F64) * 4 - 3)
         center = torch.randn(BOXES, N, generator=g, dtype=F64) * 2
         matrix = torch.randn(BOXES, N, D, generator=g, dtype=F64) * scale
-        out += [AffineForm.affine_input(center, matrix), center[None] + torch.einsum("bnd,sbd->sbn", matrix, s)]
+        out += [form.affine_input(center, matrix), center[None] + torch.einsum("bnd,sbd->sbn", matrix, s)]
     return out
 
 
@@ -40,9 +41,10 @@ def _encloses(form, true) -> int:
     return int(((true < lo[None]) | (true > hi[None])).sum())
 
 
+@pytest.mark.parametrize("form", [AffineForm, TaylorForm], ids=["affine", "second-order"])
 @pytest.mark.parametrize("seed", [0, 1])
-def test_each_operation_encloses_sampled_values(seed):
-    x, X, y, Y = _random_inputs(seed)
+def test_each_operation_encloses_sampled_values(seed, form):
+    x, X, y, Y = _random_inputs(seed, form=form)
     W = torch.randn(4, N, dtype=F64, generator=torch.Generator().manual_seed(seed))
     b = torch.randn(4, dtype=F64)
     lo_u, hi_u = torch.tensor([-0.5, 0.0, -2.0], dtype=F64), torch.tensor([0.7, 20.0, 2.0], dtype=F64)
