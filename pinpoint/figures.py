@@ -155,21 +155,21 @@ def verified_sets_figure(path: Path, spec, records: dict, nnlf, rows=None, grid:
     colors = {"nnlf": "tab:blue", "quadratic_lyapunov": "tab:orange", "quadratic_sdp": "tab:green",
               "quadratic_half": "tab:purple"}
     sound = {name: rec for name, rec in records.items() if rec.get("sound")}
-    windows = [(spec.domain_lower, spec.domain_upper, "domain D")]
+    windows = [(spec.domain_lower, spec.domain_upper, "domain D", True)]
     if sound:
         half = np.max([np.maximum(np.abs(rec["domain_lower"]), np.abs(rec["domain_upper"])) for rec in sound.values()], 0)
-        windows.append((-1.15 * half, 1.15 * half, "zoom to the boxes D_c of the proofs"))
+        windows.append((-1.15 * half, 1.15 * half, "zoom to the boxes D_c of the proofs", False))
     fig, axes = plt.subplots(len(windows), 2, figsize=(11, 4.6 * len(windows)), squeeze=False)
     x0 = np.array([r["x0"] for r in rows]) if rows else None
-    for row, (w_lo, w_hi, what) in zip(axes, windows):
+    lo, hi = spec.domain_lower, spec.domain_upper
+    for row, (w_lo, w_hi, what, full) in zip(axes, windows):
         for ax, (i, j) in zip(row, planes):
             A, B = np.meshgrid(np.linspace(w_lo[i], w_hi[i], grid), np.linspace(w_lo[j], w_hi[j], grid))
             X = np.zeros((A.size, spec.num_states))
             X[:, i], X[:, j] = A.ravel(), B.ravel()
-            if x0 is not None and what == "domain D":
+            if x0 is not None and full:
                 ax.scatter(x0[:, i], x0[:, j], s=4, c="0.6", label="Monte Carlo initial states", zorder=1)
-            lo, hi = spec.domain_lower, spec.domain_upper
-            if what == "domain D":
+            if full:
                 ax.add_patch(plt.Rectangle((lo[i], lo[j]), hi[i] - lo[i], hi[j] - lo[j], fill=False, ls=":",
                                            color="k", label="domain D"))
             for name, rec in sound.items():
@@ -180,7 +180,7 @@ def verified_sets_figure(path: Path, spec, records: dict, nnlf, rows=None, grid:
                 if v.min() < rec["level"] < v.max():
                     ax.contour(A, B, v, levels=[rec["level"]], colors=color, linewidths=2, zorder=3)
                 ax.plot([], [], color=color, lw=2, label=f"{name}: V ≤ {rec['level']:.3g} (proved)")
-                if what != "domain D":
+                if not full:
                     c_lo, c_hi = np.asarray(rec["domain_lower"]), np.asarray(rec["domain_upper"])
                     ax.add_patch(plt.Rectangle((c_lo[i], c_lo[j]), c_hi[i] - c_lo[i], c_hi[j] - c_lo[j], fill=False,
                                                ls="--", color=color, lw=1, label=f"D_c of {name}"))
