@@ -29,7 +29,7 @@ import torch
 from certification.lyapunov import NeuralLyapunov, closed_loop_jacobian, default_input_scale, local_growth_rate
 from controllers.files import atomic_torch_save, safe_torch_load
 from controllers.policy import PolicyNetwork
-from controllers.training_loop import BestWeights, Deadline, progress_bar
+from controllers.training_loop import BestWeights, Deadline, progress_bar, torch_threads
 from landers.errors import InputError, raise_first_bad
 from landers.spec import LanderSpec
 from landers.torch_twin import torch_dynamics
@@ -456,10 +456,6 @@ def _constrained_episode(V, policy, spec, s: ConstrainedSettings, opt, Xt, Ut, e
         mse = policy.imitation_loss(Xt[idx], Ut[idx])
         r, _ = normalised_vdot(V, spec, x, policy.clipped(x))
         loss = mse + lam * penalty(r, s.margin)
-        if s.rollout_weight > 0:
-            roll, terminal, excess = rollout.sampled_loss(policy, s.rollout_batch_size, gen)
-            loss = loss + s.rollout_weight * roll
-            last = {"rollout_terminal": float(terminal.detach()), "rollout_fuel_excess": float(excess.detach())}
         if s.hover_stability_margin > 0:
             A = closed_loop_jacobian(policy, spec, create_graph=True)
             if not bool(torch.isfinite(A).all()):
@@ -468,5 +464,12 @@ def _constrained_episode(V, policy, spec, s: ConstrainedSettings, opt, Xt, Ut, e
             loss = loss + torch.relu(torch.linalg.eigvals(A).real.max() + s.hover_stability_margin).to(loss.dtype)
         opt.zero_grad()
         loss.backward()
+        if s.rollout_weight > 0:
+            # The rollout term's gradient is added by its own backward pass, on the
+            # rollouts' thread count (many small operations; see RefinementSettings).
+            with torch_threads(rollout.s.rollout_threads):
+                roll, terminal, excess = rollout.sampled_loss(policy, s.rollout_batch_size, gen)
+                (s.rollout_weight * roll).backward()
+            last = {"rollout_terminal": float(terminal.detach()), "rollout_fuel_excess": float(excess.detach())}
         opt.step()
     return last

@@ -72,6 +72,22 @@ class PolicyNetwork(nn.Module):
             y = y - y0 + ((self.hover_thrust_in(x) - self.u_mean) / self.u_std)[None]
         return y
 
+    def repeated(self, like: torch.Tensor):
+        """pi as a function x -> u [N] (unclipped) that evaluates the hover pin's offset
+        net(normalised 0) once, for loops that call pi many times with the same weights
+        (the RK4 rollouts). Its values and gradients are those of ``forward``: the same
+        operations in the same order, with the pin's terms computed ahead."""
+        if not self.pin_equilibrium:
+            return self.forward
+        y0 = self.net((-self.x_mean / self.x_std)[None])
+        pin = ((self.hover_thrust_in(like) - self.u_mean) / self.u_std)[None]
+
+        def pi(x: torch.Tensor) -> torch.Tensor:
+            y = self.net((x - self.x_mean) / self.x_std)
+            return (y - y0 + pin) * self.u_std + self.u_mean
+
+        return pi
+
     def hover_thrust_in(self, like: torch.Tensor) -> torch.Tensor:
         """u_eq [N] from the spec, in the dtype and on the device of ``like``."""
         return torch.as_tensor(self._hover, dtype=like.dtype, device=like.device)
@@ -130,7 +146,8 @@ class PolicyNetwork(nn.Module):
         atomic_torch_save(payload, Path(path))
 
     @classmethod
-    def load(cls, path: Path) -> "PolicyNetwork":
+    def load(cls, path: "Path | bytes") -> "PolicyNetwork":
+        """From a policy file (its path, or its bytes); no code in the file is executed."""
         payload = safe_torch_load(path, POLICY_FORMAT)
         net = cls(payload["lander"], hidden=payload["hidden"], pin_equilibrium=payload["pin_equilibrium"])
         net.load_state_dict(payload["state_dict"])

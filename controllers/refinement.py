@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from controllers.policy import PolicyNetwork
-from controllers.training_loop import BestWeights, Deadline, progress_bar
+from controllers.training_loop import BestWeights, Deadline, progress_bar, torch_threads
 from landers.errors import InputError, raise_first_bad
 from landers.spec import LanderSpec
 from landers.torch_twin import torch_dynamics
@@ -68,6 +68,10 @@ class RefinementSettings:
     evaluation's weights are kept."""
     validation_rollouts: int = 1024
     """Validation starts (a fixed, seeded draw from the validation trajectories)."""
+    rollout_threads: int = 1
+    """torch intra-op threads for the rollouts, forward and backward (here and in the
+    co-training's rollout term); their operations are small, and one thread is faster
+    than two on the 2-core machine the quick preset is timed on."""
     seed: int = 0
     max_minutes: float = 30.0
     """Wall-clock cap on the refinement [min] (a safety net: the step count ends it); the
@@ -83,6 +87,7 @@ class RefinementSettings:
             ("fuel_weight", self.fuel_weight >= 0, "must be >= 0"),
             ("validation_every", self.validation_every >= 1, "must be >= 1"),
             ("validation_rollouts", self.validation_rollouts >= 1, "must be >= 1"),
+            ("rollout_threads", isinstance(self.rollout_threads, int) and self.rollout_threads >= 1, "must be an integer >= 1"),
             ("max_minutes", self.max_minutes > 0, "must be > 0"),
         ]
         for name in ("position_scale", "velocity_scale", "angle_scale", "rate_scale"):
@@ -148,8 +153,10 @@ def rollout(policy: PolicyNetwork, spec: LanderSpec, x0: torch.Tensor, horizon: 
     x, x_end = x0, x0
     fuel = torch.zeros(len(x0), dtype=x0.dtype)
 
+    pi = policy.repeated(x0)
+
     def f(z):
-        u = torch.maximum(torch.minimum(policy(z), hi), lo)
+        u = torch.maximum(torch.minimum(pi(z), hi), lo)
         return torch_dynamics(spec, z, u), u
 
     for k in range(int(n.max())):
@@ -218,6 +225,11 @@ def refine_policy(policy: PolicyNetwork, train: ExpertStarts, validation: Option
         return {"step": step, "loss": float(loss), "terminal": float(term), "fuel_excess": float(excess),
                 "mse_normalised": float(mse)}
 
+    with torch_threads(s.rollout_threads):
+        return _refine(policy, objective, x_val, Xt, Ut, opt, evaluate, gen, s, progress)
+
+
+def _refine(policy, objective, x_val, Xt, Ut, opt, evaluate, gen, s: RefinementSettings, progress: bool):
     log = [evaluate(0)]
     best = BestWeights(policy, log[0]["loss"], 0)
     deadline = Deadline(s.max_minutes)

@@ -7,15 +7,46 @@ run gives the same numbers on a busy machine as on an idle one.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
+
+import torch
 
 from tqdm.auto import tqdm
 
 
+@contextlib.contextmanager
+def torch_threads(count: int):
+    """torch's intra-op thread count set to ``count`` inside the block, restored after.
+
+    For work made of many small operations (the RK4 rollouts: batches of a few hundred
+    states through 100-wide layers), where a second thread costs more in synchronisation
+    than it gains; the README's benchmark table gives the measured effect."""
+    old = torch.get_num_threads()
+    if count == old:
+        yield
+        return
+    torch.set_num_threads(count)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
+
+_LABEL = {"prefix": "", "position": None}
+
+
+def label_progress_bars(prefix: str, position: int) -> None:
+    """Makes this process's bars start with ``prefix`` and draw on terminal line
+    ``position``, so that processes running side by side do not overwrite each other."""
+    _LABEL.update(prefix=prefix, position=int(position))
+
+
 def progress_bar(total: int, desc: str, enabled: bool = True, initial: int = 0, unit: str = "it") -> tqdm:
     """A tqdm bar that draws nothing when ``enabled`` is false."""
-    return tqdm(total=total, desc=desc, initial=initial, unit=unit, disable=not enabled)
+    return tqdm(total=total, desc=_LABEL["prefix"] + desc, initial=initial, unit=unit, disable=not enabled,
+                position=_LABEL["position"])
 
 
 class Deadline:
