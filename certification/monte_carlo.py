@@ -25,7 +25,7 @@ from certification.certificates import clopper_pearson_interval, sampled_certifi
 from certification.lyapunov import NeuralLyapunov, batched_vdot
 from controllers.drake_policy import NeuralPolicyController
 from controllers.files import write_json_atomic
-from controllers.parallel import local_executor
+from controllers.parallel import Executor, local_executor
 from controllers.policy import PolicyNetwork, in_dtype
 from controllers.training_loop import progress_bar
 from landers.errors import raise_first_bad
@@ -143,12 +143,15 @@ _WORKER = {}
 
 
 def _simulate_chunk(task):
-    """Worker entry point: (chunk index, policy file, x0s, horizons, tolerances dict) ->
-    (chunk index, [(row, t, X, U), ...])."""
-    index, policy_path, x0s, horizons, tol = task
-    if policy_path not in _WORKER:
-        _WORKER[policy_path] = ClosedLoopSimulator(PolicyNetwork.load(policy_path))
-    sim = _WORKER[policy_path]
+    """Worker entry point: (chunk index, policy file bytes, x0s, horizons, tolerances dict)
+    -> (chunk index, [(row, t, X, U), ...]). The policy travels as bytes, so a cluster
+    worker needs no shared file system; each worker builds its Diagram once per policy."""
+    index, policy_bytes, x0s, horizons, tol = task
+    key = hashlib.sha256(policy_bytes).hexdigest()
+    if key not in _WORKER:
+        _WORKER.clear()
+        _WORKER[key] = ClosedLoopSimulator(PolicyNetwork.load(policy_bytes))
+    sim = _WORKER[key]
     tolerances = LandingTolerances(**tol)
     out = []
     for x0, h in zip(x0s, horizons):
@@ -223,7 +226,7 @@ class MonteCarloResult:
     """... the NNLF's V_dot at each of them."""
 
 
-def _expert_fuel(spec, x0s: np.ndarray, count: int, expert_settings, workers: int, cache_path: Optional[Path],
+def _expert_fuel(spec, x0s: np.ndarray, count: int, expert_settings, executor: Executor, cache_path: Optional[Path],
                  progress: bool):
     """(fuel [N s], t_f [s], cache status): the expert solved from the first ``count``
     initial states (NaN elsewhere and for failed solves), through the run's cache."""
@@ -240,7 +243,7 @@ def _expert_fuel(spec, x0s: np.ndarray, count: int, expert_settings, workers: in
             fuel[i], t_final[i] = cache[k]
     tasks = [(spec.name, dataclasses.asdict(expert_settings), i, x0s[i]) for i in range(count) if keys[i] not in cache]
     with progress_bar(len(tasks), "expert fuel (same x0)", progress and bool(tasks)) as bar:
-        for i, sol in local_executor(workers).map_unordered(solve_task, tasks):
+        for i, sol in executor.map_unordered(solve_task, tasks):
             if sol.success:
                 fuel[i] = float(np.trapezoid(np.linalg.norm(sol.controls, axis=1), sol.times))
                 t_final[i] = sol.t_final
@@ -252,13 +255,16 @@ def _expert_fuel(spec, x0s: np.ndarray, count: int, expert_settings, workers: in
 
 
 def run_monte_carlo(policy_path: Path, nnlf_path: Path, s: MonteCarloSettings, workers: int = 1,
-                    expert_settings=None, cache_dir: Optional[Path] = None, progress: bool = True) -> MonteCarloResult:
+                    expert_settings=None, cache_dir: Optional[Path] = None, progress: bool = True,
+                    executor: Optional[Executor] = None) -> MonteCarloResult:
     """Simulates ``s.landings`` closed-loop landings.
 
     Args:
         policy_path, nnlf_path: the model files.
         s: MonteCarloSettings.
-        workers: processes for the landings and the expert solves.
+        workers: processes for the landings and the expert solves (when no executor).
+        executor: where the landings and the expert solves run (default: a local pool of
+            ``workers``); the rows are the same whichever runs them.
         expert_settings: the expert's ExpertSettings, for the fuel gap.
         cache_dir: folder of the expert fuel cache (None: no cache).
     """
@@ -269,16 +275,19 @@ def run_monte_carlo(policy_path: Path, nnlf_path: Path, s: MonteCarloSettings, w
     x0s = spec.sample_initial_states(rng, s.landings)
     n_expert = min(s.expert_fuel_landings, s.landings)
     cache_path = Path(cache_dir) / EXPERT_FUEL_CACHE if cache_dir is not None else None
-    expert_fuel, expert_tf, cache_status = _expert_fuel(spec, x0s, n_expert, expert_settings, workers, cache_path,
+    executor = executor or local_executor(workers)
+    parallelism = int(getattr(executor, "workers", workers))
+    expert_fuel, expert_tf, cache_status = _expert_fuel(spec, x0s, n_expert, expert_settings, executor, cache_path,
                                                         progress)
     horizons = np.where(np.isfinite(expert_tf), np.maximum(s.horizon_factor * expert_tf, s.min_horizon), 3 * s.min_horizon)
     start = time.perf_counter()
-    chunks = [c for c in np.array_split(np.arange(s.landings), max(1, workers * 4)) if len(c)]
+    chunks = [c for c in np.array_split(np.arange(s.landings), max(1, parallelism * 4)) if len(c)]
     tol = dataclasses.asdict(s.tolerances())
-    tasks = [(k, str(policy_path), x0s[c], horizons[c], tol) for k, c in enumerate(chunks)]
+    policy_bytes = Path(policy_path).read_bytes()
+    tasks = [(k, policy_bytes, x0s[c], horizons[c], tol) for k, c in enumerate(chunks)]
     by_chunk = {}
     with progress_bar(s.landings, "closed-loop landings", progress) as bar:
-        for k, chunk in local_executor(workers).map_unordered(_simulate_chunk, tasks):
+        for k, chunk in executor.map_unordered(_simulate_chunk, tasks):
             by_chunk[k] = chunk
             bar.update(len(chunk))
     results = [r for k in range(len(chunks)) for r in by_chunk[k]]  # in the order of x0s

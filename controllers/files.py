@@ -61,17 +61,24 @@ def atomic_torch_save(payload: dict, path: Path) -> None:
     os.replace(tmp, path)
 
 
-def safe_torch_load(path: Path, expected_format: str | None = None) -> dict:
-    """A model or checkpoint dict, read without executing code from the file.
+def safe_torch_load(path: "Path | bytes", expected_format: str | None = None) -> dict:
+    """A model or checkpoint dict, read without executing code from the file (a path, or
+    the file's bytes).
 
     Raises InputError (one line) for a missing, damaged, unsafe or foreign file."""
     import torch
 
-    path = Path(path)
-    if not path.exists():
-        raise InputError(f"no model file at {path}")
+    if isinstance(path, (bytes, bytearray)):  # a file's content, e.g. sent to a cluster worker
+        import io
+
+        source, path = io.BytesIO(path), Path("<model bytes>")
+    else:
+        path = Path(path)
+        if not path.exists():
+            raise InputError(f"no model file at {path}")
+        source = path
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
+        payload = torch.load(source, map_location="cpu", weights_only=True)
     except Exception as err:  # UnpicklingError for code in the file, RuntimeError for a truncated zip
         raise InputError(f"{path} is damaged or not a safe Pinpoint model file ({type(err).__name__}); "
                          "refusing to load it") from None

@@ -15,6 +15,8 @@ import os
 import sys
 from typing import Callable, Iterable, Iterator, Protocol
 
+from landers.errors import InputError
+
 
 class Executor(Protocol):
     """Runs ``fn`` over ``items`` and yields results as they finish (any order).
@@ -93,3 +95,82 @@ class LocalProcessExecutor:
 def local_executor(workers: int) -> Executor:
     """A process pool for ``workers`` > 1, else this process."""
     return LocalProcessExecutor(workers) if workers > 1 else SerialExecutor()
+
+
+def _run_chunk(fn: Callable, chunk: list) -> list:
+    """Dask task: ``fn`` over one chunk of items, in order, on one worker thread."""
+    import torch
+
+    torch.set_num_threads(1)  # one thread per worker process, as in the local pool
+    return [fn(item) for item in chunk]
+
+
+class DaskExecutor:
+    """Runs the tasks on an existing ``dask.distributed`` cluster, in chunks.
+
+    Items are grouped into at most ``max_chunks`` chunks (about 200 us of scheduler cost
+    each, so 100k tiny tasks never reach it); a chunk's results come back together, and
+    the caller writes them as each chunk completes. Only ``fn`` (a module-level function,
+    pickled by reference) and the items (arrays and settings) travel; pydrake objects
+    are built inside the workers. A worker lost mid-run loses only its unfinished chunks,
+    which the scheduler runs again on another worker. Start the workers with one thread
+    each (``dask worker ADDRESS --nthreads 1``; their nannies set OMP_NUM_THREADS=1), so
+    that the solves are deterministic and equal a local run's."""
+
+    def __init__(self, address: str, max_chunks: int = 500, connect_timeout_s: float = 10.0):
+        if max_chunks < 1:
+            raise ValueError(f"max_chunks must be >= 1, got {max_chunks}")
+        try:
+            from distributed import Client
+        except ImportError:
+            raise InputError("--scheduler needs the optional 'cluster' extra: pip install -e '.[cluster]'") from None
+        self.address = address
+        self.max_chunks = int(max_chunks)
+        try:
+            self.client = Client(address, timeout=connect_timeout_s, set_as_default=False)
+        except (OSError, TimeoutError, ValueError) as err:
+            raise InputError(f"--scheduler {address}: no Dask scheduler answered ({type(err).__name__}: "
+                             f"{str(err).splitlines()[0][:120] if str(err) else 'no detail'}); start one with "
+                             "'dask scheduler' and give its tcp:// address") from None
+
+    @property
+    def workers(self) -> int:
+        """Worker threads in the cluster now (at least 1)."""
+        info = self.client.scheduler_info(n_workers=-1)["workers"]
+        return max(1, sum(int(w.get("nthreads", 1)) for w in info.values()))
+
+    def map_unordered(self, fn, items):
+        from distributed import as_completed
+
+        items = list(items)
+        if not items:
+            return
+        count = min(len(items), self.max_chunks)
+        bounds = [round(k * len(items) / count) for k in range(count + 1)]
+        chunks = [items[a:b] for a, b in zip(bounds[:-1], bounds[1:])]
+        # pure=False: every call is its own task (no result shared between runs by key).
+        futures = [self.client.submit(_run_chunk, fn, chunk, pure=False) for chunk in chunks]
+        try:
+            for fut in as_completed(futures, loop=self.client.loop):
+                results = fut.result()
+                fut.release()
+                yield from results
+        finally:
+            for fut in futures:
+                fut.cancel()
+
+    def close(self) -> None:
+        self.client.close()
+
+
+@contextlib.contextmanager
+def open_executor(workers: int, scheduler: str | None = None) -> Iterator[Executor]:
+    """The executor a command asked for: a Dask cluster when ``scheduler`` (its address,
+    e.g. tcp://127.0.0.1:8786) is given, else :func:`local_executor` with ``workers``
+    processes. A Dask client is closed on exit; the cluster keeps running."""
+    executor = DaskExecutor(scheduler) if scheduler else local_executor(workers)
+    try:
+        yield executor
+    finally:
+        if isinstance(executor, DaskExecutor):
+            executor.close()

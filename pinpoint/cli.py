@@ -65,14 +65,15 @@ def cmd_expert(args) -> int:
 def cmd_generate(args) -> int:
     from controllers.campaign import CampaignSettings, run_campaign
     from controllers.expert import ExpertSettings
-    from controllers.parallel import local_executor
+    from controllers.parallel import open_executor
 
     settings = CampaignSettings(
         lander=args.lander, trajectories=args.trajectories, seed=args.seed,
         expert=ExpertSettings(nodes=args.nodes, smoothing=args.smoothing),
     )
     _positive("--workers", args.workers)
-    info = run_campaign(Path(args.out), settings, executor=local_executor(args.workers), progress=not args.quiet)
+    with open_executor(args.workers, args.scheduler) as executor:
+        info = run_campaign(Path(args.out), settings, executor=executor, progress=not args.quiet)
     if info["damaged_resolved"]:
         _log(f"moved {len(info['damaged_resolved'])} damaged trajectory file(s) to {Path(args.out) / 'damaged'} "
              f"and solved them again: {info['damaged_resolved']}")
@@ -193,7 +194,7 @@ def cmd_simulate(args) -> int:
         _positive("--landings", args.landings)
     _positive("--workers", args.workers)
     return _per_lander(args, lambda run, lander, s: stages.stage_simulate(
-        run, lander, s, args.workers, _log, landings=args.landings))
+        run, lander, s, args.workers, _log, landings=args.landings, scheduler=args.scheduler))
 
 
 def cmd_verify(args) -> int:
@@ -240,20 +241,70 @@ def cmd_run(args) -> int:
             _log(f"[{lander}] estimated time from measured rates (2 cores): {sum(est.values()) / 60:.1f} min "
                  + ", ".join(f"{k} {v / 60:.1f}" for k, v in est.items()))
         start = time.perf_counter()
-        for lander in landers:
-            sl = s.for_lander(lander)
-            data = stages.stage_data(run, lander, sl, args.workers, _log)
-            terminal = stages.stage_terminal_data(run, lander, sl, args.workers, _log)
-            stages.stage_train(run, lander, sl, data, _log, terminal=terminal)
-            stages.stage_certify(run, lander, sl, data, _log)
-            stages.stage_simulate(run, lander, sl, args.workers, _log)
-            stages.stage_sos(run, lander, sl, data, _log)
-            stages.stage_verify(run, lander, sl, _log)
-            write_report(run.root)
+        if len(landers) > 1 and not args.one_lander_at_a_time:
+            # The expert campaigns use every worker, one lander after the other; the
+            # training and the later stages are small-tensor work that gains little from
+            # a second thread, so the landers then run side by side, a process each.
+            for lander in landers:
+                sl = s.for_lander(lander)
+                stages.stage_data(run, lander, sl, args.workers, _log, scheduler=args.scheduler)
+                stages.stage_terminal_data(run, lander, sl, args.workers, _log, scheduler=args.scheduler)
+            _landers_side_by_side(run.root, landers, s, max(1, args.workers // len(landers)), args.scheduler)
+        else:
+            for lander in landers:
+                stages.lander_pipeline(run, lander, s.for_lander(lander), args.workers, _log, args.scheduler)
+                write_report(run.root)
         out = write_report(run.root)
     _log(f"done in {(time.perf_counter() - start) / 60:.1f} min; report: {out}")
     print(out)
     return 0
+
+
+def _lander_process(root: str, lander: str, settings, workers: int, scheduler, position: int, parent: int) -> None:
+    """Child process of :func:`_landers_side_by_side`: one lander's stages, one torch thread.
+    Exits 2 with one line on bad input, like the CLI."""
+    import torch
+
+    from controllers.parallel import die_with_parent
+
+    die_with_parent(parent)
+    from controllers.training_loop import label_progress_bars
+    from pinpoint import stages
+    from pinpoint.run_folder import Run
+
+    torch.set_num_threads(1)
+    label_progress_bars(f"[{lander}] ", position)
+    try:
+        stages.lander_pipeline(Run(Path(root)), lander, settings.for_lander(lander), workers, _log, scheduler)
+    except InputError as err:
+        print(f"pinpoint: error: [{lander}] {str(err).strip().splitlines()[0]}", file=sys.stderr)
+        sys.exit(2)
+
+
+def _landers_side_by_side(root: Path, landers: list, settings, workers: int, scheduler) -> None:
+    """Runs each lander's stages in its own process (spawned, dying with this one) and
+    waits for all; a lander that fails stops the command once the others finish."""
+    import multiprocessing
+    import os
+
+    ctx = multiprocessing.get_context("spawn")
+    procs = [ctx.Process(target=_lander_process, args=(str(root), lander, settings, workers, scheduler, k, os.getpid()),
+                         name=f"pinpoint-{lander}") for k, lander in enumerate(landers)]
+    try:
+        for p in procs:
+            p.start()
+        for p in procs:
+            p.join()
+    finally:
+        for p in procs:
+            if p.is_alive():
+                p.terminate()
+                p.join()
+    failed = [(lander, p.exitcode) for lander, p in zip(landers, procs) if p.exitcode != 0]
+    if any(code == 2 for _, code in failed):
+        raise InputError("; ".join(f"{lander} stopped on bad input (its message is above)" for lander, _ in failed))
+    if failed:
+        raise RuntimeError("; ".join(f"{lander} failed (exit {code}; its traceback is above)" for lander, code in failed))
 
 
 # ----------------------------------------------------------------------------- parser
@@ -280,6 +331,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--lander", required=True)
     g.add_argument("--trajectories", type=int, required=True)
     g.add_argument("--workers", type=int, default=1)
+    g.add_argument("--scheduler", help="a Dask scheduler's address (tcp://HOST:PORT) to run on instead of local processes")
     g.add_argument("--out", required=True)
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--nodes", type=int, default=100)
@@ -315,6 +367,7 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("run")
     m.add_argument("--landings", type=int)
     m.add_argument("--workers", type=int, default=2)
+    m.add_argument("--scheduler", help="a Dask scheduler's address (tcp://HOST:PORT) to run on instead of local processes")
     m.add_argument("--lander")
     m.set_defaults(func=cmd_simulate)
 
@@ -331,6 +384,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--preset", default="quick", choices=["quick", "paper"])
     r.add_argument("--out", default="runs/quick")
     r.add_argument("--workers", type=int, default=2)
+    r.add_argument("--scheduler", help="a Dask scheduler's address (tcp://HOST:PORT) for the expert campaigns and "
+                                       "the landings (default: local processes)")
+    r.add_argument("--one-lander-at-a-time", action="store_true",
+                   help="with --lander both: run the landers one after the other (default: side by side "
+                        "after the expert campaigns)")
     r.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     r.add_argument("--config")
     r.set_defaults(func=cmd_run)

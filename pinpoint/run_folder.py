@@ -10,6 +10,7 @@ batch of boxes).
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import time
@@ -41,15 +42,30 @@ class Run:
     def report(self) -> dict:
         return read_json(self.report_path, {})
 
+    @contextlib.contextmanager
+    def _report_lock(self):
+        """Serialises report.json's read-modify-write between processes (the landers of
+        'pinpoint run --lander both' run side by side): a blocking flock on RUN/.report.lock."""
+        import fcntl
+
+        self.root.mkdir(parents=True, exist_ok=True)
+        with open(self.root / ".report.lock", "a") as f:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+
     def update_report(self, lander: str, section: str, value) -> None:
         """Sets (or, for dicts, merges into) report.json's ``lander.section``."""
-        rep = self.report()
-        entry = rep.setdefault(canonical_lander_name(lander), {})
-        if isinstance(value, dict) and isinstance(entry.get(section), dict):
-            entry[section].update(value)
-        else:
-            entry[section] = value
-        write_json_atomic(self.report_path, rep)
+        with self._report_lock():
+            rep = self.report()
+            entry = rep.setdefault(canonical_lander_name(lander), {})
+            if isinstance(value, dict) and isinstance(entry.get(section), dict):
+                entry[section].update(value)
+            else:
+                entry[section] = value
+            write_json_atomic(self.report_path, rep)
 
     def landers(self) -> list[str]:
         """The landers with a stages.json in this folder."""
@@ -82,7 +98,8 @@ class Run:
         st = self.stages(lander)
         st[name] = record
         write_json_atomic(d / "stages.json", st)
-        rep = self.report()
-        rep.setdefault(canonical_lander_name(lander), {}).setdefault("timings", {})[name] = record["seconds"]
-        write_json_atomic(self.report_path, rep)
+        with self._report_lock():
+            rep = self.report()
+            rep.setdefault(canonical_lander_name(lander), {}).setdefault("timings", {})[name] = record["seconds"]
+            write_json_atomic(self.report_path, rep)
         return record

@@ -23,7 +23,7 @@ from certification.nnlf_training import (constrained_training, make_nnlf, pretra
 from controllers.campaign import CampaignSettings, TrajectoryDataset, run_campaign
 from controllers.cloning import policy_mse, train_policy
 from controllers.files import read_json, software_versions, write_json_atomic
-from controllers.parallel import local_executor
+from controllers.parallel import open_executor
 from controllers.policy import PolicyNetwork
 from controllers.refinement import ExpertStarts, RolloutObjective, refine_policy
 from landers.errors import InputError
@@ -43,16 +43,19 @@ def record_run_metadata(run: Run, s: StudySettings, landers: list[str], argv: li
 
 
 # ----------------------------------------------------------------------------- data
-def stage_data(run: Run, lander: str, s: StudySettings, workers: int, log: Log = print) -> Path:
-    """The expert campaign into RUN/<lander>/data; returns the dataset folder."""
+def stage_data(run: Run, lander: str, s: StudySettings, workers: int, log: Log = print,
+               scheduler: Optional[str] = None) -> Path:
+    """The expert campaign into RUN/<lander>/data; returns the dataset folder. ``scheduler``:
+    a Dask scheduler's address to solve on (default: ``workers`` local processes)."""
     data = run.lander_dir(lander) / "data"
     campaign = CampaignSettings(lander=lander, trajectories=s.data.trajectories_for(lander), seed=s.data.seed,
                                 expert=s.data.expert)
-    _campaign_stage(run, lander, "data", "dataset", campaign, data, workers, log)
+    _campaign_stage(run, lander, "data", "dataset", campaign, data, workers, log, scheduler)
     return data
 
 
-def stage_terminal_data(run: Run, lander: str, s: StudySettings, workers: int, log: Log = print) -> Optional[Path]:
+def stage_terminal_data(run: Run, lander: str, s: StudySettings, workers: int, log: Log = print,
+                        scheduler: Optional[str] = None) -> Optional[Path]:
     """The terminal-phase expert campaign into RUN/<lander>/data_terminal (None when
     data.terminal_trajectories is 0): initial positions from the box scaled by
     data.terminal_position_scale, split 4 : 1 : 0 (train, validation; never test)."""
@@ -62,7 +65,7 @@ def stage_terminal_data(run: Run, lander: str, s: StudySettings, workers: int, l
     campaign = CampaignSettings(lander=lander, trajectories=s.data.terminal_trajectories, seed=s.data.seed + 1,
                                 split=(4, 1, 0), expert=s.data.expert,
                                 position_scale=s.data.terminal_position_scale)
-    _campaign_stage(run, lander, "data.terminal", "dataset_terminal", campaign, data, workers, log)
+    _campaign_stage(run, lander, "data.terminal", "dataset_terminal", campaign, data, workers, log, scheduler)
     return data
 
 
@@ -82,11 +85,12 @@ def dataset_dir(run: Run, lander: str, stage: str = "data") -> Path:
 
 
 def _campaign_stage(run: Run, lander: str, stage: str, section: str, campaign: CampaignSettings, data: Path,
-                    workers: int, log: Log) -> None:
+                    workers: int, log: Log, scheduler: Optional[str] = None) -> None:
     """One cached expert campaign into ``data``, summarised in report section ``section``."""
 
     def fn():
-        info = run_campaign(data, campaign, executor=local_executor(workers))
+        with open_executor(workers, scheduler) as executor:
+            info = run_campaign(data, campaign, executor=executor)
         return {"data_dir": str(data), "dataset": {k: info[k] for k in ("splits", "median_solve_seconds",
                                                                           "median_iterations", "iterations_unknown",
                                                                           "completed")},
@@ -378,8 +382,9 @@ def _require_policy(d: Path) -> None:
 
 
 def stage_simulate(run: Run, lander: str, s: StudySettings, workers: int, log: Log = print,
-                   landings: Optional[int] = None) -> None:
-    """Closed-loop landings in Drake's Simulator -> monte_carlo.json and its figures."""
+                   landings: Optional[int] = None, scheduler: Optional[str] = None) -> None:
+    """Closed-loop landings in Drake's Simulator -> monte_carlo.json and its figures
+    (on ``workers`` local processes, or on the Dask scheduler at ``scheduler``)."""
     from certification.monte_carlo import run_monte_carlo
 
     d = run.lander_dir(lander)
@@ -387,8 +392,9 @@ def stage_simulate(run: Run, lander: str, s: StudySettings, workers: int, log: L
     _require_policy(d)
 
     def fn():
-        res = run_monte_carlo(d / "policy.pt", d / "nnlf.pt", mc, workers=workers, expert_settings=s.data.expert,
-                              cache_dir=d)
+        with open_executor(workers, scheduler) as executor:
+            res = run_monte_carlo(d / "policy.pt", d / "nnlf.pt", mc, expert_settings=s.data.expert, cache_dir=d,
+                                  executor=executor)
         write_json_atomic(d / "monte_carlo.json", {"summary": res.summary, "certificate": res.certificate,
                                                    "rows": res.rows})
         spec = PolicyNetwork.load(d / "policy.pt").spec
@@ -496,3 +502,15 @@ def stage_verify(run: Run, lander: str, s: StudySettings, log: Log = print,
            "sos": run.key(lander, "sos"), "tolerances": dataclasses.asdict(tolerances)}
     run.stage(lander, "verify", key, ["verification.json"], fn, log)
     run.update_report(lander, "verification", read_json(d / "verification.json"))
+
+
+def lander_pipeline(run: Run, lander: str, s: StudySettings, workers: int, log: Log = print,
+                    scheduler: Optional[str] = None) -> None:
+    """Every stage of 'pinpoint run' for one lander, in order (cached stages are skipped)."""
+    data = stage_data(run, lander, s, workers, log, scheduler=scheduler)
+    terminal = stage_terminal_data(run, lander, s, workers, log, scheduler=scheduler)
+    stage_train(run, lander, s, data, log, terminal=terminal)
+    stage_certify(run, lander, s, data, log)
+    stage_simulate(run, lander, s, workers, log, scheduler=scheduler)
+    stage_sos(run, lander, s, data, log)
+    stage_verify(run, lander, s, log)
