@@ -39,6 +39,7 @@ from typing import Optional
 import numpy as np
 
 from controllers.expert import ExpertSettings, ExpertSolution, FuelOptimalExpert
+from controllers import pair_store
 from controllers.files import LOCK_NAME, FolderLock, array_checksum, software_versions, write_json_atomic
 from controllers.parallel import Executor, SerialExecutor
 from controllers.training_loop import progress_bar
@@ -292,6 +293,8 @@ def _run_campaign_locked(out: Path, settings: CampaignSettings, executor, progre
             bar.set_postfix(failed=failures, refresh=False)
     info = dataset_info(out)
     info["damaged_resolved"] = healed
+    if info["missing"] == 0:  # complete: consolidate the pairs for fast training starts
+        TrajectoryDataset(out).build_pair_store()
     return info
 
 
@@ -316,6 +319,8 @@ class TrajectoryDataset:
         self.identity = self.manifest["identity"]
         self.spec = get_spec(self.identity["lander"])
         self.splits = {k: list(v) for k, v in self.manifest["splits"].items()}
+        self.store_status: dict = {}
+        """Per split read by ``pairs``: how its consolidated store was found."""
 
     def trajectory(self, trajectory_id: int) -> Optional[dict]:
         path = _trajectory_path(self.root, trajectory_id)
@@ -353,9 +358,35 @@ class TrajectoryDataset:
 
     def pairs(self, split: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(states [P, 6], controls [P, n_u], trajectory ids [P]) of the successful
-        trajectories of a split."""
+        trajectories of a split, in the manifest's order.
+
+        Read from the consolidated store (controllers.pair_store: memory-mapped, read-only
+        arrays), which is rebuilt from the trajectory files first when it is missing,
+        stale or damaged; ``store_status[split]`` says which. A folder this process cannot
+        write is read file by file (the same arrays, in memory)."""
         if split not in self.splits:
             raise DatasetError(f"unknown split {split!r}; choose one of {', '.join(SPLITS)}")
+        if not os.access(self.root, os.W_OK):
+            self.store_status[split] = "read-only folder: read from the trajectory files"
+            return self.pairs_from_files(split)
+        status = pair_store.store_status(self.root, self.manifest, split)
+        if status != "fresh":
+            pair_store.build_split(self.root, self.manifest, split, self.trajectory, self.spec.num_states,
+                                   self.spec.num_controls)
+            status = f"rebuilt ({status})"
+        self.store_status[split] = status
+        X, U, ids = pair_store.load_split(self.root, split)
+        return X, U, ids
+
+    def build_pair_store(self) -> None:
+        """Brings every split's consolidated store up to date (see ``pairs``)."""
+        for split in self.splits:
+            if pair_store.store_status(self.root, self.manifest, split) != "fresh":
+                pair_store.build_split(self.root, self.manifest, split, self.trajectory, self.spec.num_states,
+                                       self.spec.num_controls)
+
+    def pairs_from_files(self, split: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``pairs`` read file by file, without the store."""
         xs, us, ids = [], [], []
         for i in self.splits[split]:
             rec = self.trajectory(i)

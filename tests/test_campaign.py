@@ -179,3 +179,40 @@ def test_sigterm_leaves_no_orphaned_solver_workers(tmp_path, root):
     r = _cli("generate", "--lander", "point-mass", "--trajectories", "12", "--nodes", "30", "--out", str(out), "--quiet",
              env=env)  # the interrupted campaign resumes to completion
     assert r.returncode == 0 and len(list((out / "trajectories").glob("0*.npz"))) == 12
+
+
+def test_pair_store_is_built_on_completion_equals_the_files_and_heals(tmp_path):
+    from controllers import pair_store
+    from controllers.campaign import read_trajectory, write_trajectory
+    from controllers.expert import ExpertSolution
+
+    d = tmp_path / "d"
+    run_campaign(d, CampaignSettings(trajectories=6, seed=2, expert=ExpertSettings(nodes=20)), progress=False)
+    assert (d / "pairs" / "index.json").exists()  # written when the campaign completed
+    ds = TrajectoryDataset(d)
+    for split in ds.splits:
+        got, files = ds.pairs(split), ds.pairs_from_files(split)
+        assert ds.store_status[split] == "fresh"
+        for a, b in zip(got, files):
+            np.testing.assert_array_equal(a, b)
+    split = next(k for k, v in ds.splits.items() if v)
+    # A damaged store array is noticed by its checksum and rebuilt from the files.
+    path = d / "pairs" / f"{split}.states.npy"
+    raw = bytearray(path.read_bytes())
+    raw[-3] ^= 0xFF
+    path.write_bytes(bytes(raw))
+    ds = TrajectoryDataset(d)
+    X, _, _ = ds.pairs(split)
+    assert ds.store_status[split] == "rebuilt (damaged)"
+    np.testing.assert_array_equal(X, ds.pairs_from_files(split)[0])
+    # A trajectory file written again (another solution) makes the store stale.
+    tid = ds.splits[split][0]
+    rec = read_trajectory(d / "trajectories" / f"{tid:08d}.npz")
+    fields = {k: rec[k] for k in ExpertSolution.__dataclass_fields__ if k in rec}
+    fields.update(lander="point-mass", states=rec["states"] + 1.0)
+    write_trajectory(d, tid, ExpertSolution(**fields))
+    ds = TrajectoryDataset(d)
+    X, _, ids = ds.pairs(split)
+    assert ds.store_status[split] == "rebuilt (stale)"
+    np.testing.assert_array_equal(X[ids == tid], rec["states"] + 1.0)
+    assert pair_store.store_status(d, ds.manifest, split) == "fresh"
