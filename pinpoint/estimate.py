@@ -8,9 +8,10 @@ from pinpoint.settings import StudySettings
 
 # Median seconds per expert solve at IPOPT tol 1e-8 (benchmarks/expert.py); tol 1e-5 halves them.
 SECONDS_PER_SOLVE = {"point-mass": 1.5, "rigid-body": 4.5}
-PAIR_STEPS_PER_SECOND = 40000.0  # cloning, batch 100
-SAMPLES_PER_SECOND = 100000.0  # V_dot with gradients (NNLF steps, co-training)
-ROLLOUTS_PER_SECOND = 850.0  # with gradients at 0.04 s RK4 steps
+SECONDS_PER_CLONING_STEP = 7e-4  # cloning: per Adam step ...
+SECONDS_PER_CLONING_PAIR = 1.4e-6  # ... plus per pair in it
+SAMPLES_PER_SECOND = 100000.0  # V_dot with gradients (NNLF steps, co-training, local decay)
+ROLLOUTS_PER_SECOND = 1150.0  # with gradients at 0.04 s RK4 steps, one torch thread
 
 
 def estimate_seconds(s: StudySettings, lander: str, workers: int) -> dict:
@@ -21,7 +22,8 @@ def estimate_seconds(s: StudySettings, lander: str, workers: int) -> dict:
     data = (s.data.trajectories_for(lander) + s.data.terminal_trajectories) * per_solve / max(workers, 1)
     pairs = s.data.trajectories_for(lander) * s.data.expert.nodes * 4 / 9
     aug = (1 + len(get_spec(lander).symmetries)) if s.imitation.symmetry_augmentation else 1
-    bc = s.imitation.max_epochs * pairs * aug / PAIR_STEPS_PER_SECOND
+    steps_per_epoch = -(-pairs * aug // s.imitation.batch_size)
+    bc = s.imitation.max_epochs * (steps_per_epoch * SECONDS_PER_CLONING_STEP + pairs * aug * SECONDS_PER_CLONING_PAIR)
     nnlf = (s.nnlf.expert_steps + s.nnlf.policy_steps) * s.nnlf.batch_size / SAMPLES_PER_SECOND
     con = s.constrained.max_episodes * s.constrained.samples_per_episode * 2 / SAMPLES_PER_SECOND
     rollouts_per_second = ROLLOUTS_PER_SECOND * s.refinement.time_step / 0.04
@@ -29,8 +31,10 @@ def estimate_seconds(s: StudySettings, lander: str, workers: int) -> dict:
     if s.constrained.rollout_weight > 0:
         steps = s.constrained.max_episodes * -(-s.constrained.samples_per_episode // s.constrained.batch_size)
         con += steps * s.constrained.rollout_batch_size / rollouts_per_second
-    cert = s.certificates.xmc_test_samples / 400000.0 + 20
+    decay = s.local_decay.steps * s.local_decay.batch_size / SAMPLES_PER_SECOND + (10 if s.local_decay.steps else 0)
+    cert = s.certificates.xmc_test_samples / 400000.0 + 5
     mc = s.monte_carlo.landings * 0.02 + min(s.monte_carlo.expert_fuel_landings, s.monte_carlo.landings) * per_solve / max(workers, 1)
     return {"data": data, "train.imitation": min(bc, 60 * s.imitation.max_minutes),
             "train.refinement": min(refine, 60 * s.refinement.max_minutes), "train.nnlf": nnlf,
-            "train.constrained": min(con, 60 * s.constrained.max_minutes), "certify": cert, "simulate": mc, "sos": 30}
+            "train.constrained": min(con, 60 * s.constrained.max_minutes), "train.local_decay": decay,
+            "certify": cert, "simulate": mc, "sos": 5, "verify": 60 * s.verification.budget_minutes}

@@ -129,28 +129,43 @@ def preset(name: str) -> StudySettings:
         # Epoch and episode counts, not the wall clock, end the quick stages (the minute
         # caps are only a safety net), so a quick run gives the same numbers on a busy machine.
         s.imitation.max_epochs = 250
-        s.imitation.batch_size = 100
+        # Batches of 1000 at 3x the authors' step size: the same validation MSE as batches
+        # of 100 in a third of the time (README, "Where the quick preset's minutes go").
+        s.imitation.batch_size = 1000
+        s.imitation.learning_rate = 3e-3
         s.imitation.max_minutes = 30.0
         s.nnlf.expert_steps = 800
         s.nnlf.policy_steps = 300
         s.nnlf.batch_size = 4000
-        s.constrained.max_episodes = 200
+        # The validation share with V_dot <= 0 is flat after about 100 episodes (README).
+        s.constrained.max_episodes = 150
         s.constrained.samples_per_episode = 20000
         s.constrained.batch_size = 4000
         s.constrained.validation_samples = 20000
         s.constrained.max_minutes = 30.0
         s.refinement.steps = 600
+        # RK4 at 0.08 s halves the rollouts' cost (they are most of the refinement and the
+        # co-training); the Monte Carlo in Drake's Simulator judges the result.
+        s.refinement.time_step = 0.08
         s.constrained.rollout_weight = 0.5
         s.local_decay.steps = 1200
         s.local_decay.rollouts = 1024
         s.local_decay.rollout_share = 0.45
         s.local_decay.near_target_share = 0.25
         # The rigid body's NNLF gives up X_MC margin to local decay fast: gentler steps
-        # and more X_MC in its batches (README, "The NNLF near the target").
+        # and more X_MC in its batches (README, "The NNLF near the target"). Its rollouts
+        # keep RK4 at 0.04 s and its co-training 200 episodes: at 0.08 s and 150 episodes
+        # its median fuel gap rose from 1.7 % to 5.5 % (README, "Where the quick
+        # preset's minutes go").
         s.by_lander = {"rigid-body": {"local_decay": {"learning_rate": 1e-4, "rollout_share": 0.2,
-                                                      "near_target_share": 0.15}}}
+                                                      "near_target_share": 0.15},
+                                      "refinement": {"time_step": 0.04},
+                                      "constrained": {"max_episodes": 200}}}
         s.certificates.xmc_test_samples = 100000
         s.monte_carlo.landings = 200
+        # Two minutes of branch and bound per lander, shared by the candidates (the
+        # verifier uses both cores; the issue allows at most three).
+        s.verification.budget_minutes = 2.0
         s.monte_carlo.expert_fuel_landings = 60
         return s
     if name == "paper":

@@ -111,3 +111,30 @@ def test_bad_closed_loop_setting_names_the_field():
         RefinementSettings(time_step=0).validate()
     with pytest.raises(ValueError, match="refinement.steps"):
         RefinementSettings(steps=-1).validate()
+
+
+@pytest.mark.parametrize("pin", [True, False])
+def test_repeated_policy_equals_forward_in_values_and_gradients(pin):
+    """The rollouts' pi (hover pin's offset computed once) is forward, bit for bit."""
+    from controllers.policy import PolicyNetwork
+
+    torch.manual_seed(3)
+    p = PolicyNetwork("rigid-body", (16, 16), x_mean=np.full(6, 0.3), x_std=np.full(6, 2.0),
+                      u_mean=[10.0, 0.0], u_std=[3.0, 1.0], pin_equilibrium=pin)
+    x = torch.randn(40, 6)
+    a, b = p(x), p.repeated(x)(x)
+    assert torch.equal(a, b)
+    ga = torch.autograd.grad(a.square().sum(), list(p.parameters()))
+    gb = torch.autograd.grad(b.square().sum(), list(p.parameters()))
+    assert all(torch.equal(u, v) for u, v in zip(ga, gb))
+
+
+def test_torch_threads_is_restored():
+    from controllers.training_loop import torch_threads
+
+    before = torch.get_num_threads()
+    with torch_threads(1):
+        assert torch.get_num_threads() == 1
+    assert torch.get_num_threads() == before
+    with pytest.raises(ValueError, match="refinement.rollout_threads"):
+        RefinementSettings(rollout_threads=0).validate()
