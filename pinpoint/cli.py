@@ -236,9 +236,17 @@ def cmd_run(args) -> int:
     run = Run(Path(args.out))
     with _locked(run.root, args):
         stages.record_run_metadata(run, s, landers, sys.argv)
+        workers = args.workers
+        if args.scheduler:  # the campaigns and landings run on the cluster's worker threads
+            from controllers.parallel import DaskExecutor
+
+            probe = DaskExecutor(args.scheduler)
+            workers = probe.workers
+            probe.close()
         for lander in landers:
-            est = estimate_seconds(s, lander, args.workers)
-            _log(f"[{lander}] estimated time from measured rates (2 cores): {sum(est.values()) / 60:.1f} min "
+            est = estimate_seconds(s, lander, workers)
+            _log(f"[{lander}] estimated time from measured rates (2-core machine; campaigns and landings on "
+                 f"{workers} worker{'s' if workers > 1 else ''}): {sum(est.values()) / 60:.1f} min "
                  + ", ".join(f"{k} {v / 60:.1f}" for k, v in est.items()))
         start = time.perf_counter()
         if len(landers) > 1 and not args.one_lander_at_a_time:
