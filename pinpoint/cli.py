@@ -250,9 +250,10 @@ def cmd_run(args) -> int:
                  + ", ".join(f"{k} {v / 60:.1f}" for k, v in est.items()))
         start = time.perf_counter()
         if len(landers) > 1 and not args.one_lander_at_a_time:
-            # The expert campaigns use every worker, one lander after the other; the
-            # training and the later stages are small-tensor work that gains little from
-            # a second thread, so the landers then run side by side, a process each.
+            # The expert campaigns use every worker, one lander after the other. Then the
+            # landers run side by side, a process and a torch thread each: the rollouts
+            # gain nothing from a second thread (the V_dot batches and the verifier do),
+            # so two single-threaded landers keep both cores busier than one lander on two.
             for lander in landers:
                 sl = s.for_lander(lander)
                 stages.stage_data(run, lander, sl, args.workers, _log, scheduler=args.scheduler)
