@@ -369,21 +369,22 @@ class TrajectoryDataset:
         if not os.access(self.root, os.W_OK):
             self.store_status[split] = "read-only folder: read from the trajectory files"
             return self.pairs_from_files(split)
+        self.store_status[split] = self._refresh_store(split)
+        return pair_store.load_split(self.root, split)
+
+    def _refresh_store(self, split: str) -> str:
+        """Rebuilds ``split``'s store unless it is fresh; returns how it was found."""
         status = pair_store.store_status(self.root, self.manifest, split)
-        if status != "fresh":
-            pair_store.build_split(self.root, self.manifest, split, self.trajectory, self.spec.num_states,
-                                   self.spec.num_controls)
-            status = f"rebuilt ({status})"
-        self.store_status[split] = status
-        X, U, ids = pair_store.load_split(self.root, split)
-        return X, U, ids
+        if status == "fresh":
+            return status
+        pair_store.build_split(self.root, self.manifest, split, self.trajectory, self.spec.num_states,
+                               self.spec.num_controls)
+        return f"rebuilt ({status})"
 
     def build_pair_store(self) -> None:
         """Brings every split's consolidated store up to date (see ``pairs``)."""
         for split in self.splits:
-            if pair_store.store_status(self.root, self.manifest, split) != "fresh":
-                pair_store.build_split(self.root, self.manifest, split, self.trajectory, self.spec.num_states,
-                                       self.spec.num_controls)
+            self.store_status[split] = self._refresh_store(split)
 
     def pairs_from_files(self, split: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``pairs`` read file by file, without the store."""
