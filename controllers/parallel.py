@@ -108,8 +108,9 @@ def _run_chunk(fn: Callable, chunk: list) -> list:
 class DaskExecutor:
     """Runs the tasks on an existing ``dask.distributed`` cluster, in chunks.
 
-    Items are grouped into at most ``max_chunks`` chunks (about 200 us of scheduler cost
-    each, so 100k tiny tasks never reach it); a chunk's results come back together, and
+    Items are grouped into at most ``max_chunks`` chunks (every task has a fixed scheduler
+    and client cost, measured in benchmarks/cluster.py, so 100k tiny tasks never reach
+    the scheduler); a chunk's results come back together, and
     the caller writes them as each chunk completes. Only ``fn`` (a module-level function,
     pickled by reference) and the items (arrays and settings) travel; pydrake objects
     are built inside the workers. A worker lost mid-run loses only its unfinished chunks,
