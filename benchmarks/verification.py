@@ -54,17 +54,26 @@ def main():
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch "
           f"{torch.__version__}, {torch.get_num_threads()} threads; batch {B} boxes; local growth rate {gamma:.3g} 1/s")
     print(f"{'bounds':<34} {'boxes/s':>10} {'V_dot upper - sampled max (median)':>36} {'proved V_dot < 0':>17}")
+    chunk = VerificationSettings().bound_chunk
+
+    def in_chunks(b, size):
+        parts = [b.evaluate(zc[i:i + size], zr[i:i + size], True, 0.0, 0.0) for i in range(0, B, size)]
+        return {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+
     rows = []
-    for name, b in (("enclosures (this verifier)", enclosures), ("interval arithmetic", intervals)):
+    for name, b, size in ((f"enclosures, chunks of {chunk} (search)", enclosures, chunk),
+                          (f"enclosures, one call of {B}", enclosures, B),
+                          ("interval arithmetic", intervals, B)):
         with torch.no_grad():
-            seconds = timeit(lambda: b.evaluate(zc, zr, True, 0.0, 0.0), reps=3)
-            out = b.evaluate(zc, zr, True, 0.0, 0.0)
+            seconds = timeit(lambda: in_chunks(b, size), reps=3)
+            out = in_chunks(b, size)
         gap = out["Vd_hi"].numpy() - vd_max
         rows.append((name, B / seconds, np.median(gap), np.mean(out["Vd_hi"].numpy() < 0)))
     for name, rate, gap, proved in rows:
         print(f"{name:<34} {rate:>10.0f} {gap:>36.3g} {100 * proved:>16.1f}%")
-    print(f"interval arithmetic bounds {rows[1][1] / rows[0][1]:.1f}x as many boxes per second; the enclosures' "
-          f"V_dot bound is {rows[1][2] / max(rows[0][2], 1e-300):.3g}x tighter")
+    print(f"chunks of {chunk}: {rows[0][1] / rows[1][1]:.2f}x the rate of one call; interval arithmetic bounds "
+          f"{rows[2][1] / rows[0][1]:.1f}x as many boxes per second, the enclosures' V_dot bound is "
+          f"{rows[2][2] / max(rows[0][2], 1e-300):.3g}x tighter")
     # Inside the branch and bound (the whole search: splitting, pruning, refutation).
     problem = CandidateProblem("nnlf", V, policy, spec, spec.domain_lower, spec.domain_upper, LandingTolerances())
     rec = verify_candidate(problem, VerificationSettings(check_samples=0), 60.0, progress=False)

@@ -477,8 +477,10 @@ class TaylorForm(AffineForm):
             return TaylorForm.product(*_aligned(self, other))
         b = self._b
         cx, cy, gx, gy, ax, ay = self.c, other.c, self.g, other.g, self.a, other.a
+        gxb = gx[:, :b]
+        gyb = gxb if self is other else gy[:, :b]  # a square: _packed_outer's cheaper path
         coef = torch.cat([(cx * cy)[:, None], cx[:, None] * gy + cy[:, None] * gx,
-                          cx[:, None] * ay + cy[:, None] * ax + _packed_outer(gx[:, :b], gy[:, :b], b)], 1)
+                          cx[:, None] * ay + cy[:, None] * ax + _packed_outer(gxb, gyb, b)], 1)
         Gxb, Gxe, Ax = self._abs_sums()
         Gyb, Gye, Ay = other._abs_sums()
         Px, Py = cx.abs() + Gxb + Gxe + Ax, cy.abs() + Gyb + Gye + Ay
@@ -498,13 +500,16 @@ class TaylorForm(AffineForm):
         out = (delta.scale(f1) + delta.square().scale(f2)).add_constant(f0)
         return self._new(out.coef, out.r + m3 / 6.0 * w ** 3 + ELEMENTWISE_MARGIN * (f0.abs() + 1.0))
 
-    def _pick(self, first: "TaylorForm", second: "TaylorForm") -> "TaylorForm":
+    def _pick(self, first: "TaylorForm", second: "TaylorForm", keep_first=None) -> "TaylorForm":
         """Per quantity, the expansion ``first`` unless the relaxation ``second`` is less
         than half as wide: an expansion keeps how the quantity curves over the box, which
-        the operations after it need, and a slightly narrower relaxation would lose it."""
+        the operations after it need, and a slightly narrower relaxation would lose it.
+        Where ``keep_first`` is true, ``first`` is kept regardless."""
         lo1, hi1 = first.bounds()
         lo2, hi2 = second.bounds()
         use = 0.5 * (hi1 - lo1) <= (hi2 - lo2)
+        if keep_first is not None:
+            use = use | keep_first
         return self._new(torch.where(use[:, None], first.coef, second.coef), torch.where(use, first.r, second.r))
 
     def tanh(self) -> "TaylorForm":
@@ -540,9 +545,12 @@ class TaylorForm(AffineForm):
     then far below a relaxation's ~ w^2) without computing the relaxation to compare."""
 
     def _pick_wide(self, lo, hi, taylor: "TaylorForm", relaxation) -> "TaylorForm":
-        if bool(((hi - lo) < self.WIDE).all()):
+        # Decided per box and quantity, so a box's bounds do not depend on the others in
+        # its batch; the relaxation is computed only when some input is wide.
+        narrow = (hi - lo) < self.WIDE
+        if bool(narrow.all()):
             return taylor
-        return self._pick(taylor, relaxation(self))
+        return self._pick(taylor, relaxation(self), keep_first=narrow)
 
     def to_quadratic(self) -> "QuadraticForm":
         """The scalar form (n = 1) as a QuadraticForm over all d coordinates."""
@@ -569,14 +577,24 @@ def _packed_indices(d: int):
 
 
 def _packed_outer(gx: torch.Tensor, gy: torch.Tensor, d: int) -> torch.Tensor:
-    """The packed coefficients of (g_x^T s)(g_y^T s): [B, d(d+1)/2, n]."""
-    I, J, _ = _packed_indices(d)
-    full = gx[:, :, None] * gy[:, None, :]  # [B, d, d, n]
-    full = full + full.transpose(1, 2)
-    out = full[:, I, J]
-    diag = I == J
-    out[:, diag] = 0.5 * out[:, diag]
-    return out
+    """The packed coefficients of (g_x^T s)(g_y^T s): [B, d(d+1)/2, n].
+
+    Built row by row of the upper triangle (the packed order): row i holds g_x,i g_y,i
+    and, for j > i, g_x,i g_y,j + g_x,j g_y,i (2 g_i g_j for a square, the same float64
+    value). No [B, d, d, n] temporary and no gather: this runs for every product of the
+    second-order forms, on the verifier's largest tensors."""
+    rows = []
+    square = gx is gy
+    for i in range(d):
+        gxi, gyi = gx[:, i:i + 1], gy[:, i:i + 1]
+        row = gxi * gy[:, i:d]
+        if i + 1 < d:
+            if square:
+                row[:, 1:] *= 2.0
+            else:
+                row[:, 1:] += gx[:, i + 1:d] * gyi
+        rows.append(row)
+    return torch.cat(rows, 1)
 
 
 class EnclosureMath:

@@ -64,6 +64,16 @@ class VerificationSettings:
     quadratic_sdp (the SOS stage's best P on expert pairs), quadratic_half (V = x^T x / 2)."""
     batch_boxes: int = 512
     """Boxes split per step (each gives two children, bounded in one batch)."""
+    processes: int = 0
+    """Local processes that bound boxes side by side, this one included; 0: one per torch
+    thread this process may use (torch.get_num_threads(): the cores, or 1 for a lander run
+    side by side with another)."""
+    bound_chunk: int = 128
+    """Boxes bounded per call of the enclosures. The second-order forms are
+    [chunk, 28, width] float64 tensors; small chunks keep them in cache, where a chunk of
+    1,024 spends its time on memory traffic and page faults (benchmarks/verification.py
+    measures the rates). Bounds differ between chunk sizes by float64 rounding only (BLAS
+    blocks a product differently); each is sound."""
     delta_fraction: float = 0.01
     """delta = delta_fraction * |gamma| * rho, gamma < 0 the candidate's local growth
     rate [1/s]: the margin (b) asks for, as a small share of the decay at the inner level."""
@@ -86,6 +96,9 @@ class VerificationSettings:
             ("budget_minutes", self.budget_minutes > 0, "must be > 0 (the --budget-minutes of 'pinpoint verify')"),
             ("candidates", len(self.candidates) >= 1 and not bad, f"must be some of {', '.join(CANDIDATES)}"),
             ("batch_boxes", self.batch_boxes >= 1, "must be >= 1"),
+            ("bound_chunk", self.bound_chunk >= 1, "must be >= 1"),
+            ("processes", int(self.processes) == self.processes and self.processes >= 0,
+             "must be an integer >= 0 (0: one per torch thread)"),
             ("delta_fraction", 0 < self.delta_fraction < 1, "must be in (0, 1)"),
             ("inner_search_share", 0 < self.inner_search_share < 1, "must be in (0, 1)"),
             ("boundary_search_share", 0 < self.boundary_search_share < 1 - self.inner_search_share,
@@ -154,6 +167,41 @@ class ClosedLoopBounds:
         self.u_hi = torch.as_tensor(spec.control_upper, dtype=DTYPE)
         self.policy64 = in_dtype(policy, DTYPE)
         self.boxes_bounded = 0
+        self._processes, self._scheduler, self._pool, self._threads = 1, None, None, None
+
+    def __getstate__(self):
+        state = self.__dict__.copy()  # what a worker gets: the graph, not the pool
+        state.update({"_processes": 1, "_scheduler": None, "_pool": None, "_threads": None})
+        return state
+
+    def start_pool(self, processes: int, scheduler: Optional[str] = None) -> None:
+        """Bound the chunks of each call on ``processes`` local processes, this one
+        included (1: here only), or, with ``scheduler`` (a Dask scheduler's address), on
+        this process and every worker thread of that cluster. The workers start at the
+        first call with more than one chunk, each with a copy of this object and one
+        torch thread, and this process then runs one thread too; :meth:`close_pool` ends
+        them (a Dask cluster keeps running)."""
+        if processes < 1:
+            raise ValueError(f"processes must be >= 1, got {processes}")
+        self._processes, self._scheduler = int(processes), scheduler
+
+    def close_pool(self) -> None:
+        if self._pool is not None:
+            self._pool.close()
+            torch.set_num_threads(self._threads)
+        self._pool, self._threads, self._processes, self._scheduler = None, None, 1, None
+
+    def _workers(self):
+        """The workers (started on first use), or None when bounding runs here only."""
+        if self._processes <= 1 and self._scheduler is None:
+            return None
+        if self._pool is None:
+            threads = torch.get_num_threads()
+            self._pool = (_DaskWorkers(self, self._scheduler) if self._scheduler is not None
+                          else _LocalWorkers(self, self._processes))
+            self._threads = threads
+            torch.set_num_threads(1)
+        return self._pool
 
     def _state(self, zc: torch.Tensor, zr: torch.Tensor, T: torch.Tensor, order: int):
         xc = zc @ T.T
@@ -234,6 +282,25 @@ def _split(zc: np.ndarray, zr: np.ndarray, dims: np.ndarray):
 
 def _evaluate_np(bounds: ClosedLoopBounds, zc: np.ndarray, zr: np.ndarray, with_vdot: bool, chunk: int,
                  rho: float = 0.0, delta: float = 0.0, in_state_coordinates: bool = False) -> dict:
+    """``bounds.evaluate`` over numpy boxes, ``chunk`` boxes per call. With a pool
+    (ClosedLoopBounds.start_pool) and more than one chunk, the boxes are cut into
+    contiguous parts, one per process: this one bounds the first while the workers bound
+    the others. Each box's bounds are its own, so the result is the serial one up to
+    float64 rounding."""
+    pool = bounds._workers() if len(zc) > chunk else None
+    if pool is None:
+        return _evaluate_here(bounds, zc, zr, with_vdot, chunk, rho, delta, in_state_coordinates)
+    parts = min(pool.parts, -(-len(zc) // chunk))
+    cuts = np.linspace(0, len(zc), parts + 1).astype(int)
+    futures = [pool.submit(zc[a:b], zr[a:b], with_vdot, chunk, rho, delta, in_state_coordinates)
+               for a, b in zip(cuts[1:-1], cuts[2:])]
+    parts = [_evaluate_here(bounds, zc[:cuts[1]], zr[:cuts[1]], with_vdot, chunk, rho, delta, in_state_coordinates)]
+    parts += [f.result() for f in futures]
+    bounds.boxes_bounded += len(zc) - cuts[1]
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+def _evaluate_here(bounds, zc, zr, with_vdot, chunk, rho, delta, in_state_coordinates) -> dict:
     parts = []
     for i in range(0, len(zc), chunk):
         with torch.no_grad():
@@ -241,6 +308,80 @@ def _evaluate_np(bounds: ClosedLoopBounds, zc: np.ndarray, zr: np.ndarray, with_
                                   rho, delta, in_state_coordinates)
         parts.append({k: v.numpy() for k, v in out.items()})
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+class _LocalWorkers:
+    """``processes - 1`` spawned worker processes beside this one."""
+
+    def __init__(self, bounds: ClosedLoopBounds, processes: int):
+        import multiprocessing
+        import os
+        import pickle
+        from concurrent.futures import ProcessPoolExecutor
+
+        self.parts = processes
+        self._executor = ProcessPoolExecutor(processes - 1, mp_context=multiprocessing.get_context("spawn"),
+                                             initializer=_worker_start, initargs=(pickle.dumps(bounds), os.getpid()))
+
+    def submit(self, *args):
+        return self._executor.submit(_worker_evaluate, *args)
+
+    def close(self) -> None:
+        self._executor.shutdown(wait=True, cancel_futures=True)
+
+
+class _DaskWorkers:
+    """Every worker thread of a Dask cluster beside this process. The bounds travel once
+    (scattered to every worker) and are unpickled once per worker; a worker lost
+    mid-call loses only its part, which the scheduler runs again elsewhere."""
+
+    def __init__(self, bounds: ClosedLoopBounds, scheduler: str):
+        import pickle
+
+        from controllers.parallel import DaskExecutor
+
+        self._dask = DaskExecutor(scheduler)
+        self.parts = 1 + self._dask.workers
+        payload = pickle.dumps(bounds)
+        self._key = hashlib.sha256(payload).hexdigest()[:16]
+        self._payload = self._dask.client.scatter(payload, broadcast=True, hash=False)
+
+    def submit(self, *args):
+        return self._dask.client.submit(_dask_evaluate, self._payload, self._key, *args, pure=False)
+
+    def close(self) -> None:
+        self._dask.close()
+
+
+_WORKER_BOUNDS: dict = {}
+
+
+def _worker_start(payload: bytes, parent: int) -> None:
+    """A bounding worker's start: one torch thread, its copy of the bounds, and an exit
+    when the parent dies."""
+    import pickle
+
+    from controllers.parallel import die_with_parent
+
+    die_with_parent(parent)
+    torch.set_num_threads(1)
+    _WORKER_BOUNDS["local"] = pickle.loads(payload)
+
+
+def _worker_evaluate(zc, zr, with_vdot, chunk, rho, delta, in_state_coordinates) -> dict:
+    return _evaluate_here(_WORKER_BOUNDS["local"], zc, zr, with_vdot, chunk, rho, delta, in_state_coordinates)
+
+
+def _dask_evaluate(payload: bytes, key: str, zc, zr, with_vdot, chunk, rho, delta, in_state_coordinates) -> dict:
+    """Dask task: one part of a call, on one worker thread, with the bounds of ``key``
+    (unpickled at the worker's first task for them; earlier candidates' are dropped)."""
+    import pickle
+
+    if key not in _WORKER_BOUNDS:
+        _WORKER_BOUNDS.clear()
+        _WORKER_BOUNDS[key] = pickle.loads(payload)
+    torch.set_num_threads(1)
+    return _evaluate_here(_WORKER_BOUNDS[key], zc, zr, with_vdot, chunk, rho, delta, in_state_coordinates)
 
 
 def minimum_of_v(bounds: ClosedLoopBounds, lower: np.ndarray, upper: np.ndarray, seconds: float,
@@ -391,7 +532,7 @@ def _key(problem: CandidateProblem, settings: VerificationSettings) -> str:
 
 def verify_candidate(problem: CandidateProblem, settings: VerificationSettings, budget_seconds: float,
                      checkpoint: Optional[Path] = None, progress: bool = True,
-                     log: Callable[[str], None] = lambda m: None) -> dict:
+                     log: Callable[[str], None] = lambda m: None, scheduler: Optional[str] = None) -> dict:
     """Proves (a)-(c) for the largest level c it reaches within ``budget_seconds``.
 
     The search runs in rounds of growing ambition: round k aims at the level
@@ -403,101 +544,107 @@ def verify_candidate(problem: CandidateProblem, settings: VerificationSettings, 
     and at the end; a rerun with the same problem and a larger budget continues from it.
 
     Returns the ``verification.<candidate>`` record of report.json (see the module
-    docstring and the README for each field)."""
+    docstring and the README for each field). Boxes are bounded on ``settings.processes``
+    local processes, or with ``scheduler`` (a Dask scheduler's address) on this process
+    and the cluster's worker threads."""
     spec, pol = problem.spec, problem.policy
     start = time.perf_counter()
     graph = CandidateGraph(problem.candidate)
     T, gamma = _branching_map(graph, pol, spec)
     bounds = ClosedLoopBounds(graph, pol, spec, T)
-    D_lo, D_hi = problem.domain_lower.astype(float), problem.domain_upper.astype(float)
-    record = {"candidate": problem.name, "sound": False, "level": 0.0, "full_domain_lower": D_lo.tolist(),
-              "full_domain_upper": D_hi.tolist(), "domain_lower": D_lo.tolist(), "domain_upper": D_hi.tolist(),
-              "budget_seconds": float(budget_seconds), "growth_rate": gamma,
-              "tolerances": dataclasses.asdict(problem.tolerances)}
-    key = _key(problem, settings)
-    state = _load_checkpoint(checkpoint, key)
-    if state is not None:
-        log(f"{problem.name}: resuming round {state['round']} after {state['seconds']:.0f} s")
-    else:
-        # (c): rho below min V over the faces of the tolerance box T inscribed in the landing
-        # tolerances (inside D). The search drops a box with V < rho only when it lies
-        # inside T: a box with V < rho everywhere cannot cross T's faces.
-        t_lo, t_hi = _tolerance_box(problem)
-        inner = minimum_of_v(bounds, *_faces(t_lo, t_hi), settings.inner_search_share * budget_seconds)
-        rho = inner["lower"] * (1 - 1e-9)
-        state = {"rho": rho, "inner": inner, "delta": settings.delta_fraction * max(-gamma, 0.0) * max(rho, 0.0),
-                 "round": 0, "best": None, "search": None, "scale": None, "target": None, "boxes": 0,
-                 "seconds": time.perf_counter() - start}
-    rho, delta = state["rho"], state["delta"]
-    record.update({"inner_level": float(rho), "delta": float(delta), "inner_search": state["inner"]})
-    if not (rho > 0 and delta > 0):
-        why = ("the candidate grows near the target (local growth rate >= 0), so no margin delta > 0 exists there"
-               if gamma >= 0 else "no positive inner level inside the landing tolerances")
-        record.update({"reason": why, "boxes": int(state["inner"]["boxes"]), "seconds": time.perf_counter() - start,
-                       "inner_within_tolerance": bool(rho > 0)})
+    bounds.start_pool(settings.processes or torch.get_num_threads(), scheduler)
+    try:
+        D_lo, D_hi = problem.domain_lower.astype(float), problem.domain_upper.astype(float)
+        record = {"candidate": problem.name, "sound": False, "level": 0.0, "full_domain_lower": D_lo.tolist(),
+                  "full_domain_upper": D_hi.tolist(), "domain_lower": D_lo.tolist(), "domain_upper": D_hi.tolist(),
+                  "budget_seconds": float(budget_seconds), "growth_rate": gamma,
+                  "tolerances": dataclasses.asdict(problem.tolerances)}
+        key = _key(problem, settings)
+        state = _load_checkpoint(checkpoint, key)
+        if state is not None:
+            log(f"{problem.name}: resuming round {state['round']} after {state['seconds']:.0f} s")
+        else:
+            # (c): rho below min V over the faces of the tolerance box T inscribed in the landing
+            # tolerances (inside D). The search drops a box with V < rho only when it lies
+            # inside T: a box with V < rho everywhere cannot cross T's faces.
+            t_lo, t_hi = _tolerance_box(problem)
+            inner = minimum_of_v(bounds, *_faces(t_lo, t_hi), settings.inner_search_share * budget_seconds)
+            rho = inner["lower"] * (1 - 1e-9)
+            state = {"rho": rho, "inner": inner, "delta": settings.delta_fraction * max(-gamma, 0.0) * max(rho, 0.0),
+                     "round": 0, "best": None, "search": None, "scale": None, "target": None, "boxes": 0,
+                     "seconds": time.perf_counter() - start}
+        rho, delta = state["rho"], state["delta"]
+        record.update({"inner_level": float(rho), "delta": float(delta), "inner_search": state["inner"]})
+        if not (rho > 0 and delta > 0):
+            why = ("the candidate grows near the target (local growth rate >= 0), so no margin delta > 0 exists there"
+                   if gamma >= 0 else "no positive inner level inside the landing tolerances")
+            record.update({"reason": why, "boxes": int(state["inner"]["boxes"]), "seconds": time.perf_counter() - start,
+                           "inner_within_tolerance": bool(rho > 0)})
+            return record
+        base = state["seconds"]
+        clock = time.perf_counter()
+
+        def left() -> float:
+            return budget_seconds - base - (time.perf_counter() - clock)
+
+        reserve = settings.boundary_search_share * budget_seconds
+        while left() > reserve:
+            if state["search"] is None:  # a new round
+                target = rho * 4.0 ** (state["round"] + 1)
+                scale, c_sample = _domain_scale(bounds, D_lo, D_hi, 2 * target, settings.seed)
+                if state["scale"] is not None and scale <= state["scale"] and c_sample <= state["target"]:
+                    break  # nothing larger to aim at: D itself caps the level
+                sub = _scaled(problem, scale)
+                z_half = np.abs(torch.linalg.inv(T).numpy()) @ np.maximum(np.abs(sub.domain_lower), sub.domain_upper)
+                zc, zr = _shell_partition(bounds, sub, rho, z_half)
+                search = _Search(zc, zr, np.zeros(len(zc)), np.zeros(len(zc), int), min(target, c_sample), None, 0, 0,
+                                 0.0, np.full(64, -np.inf), -np.inf)
+                ev = _evaluate_np(bounds, zc, zr, True, settings.bound_chunk, rho, delta)
+                search.v_lo, search.dims = ev["V_lo"], np.argmax(ev["score"], 1)
+                search.boxes = len(zc)
+                state.update({"search": search, "scale": scale, "target": min(target, c_sample), "c_sample": c_sample})
+            sub = _scaled(problem, state["scale"])
+            search = state["search"]
+            edges = _time_bins(rho, max(state["target"], rho * 4))
+            _branch_and_bound(bounds, search, sub, settings, rho, delta, edges, left() - reserve, checkpoint, key,
+                              state, progress)
+            c_cert = min(search.level_cap, float(search.v_lo.min()) if len(search.v_lo) else search.level_cap)
+            done = bool(len(search.v_lo) == 0 or search.v_lo.min() >= search.level_cap)
+            # (a) for the level reached: V > c on every face of this round's box.
+            boundary = minimum_of_v(bounds, *_faces(sub.domain_lower, sub.domain_upper), max(reserve, 0.5 * left()),
+                                    stop_above=c_cert)
+            c = min(c_cert, boundary["lower"]) * (1 - 1e-9)
+            state["boxes"] += search.boxes + boundary["boxes"]
+            if c > rho and (state["best"] is None or c > state["best"]["level"]):
+                state["best"] = {
+                    "level": float(c), "scale": float(state["scale"]), "domain_lower": sub.domain_lower.tolist(),
+                    "domain_upper": sub.domain_upper.tolist(), "boundary_level": float(boundary["lower"]),
+                    "verified_boxes": int(search.verified), "counterexample": search.counterexample,
+                    "reach_time_simple": float((c - rho) / delta),
+                    "reach_time_bound": float(reach_time(rho, c, edges, search.bins)), "round": int(state["round"]),
+                    "converged": done}
+            if search.counterexample is not None:
+                state["counterexample"] = search.counterexample
+            if not (done and c >= state["target"] * (1 - 1e-6)):
+                break  # the round fell short of its aim: a larger one would too
+            state["round"] += 1
+            state["search"] = None
+        state["seconds"] = base + (time.perf_counter() - clock)
+        if checkpoint is not None and state["search"] is not None:
+            _save_checkpoint(checkpoint, key, state["search"], state)
+        best = state["best"]
+        record.update({"boxes": int(state["boxes"] + state["inner"]["boxes"]), "seconds": float(state["seconds"]),
+                       "rounds": int(state["round"] + 1), "inner_within_tolerance": True,
+                       "counterexample": state.get("counterexample")})
+        if best is None:
+            record["reason"] = "no level above the inner level was proved within the budget"
+            return record
+        record.update(best)
+        record.update({"sound": True, "boxes_per_second": record["boxes"] / max(record["seconds"], 1e-9), "reason": None})
         return record
-    base = state["seconds"]
-    clock = time.perf_counter()
 
-    def left() -> float:
-        return budget_seconds - base - (time.perf_counter() - clock)
-
-    reserve = settings.boundary_search_share * budget_seconds
-    while left() > reserve:
-        if state["search"] is None:  # a new round
-            target = rho * 4.0 ** (state["round"] + 1)
-            scale, c_sample = _domain_scale(bounds, D_lo, D_hi, 2 * target, settings.seed)
-            if state["scale"] is not None and scale <= state["scale"] and c_sample <= state["target"]:
-                break  # nothing larger to aim at: D itself caps the level
-            sub = _scaled(problem, scale)
-            z_half = np.abs(torch.linalg.inv(T).numpy()) @ np.maximum(np.abs(sub.domain_lower), sub.domain_upper)
-            zc, zr = _shell_partition(bounds, sub, rho, z_half)
-            search = _Search(zc, zr, np.zeros(len(zc)), np.zeros(len(zc), int), min(target, c_sample), None, 0, 0,
-                             0.0, np.full(64, -np.inf), -np.inf)
-            ev = _evaluate_np(bounds, zc, zr, True, 2 * settings.batch_boxes, rho, delta)
-            search.v_lo, search.dims = ev["V_lo"], np.argmax(ev["score"], 1)
-            search.boxes = len(zc)
-            state.update({"search": search, "scale": scale, "target": min(target, c_sample), "c_sample": c_sample})
-        sub = _scaled(problem, state["scale"])
-        search = state["search"]
-        edges = _time_bins(rho, max(state["target"], rho * 4))
-        _branch_and_bound(bounds, search, sub, settings, rho, delta, edges, left() - reserve, checkpoint, key,
-                          state, progress)
-        c_cert = min(search.level_cap, float(search.v_lo.min()) if len(search.v_lo) else search.level_cap)
-        done = bool(len(search.v_lo) == 0 or search.v_lo.min() >= search.level_cap)
-        # (a) for the level reached: V > c on every face of this round's box.
-        boundary = minimum_of_v(bounds, *_faces(sub.domain_lower, sub.domain_upper), max(reserve, 0.5 * left()),
-                                stop_above=c_cert)
-        c = min(c_cert, boundary["lower"]) * (1 - 1e-9)
-        state["boxes"] += search.boxes + boundary["boxes"]
-        if c > rho and (state["best"] is None or c > state["best"]["level"]):
-            state["best"] = {
-                "level": float(c), "scale": float(state["scale"]), "domain_lower": sub.domain_lower.tolist(),
-                "domain_upper": sub.domain_upper.tolist(), "boundary_level": float(boundary["lower"]),
-                "verified_boxes": int(search.verified), "counterexample": search.counterexample,
-                "reach_time_simple": float((c - rho) / delta),
-                "reach_time_bound": float(reach_time(rho, c, edges, search.bins)), "round": int(state["round"]),
-                "converged": done}
-        if search.counterexample is not None:
-            state["counterexample"] = search.counterexample
-        if not (done and c >= state["target"] * (1 - 1e-6)):
-            break  # the round fell short of its aim: a larger one would too
-        state["round"] += 1
-        state["search"] = None
-    state["seconds"] = base + (time.perf_counter() - clock)
-    if checkpoint is not None and state["search"] is not None:
-        _save_checkpoint(checkpoint, key, state["search"], state)
-    best = state["best"]
-    record.update({"boxes": int(state["boxes"] + state["inner"]["boxes"]), "seconds": float(state["seconds"]),
-                   "rounds": int(state["round"] + 1), "inner_within_tolerance": True,
-                   "counterexample": state.get("counterexample")})
-    if best is None:
-        record["reason"] = "no level above the inner level was proved within the budget"
-        return record
-    record.update(best)
-    record.update({"sound": True, "boxes_per_second": record["boxes"] / max(record["seconds"], 1e-9), "reason": None})
-    return record
-
+    finally:
+        bounds.close_pool()
 
 def _scaled(problem: "CandidateProblem", scale: float) -> "CandidateProblem":
     """The problem over D scaled by ``scale`` about the target."""
@@ -605,7 +752,7 @@ def _branch_and_bound(bounds: ClosedLoopBounds, s: _Search, problem: CandidatePr
             keep = np.ones(len(s.v_lo), bool)
             keep[sel] = False
             cc, cr = _split(s.zc[sel], s.zr[sel], s.dims[sel])
-            ev = _evaluate_np(bounds, cc, cr, True, 2 * K, rho, delta)
+            ev = _evaluate_np(bounds, cc, cr, True, settings.bound_chunk, rho, delta)
             s.boxes += len(cc)
             outside_d = (np.any(ev["x_hi"] < D_lo, 1) | np.any(ev["x_lo"] > D_hi, 1)
                          | np.any(np.abs(cc) - cr > z_reach, 1))
@@ -751,7 +898,8 @@ def lyapunov_equation_P(policy: PolicyNetwork) -> Optional[np.ndarray]:
 def verify_lander(policy: PolicyNetwork, nnlf: NeuralLyapunov, settings: VerificationSettings,
                   tolerances: LandingTolerances, domain_lower: np.ndarray, domain_upper: np.ndarray,
                   sdp_P: Optional[np.ndarray] = None, checkpoint_dir: Optional[Path] = None,
-                  progress: bool = True, log: Callable[[str], None] = print) -> dict:
+                  progress: bool = True, log: Callable[[str], None] = print,
+                  scheduler: Optional[str] = None) -> dict:
     """{candidate: record} for the candidates in ``settings.candidates``.
 
     The candidates share ``settings.budget_minutes``: each, in the order quadratic_half,
@@ -765,6 +913,7 @@ def verify_lander(policy: PolicyNetwork, nnlf: NeuralLyapunov, settings: Verific
         domain_lower, domain_upper: the box D [state units].
         sdp_P: the SOS stage's best quadratic on expert pairs (None: not available).
         checkpoint_dir: where each candidate's queue is checkpointed (None: nowhere).
+        scheduler: a Dask scheduler's address to bound boxes on (None: local processes).
     """
     settings.validate()
     spec = policy.spec
@@ -793,7 +942,7 @@ def verify_lander(policy: PolicyNetwork, nnlf: NeuralLyapunov, settings: Verific
                                    np.asarray(domain_upper, float), tolerances)
         ck = Path(checkpoint_dir) / f"verify_{name}.ckpt" if checkpoint_dir is not None else None
         size_share = 0.1
-        rec = verify_candidate(problem, settings, per * (1 - size_share), ck, progress, log)
+        rec = verify_candidate(problem, settings, per * (1 - size_share), ck, progress, log, scheduler)
         if rec["sound"]:
             graph = CandidateGraph(candidate)
             bounds = ClosedLoopBounds(graph, policy, spec, _branching_map(graph, policy, spec)[0])

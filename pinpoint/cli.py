@@ -203,7 +203,7 @@ def cmd_verify(args) -> int:
     if args.budget_minutes is not None and not args.budget_minutes > 0:
         raise InputError(f"--budget-minutes must be > 0, got {args.budget_minutes}")
     return _per_lander(args, lambda run, lander, s: stages.stage_verify(
-        run, lander, s, _log, budget_minutes=args.budget_minutes))
+        run, lander, s, _log, budget_minutes=args.budget_minutes, scheduler=args.scheduler))
 
 
 def cmd_report(args) -> int:
@@ -385,6 +385,8 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--lander")
     v.add_argument("--budget-minutes", type=float, help="per lander, shared by the candidates "
                                                          "(default: verification.budget_minutes)")
+    v.add_argument("--scheduler", help="a Dask scheduler's address (tcp://HOST:PORT) whose workers bound boxes "
+                                       "beside this process (default: verification.processes local processes)")
     v.set_defaults(func=cmd_verify)
 
     r = sub.add_parser("run", help="the whole study: data, training, certificates, Monte Carlo, SOS, "
@@ -393,8 +395,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--preset", default="quick", choices=["quick", "paper"])
     r.add_argument("--out", default="runs/quick")
     r.add_argument("--workers", type=int, default=2)
-    r.add_argument("--scheduler", help="a Dask scheduler's address (tcp://HOST:PORT) for the expert campaigns and "
-                                       "the landings (default: local processes)")
+    r.add_argument("--scheduler", help="a Dask scheduler's address (tcp://HOST:PORT) for the expert campaigns, "
+                                       "the landings and the verifier's boxes (default: local processes)")
     r.add_argument("--one-lander-at-a-time", action="store_true",
                    help="with --lander both: run the landers one after the other (default: side by side "
                         "after the expert campaigns)")

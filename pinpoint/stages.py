@@ -471,10 +471,12 @@ def stage_sos(run: Run, lander: str, s: StudySettings, data: Path, log: Log = pr
 
 # ----------------------------------------------------------------------------- verification
 def stage_verify(run: Run, lander: str, s: StudySettings, log: Log = print,
-                 budget_minutes: Optional[float] = None) -> None:
+                 budget_minutes: Optional[float] = None, scheduler: Optional[str] = None) -> None:
     """Sound certificates of the true closed loop for each candidate -> verification.json,
     the verified-set figure; the branch-and-bound queues are checkpointed in
-    RUN/<lander>/verification/, so a rerun with a larger budget continues them."""
+    RUN/<lander>/verification/, so a rerun with a larger budget continues them. With
+    ``scheduler`` the boxes are bounded on that Dask cluster's workers too (not part of
+    the stage's key: the bounds are the same up to float64 rounding)."""
     from certification.verification import verify_lander
 
     d = run.lander_dir(lander)
@@ -492,7 +494,7 @@ def stage_verify(run: Run, lander: str, s: StudySettings, log: Log = print,
         V = NeuralLyapunov.load(d / "nnlf.pt")
         spec = policy.spec
         out = verify_lander(policy, V, vs, tolerances, spec.domain_lower, spec.domain_upper, sdp_P,
-                            checkpoint_dir=d / "verification", log=log)
+                            checkpoint_dir=d / "verification", log=log, scheduler=scheduler)
         write_json_atomic(d / "verification.json", out)
         states = read_json(d / "monte_carlo.json", {}).get("rows")
         figures.verified_sets_figure(d / "figures" / "verified_sets.png", spec, out, V, states)
@@ -513,4 +515,4 @@ def lander_pipeline(run: Run, lander: str, s: StudySettings, workers: int, log: 
     stage_certify(run, lander, s, data, log)
     stage_simulate(run, lander, s, workers, log, scheduler=scheduler)
     stage_sos(run, lander, s, data, log)
-    stage_verify(run, lander, s, log)
+    stage_verify(run, lander, s, log, scheduler=scheduler)

@@ -211,3 +211,30 @@ def test_sos_region_of_a_near_linear_loop_is_its_lyapunov_ellipsoid():
     np.testing.assert_allclose(roa["P"], solve_continuous_lyapunov(A.T, -np.eye(6)), rtol=1e-3, atol=1e-6)
     assert roa["roa_rho"] == pytest.approx(roa["roa_rho_box_limit"], rel=1e-6)
     assert roa["check_positive_vdot_true_closed_loop"] == 0 and roa["caveat"] == SURROGATE_CAVEAT
+
+
+def test_bounds_on_two_processes_equal_the_serial_ones():
+    """The pool cuts a call's boxes into parts, one per process; each box's bounds are its
+    own, so the two results agree to float64 rounding (BLAS blocks differently)."""
+    from certification.verification import CandidateGraph, ClosedLoopBounds, _branching_map, _evaluate_np
+
+    policy = _pd_policy(bump=6.0)
+    problem = _problem(policy)
+    graph = CandidateGraph(problem.candidate)
+    bounds = ClosedLoopBounds(graph, policy, problem.spec, _branching_map(graph, policy, problem.spec)[0])
+    rng = np.random.default_rng(3)
+    zc = rng.normal(size=(300, 6)) * 0.5
+    zr = np.abs(rng.normal(size=(300, 6))) * 0.05
+    serial = _evaluate_np(bounds, zc, zr, True, 64, 1e-3, 1e-6)
+    threads = torch.get_num_threads()
+    bounds.start_pool(2)
+    try:
+        pooled = _evaluate_np(bounds, zc, zr, True, 64, 1e-3, 1e-6)
+        assert bounds._pool is not None and torch.get_num_threads() == 1  # the workers ran, one thread here
+    finally:
+        bounds.close_pool()
+    assert torch.get_num_threads() == threads
+    assert set(pooled) == set(serial)
+    for key in serial:
+        np.testing.assert_allclose(pooled[key], serial[key], rtol=1e-9, atol=1e-12, err_msg=key)
+    assert bounds.boxes_bounded == 600
