@@ -92,6 +92,12 @@ class CampaignSettings:
             raise InputError(f"split must be three non-negative proportions, got {self.split}")
         self.expert.validate()
 
+    def _expert_identity(self) -> dict:
+        expert = dataclasses.asdict(self.expert)
+        if expert.get("solver") == "ipopt":  # the default, not recorded: older folders resume
+            del expert["solver"]
+        return expert
+
     def identity(self) -> dict:
         """The fields that must match for a folder to be resumed."""
         spec = get_spec(self.lander)
@@ -101,7 +107,7 @@ class CampaignSettings:
             "trajectories": int(self.trajectories),
             "seed": int(self.seed),
             "split": [float(v) for v in self.split],
-            "expert": dataclasses.asdict(self.expert),
+            "expert": self._expert_identity(),
             # Recorded only when it differs from the box, so folders written before the
             # field existed still resume.
             **({"position_scale": float(self.position_scale)} if self.position_scale != 1.0 else {}),

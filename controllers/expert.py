@@ -33,12 +33,16 @@ from pydrake.solvers import (
     ClarabelSolver,
     IpoptSolver,
     MathematicalProgram,
+    SnoptSolver,
     SolverOptions,
 )
 
 from landers.errors import InputError, raise_first_bad
 from landers.spec import LanderSpec, get_spec
 from landers.systems import make_lander
+
+
+SOLVERS = ("ipopt", "snopt")
 
 
 @dataclasses.dataclass
@@ -67,6 +71,11 @@ class ExpertSettings:
     """Validation: max |x(t_f) - 0| allowed [state units]."""
     t_final_grid: int = 7
     """Fixed-t_f SOCP evaluations in the coarse initial-guess search (0 disables)."""
+    solver: str = "ipopt"
+    """NLP solver: "ipopt" (the authors' choice; Drake's interface runs IPOPT with a
+    limited-memory Hessian) or "snopt" (in Drake's wheel; SQP with a quasi-Newton
+    Hessian). Both solve the same program from the same guesses, with the same
+    validation; benchmarks/expert.py times them in one run."""
 
     def validate(self, section: str = "expert") -> None:
         """Raises InputError naming the first bad field as ``section.field``."""
@@ -82,6 +91,7 @@ class ExpertSettings:
             ("bound_tolerance", self.bound_tolerance >= 0, "must be >= 0"),
             ("terminal_tolerance", self.terminal_tolerance >= 0, "must be >= 0"),
             ("t_final_grid", self.t_final_grid >= 0, "must be >= 0 (0 disables the SOCP search)"),
+            ("solver", self.solver in SOLVERS, f"must be one of {', '.join(SOLVERS)}"),
         ])
 
 
@@ -98,7 +108,7 @@ class ExpertSolution:
     times: np.ndarray  # [N] s
     states: np.ndarray  # [N, 6]
     controls: np.ndarray  # [N, n_u]
-    iterations: int  # IPOPT iterations of the accepted (or last) attempt; -1: unknown (IPOPT's log unreadable)
+    iterations: int  # IPOPT iterations of the accepted (or last) attempt; -1: unknown (IPOPT's log unreadable, or SNOPT)
     total_iterations: int  # over all attempts whose count is known
     attempts: int
     solve_seconds: float  # wall time of the whole solve, guesses included
@@ -422,20 +432,23 @@ class FuelOptimalExpert:
             tf = min(max(tf, s.t_final_min), s.t_final_max)
             guesses.append((f"linear(tf={tf:g})", _linear_guess(spec, x0, tf, n)))
         guesses = guesses[: s.attempts]
-        solver = IpoptSolver()
+        solver = IpoptSolver() if s.solver == "ipopt" else SnoptSolver()
         total_iters = 0
         last = None
         for attempt, (name, (tf, Xg, Ug)) in enumerate(guesses, start=1):
             prog.SetInitialGuess(X, Xg)
             prog.SetInitialGuess(U, Ug)
             prog.SetInitialGuess(h, np.full(n - 1, tf / (n - 1)))
-            options, log_path = _ipopt_options(solver, s, warm=(name == "socp"))
-            try:
-                result = solver.Solve(prog, None, options)
-                iters = _read_iterations(log_path)
-            finally:
-                if os.path.exists(log_path):
-                    os.remove(log_path)
+            if s.solver == "ipopt":
+                options, log_path = _ipopt_options(solver, s, warm=(name == "socp"))
+                try:
+                    result = solver.Solve(prog, None, options)
+                    iters = _read_iterations(log_path)
+                finally:
+                    if os.path.exists(log_path):
+                        os.remove(log_path)
+            else:  # SNOPT reports no iteration count through Drake: -1, unknown
+                result, iters = solver.Solve(prog, None, _snopt_options(s)), -1
             total_iters += max(iters, 0)  # an unknown count (-1) is not summed
             Xs, Us, hs = result.GetSolution(X), result.GetSolution(U), float(np.mean(result.GetSolution(h)))
             times = np.arange(n) * hs
@@ -443,7 +456,9 @@ class FuelOptimalExpert:
             ok = result.is_success()
             reason = "ok"
             if not ok:
-                reason = f"IPOPT: {result.get_solver_details().ConvertStatusToString()}"
+                details = result.get_solver_details()
+                reason = (f"IPOPT: {details.ConvertStatusToString()}" if s.solver == "ipopt"
+                          else f"SNOPT: info {details.info}")
             elif defect > s.defect_tolerance:
                 ok, reason = False, f"max defect {defect:.2e} > {s.defect_tolerance:.0e}"
             elif viol > s.bound_tolerance:
@@ -489,6 +504,18 @@ def _ipopt_options(solver, s: ExpertSettings, warm: bool = False):
     options.SetOption(sid, "output_file", path)
     options.SetOption(sid, "file_print_level", 3)
     return options, path
+
+
+def _snopt_options(s: ExpertSettings) -> SolverOptions:
+    """SNOPT at the same tolerance as IPOPT: ``tolerance`` on optimality and on the
+    constraints (every solution is validated afterwards either way)."""
+    options = SolverOptions()
+    sid = SnoptSolver.id()
+    options.SetOption(sid, "Major optimality tolerance", s.tolerance)
+    options.SetOption(sid, "Major feasibility tolerance", s.tolerance)
+    options.SetOption(sid, "Major iterations limit", int(s.max_iterations))
+    options.SetOption(sid, "Iterations limit", 100 * int(s.max_iterations))
+    return options
 
 
 def _read_iterations(path: str) -> int:

@@ -58,6 +58,8 @@ def test_bad_settings_name_the_field():
         FuelOptimalExpert("point-mass").solve([1, 2, 3])
     with pytest.raises(InputError, match="tilt"):
         FuelOptimalExpert("rigid-body").solve([0, 10, 1.2, 0, 0, 0])
+    with pytest.raises(InputError, match="expert.solver must be one of ipopt, snopt"):
+        FuelOptimalExpert("point-mass", ExpertSettings(solver="mosek"))
 
 
 def test_symmetry_image_of_expert_solution_is_the_expert_solution(solutions):
@@ -74,3 +76,14 @@ def test_symmetry_image_of_expert_solution_is_the_expert_solution(solutions):
     assert abs(image.t_final - sol.t_final) < 1e-3
     np.testing.assert_allclose(image.states, g.states(sol.states), atol=1e-2)
     np.testing.assert_allclose(image.controls, g.controls(sol.controls), atol=0.2)
+
+
+@pytest.mark.parametrize("name", list(X0))
+def test_snopt_solves_the_same_program_to_the_same_optimum(solutions, name):
+    """The same program, guesses and validation with SNOPT: the same optimum as IPOPT's."""
+    sol = FuelOptimalExpert(name, ExpertSettings(solver="snopt")).solve(X0[name])
+    assert sol.success, sol.reason
+    assert sol.iterations == -1  # Drake reports no SNOPT iteration count
+    assert sol.max_defect < 1e-6 and sol.terminal_error < 1e-6 and sol.max_bound_violation < 1e-6
+    assert abs(sol.cost - solutions[name].cost) / solutions[name].cost < 1e-5
+    assert abs(sol.t_final - solutions[name].t_final) < 1e-2
