@@ -202,6 +202,10 @@ def cmd_verify(args) -> int:
 
     if args.budget_minutes is not None and not args.budget_minutes > 0:
         raise InputError(f"--budget-minutes must be > 0, got {args.budget_minutes}")
+    if args.scheduler:  # fail at once, not at the search's first batch, when no scheduler answers
+        from controllers.parallel import DaskExecutor
+
+        DaskExecutor(args.scheduler).close()
     return _per_lander(args, lambda run, lander, s: stages.stage_verify(
         run, lander, s, _log, budget_minutes=args.budget_minutes, scheduler=args.scheduler))
 

@@ -97,3 +97,36 @@ def test_no_scheduler_is_one_line_and_exit_2(tmp_path, root):
     assert r.returncode == 2
     assert r.stderr.count("\n") == 1 and "--scheduler tcp://127.0.0.1:9" in r.stderr
     assert not (tmp_path / "d").exists()
+
+
+def test_verifier_bounds_on_dask_equal_the_serial_ones_and_a_search_proves_the_same(cluster):
+    """The verifier's boxes bounded on the cluster's workers: the same bounds to float64
+    rounding, and a whole candidate search (planted PD loop) proves a set as it does here."""
+    from certification.verification import (CandidateGraph, ClosedLoopBounds, VerificationSettings, _branching_map,
+                                            _evaluate_np, verify_candidate)
+    from tests.test_verification import _pd_policy, _problem
+
+    policy = _pd_policy(bump=6.0)
+    problem = _problem(policy)
+    graph = CandidateGraph(problem.candidate)
+    bounds = ClosedLoopBounds(graph, policy, problem.spec, _branching_map(graph, policy, problem.spec)[0])
+    rng = np.random.default_rng(5)
+    zc, zr = rng.normal(size=(400, 6)) * 0.5, np.abs(rng.normal(size=(400, 6))) * 0.05
+    serial = _evaluate_np(bounds, zc, zr, True, 64, 1e-3, 1e-6)
+    bounds.start_pool(1, cluster.scheduler_address)
+    try:
+        on_dask = _evaluate_np(bounds, zc, zr, True, 64, 1e-3, 1e-6)
+        assert bounds._pool.parts == 3  # this process and the two workers
+    finally:
+        bounds.close_pool()
+    for key in serial:
+        np.testing.assert_allclose(on_dask[key], serial[key], rtol=1e-9, atol=1e-12, err_msg=key)
+    rec = verify_candidate(problem, VerificationSettings(check_samples=0), 15.0, progress=False,
+                           scheduler=cluster.scheduler_address)
+    assert rec["sound"] and rec["level"] > rec["inner_level"] > 0
+
+
+def test_verify_with_no_scheduler_listening_exits_2(tmp_path, root):
+    r = _cli("verify", str(tmp_path), "--scheduler", "tcp://127.0.0.1:9", env=dict(os.environ, PYTHONPATH=str(root)))
+    assert r.returncode == 2
+    assert r.stderr.count("\n") == 1 and "--scheduler tcp://127.0.0.1:9" in r.stderr
