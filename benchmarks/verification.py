@@ -75,11 +75,18 @@ def main():
           f"{rows[2][1] / rows[0][1]:.1f}x as many boxes per second, the enclosures' V_dot bound is "
           f"{rows[2][2] / max(rows[0][2], 1e-300):.3g}x tighter")
     # Inside the branch and bound (the whole search: splitting, pruning, refutation).
+    # The whole search (60 s each) on one process and on one process per core.
     problem = CandidateProblem("nnlf", V, policy, spec, spec.domain_lower, spec.domain_upper, LandingTolerances())
-    rec = verify_candidate(problem, VerificationSettings(check_samples=0), 60.0, progress=False)
-    print(f"branch and bound, 60 s budget: {rec.get('boxes', 0)} boxes in {rec.get('seconds', 0):.1f} s = "
-          f"{rec.get('boxes', 0) / max(rec.get('seconds', 1e-9), 1e-9):.0f} boxes/s (target >= 1000); "
-          f"sound {rec['sound']}, level {rec.get('level', 0):.4g}")
+    threads = torch.get_num_threads()
+    for processes in sorted({1, threads}):
+        torch.set_num_threads(threads)
+        rec = verify_candidate(problem, VerificationSettings(check_samples=0, processes=processes), 60.0,
+                               progress=False)
+        how = f"{processes} process{'es' if processes > 1 else ''}" + (f", {threads} threads" if processes == 1 else
+                                                                        ", 1 thread each")
+        print(f"branch and bound, 60 s budget, {how}: {rec.get('boxes', 0)} boxes in {rec.get('seconds', 0):.1f} s = "
+              f"{rec.get('boxes', 0) / max(rec.get('seconds', 1e-9), 1e-9):.0f} boxes/s (target >= 1000); "
+              f"sound {rec['sound']}, level {rec.get('level', 0):.4g}")
 
 
 if __name__ == "__main__":
