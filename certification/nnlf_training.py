@@ -178,6 +178,11 @@ class LocalDecaySettings:
     near_target_share: float = 0.3
     """Share of each batch: X_MC states scaled by 10^-U(0, near_target_decades) [-]."""
     near_target_decades: float = 3.0
+    domain_share: float = 0.0
+    """Share of each batch: states uniform in the verifier's domain D, scaled by
+    10^-U(1, 1 + near_target_decades), i.e. from a tenth of D inwards [-]. X_MC's scaled
+    states keep X_MC's proportions (large positions, small velocities); these reach the
+    velocity-heavy states near the target where V_dot > 0 pockets block the verifier."""
     rollout_share: float = 0.3
     """Share of each batch: states of closed-loop rollouts of the final policy [-]."""
     rollouts: int = 512
@@ -203,6 +208,8 @@ class LocalDecaySettings:
             ("near_target_decades", self.near_target_decades > 0, "must be > 0"),
             ("rollout_share", 0 <= self.rollout_share < 1 - self.near_target_share,
              "must be >= 0, with near_target_share below 1"),
+            ("domain_share", 0 <= self.domain_share < 1 - self.near_target_share - self.rollout_share,
+             "must be >= 0, with near_target_share + rollout_share + domain_share below 1"),
             ("rollouts", self.rollouts >= 1, "must be >= 1"),
             ("rollout_horizon", self.rollout_horizon > 0, "must be > 0 s"),
             ("rollout_floor", 0 <= self.rollout_floor < 1, "must be in [0, 1)"),
@@ -225,9 +232,14 @@ def closed_loop_pool(policy: PolicyNetwork, spec: LanderSpec, count: int, horizo
 def _decay_batch(spec, s: LocalDecaySettings, rng, pool: np.ndarray) -> np.ndarray:
     n_near = int(round(s.near_target_share * s.batch_size))
     n_roll = int(round(s.rollout_share * s.batch_size))
-    x = spec.sample_xmc(rng, s.batch_size - n_roll)
+    n_dom = int(round(s.domain_share * s.batch_size))
+    x = spec.sample_xmc(rng, s.batch_size - n_roll - n_dom)
     x[:n_near] *= 10.0 ** (-rng.uniform(0.0, s.near_target_decades, (n_near, 1)))
-    return np.concatenate([x, pool[rng.integers(len(pool), size=n_roll)]])
+    parts = [x, pool[rng.integers(len(pool), size=n_roll)]]
+    if n_dom:  # drawn only when asked for, so the batches without it stay as they were
+        d = rng.uniform(spec.domain_lower, spec.domain_upper, (n_dom, spec.num_states))
+        parts.append(d * 10.0 ** (-rng.uniform(1.0, 1.0 + s.near_target_decades, (n_dom, 1))))
+    return np.concatenate(parts)
 
 
 def train_local_decay(V: NeuralLyapunov, policy: PolicyNetwork, spec: LanderSpec, s: LocalDecaySettings,

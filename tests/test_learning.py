@@ -224,3 +224,28 @@ def test_hover_stability_term_stabilises_an_unstable_clone():
     assert before > 0 and without > 0
     _, with_term = slowest(0.3)
     assert with_term < -0.2
+
+
+def test_local_decay_batch_shares_and_the_domain_states_scale():
+    """domain_share draws that share of the batch uniform in D, scaled to a tenth of D and
+    inwards; without it the batch is drawn exactly as before (same generator calls)."""
+    from certification.nnlf_training import LocalDecaySettings, _decay_batch
+
+    spec = get_spec("point-mass")
+    pool = np.ones((50, 6))
+    plain = LocalDecaySettings(batch_size=1000, near_target_share=0.2, rollout_share=0.3)
+    with_domain = LocalDecaySettings(batch_size=1000, near_target_share=0.2, rollout_share=0.3, domain_share=0.25)
+    a = _decay_batch(spec, plain, np.random.default_rng(4), pool)
+    rng = np.random.default_rng(4)
+    x = spec.sample_xmc(rng, 700)
+    x[:200] *= 10.0 ** (-rng.uniform(0.0, plain.near_target_decades, (200, 1)))
+    np.testing.assert_array_equal(a, np.concatenate([x, pool[rng.integers(50, size=300)]]))
+    b = _decay_batch(spec, with_domain, np.random.default_rng(4), pool)
+    assert b.shape == (1000, 6)
+    dom = b[-250:]
+    half = np.maximum(np.abs(spec.domain_lower), spec.domain_upper)
+    ratio = np.abs(dom) / half
+    assert ratio.max() <= 0.1 and ratio.max(1).min() < 1e-3  # a tenth of D and inwards, over 3 decades
+    assert np.all(b[-550:-250] == 1.0)  # the rollout states come before them
+    with pytest.raises(Exception, match="local_decay.domain_share"):
+        LocalDecaySettings(near_target_share=0.5, rollout_share=0.3, domain_share=0.3).validate()
