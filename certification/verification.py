@@ -290,8 +290,8 @@ def _evaluate_np(bounds: ClosedLoopBounds, zc: np.ndarray, zr: np.ndarray, with_
     pool = bounds._workers() if len(zc) > chunk else None
     if pool is None:
         return _evaluate_here(bounds, zc, zr, with_vdot, chunk, rho, delta, in_state_coordinates)
-    parts = min(pool.parts, -(-len(zc) // chunk))
-    cuts = np.linspace(0, len(zc), parts + 1).astype(int)
+    count = min(pool.parts, -(-len(zc) // chunk))  # no part smaller than a chunk's worth
+    cuts = np.linspace(0, len(zc), count + 1).astype(int)
     futures = [pool.submit(zc[a:b], zr[a:b], with_vdot, chunk, rho, delta, in_state_coordinates)
                for a, b in zip(cuts[1:-1], cuts[2:])]
     parts = [_evaluate_here(bounds, zc[:cuts[1]], zr[:cuts[1]], with_vdot, chunk, rho, delta, in_state_coordinates)]
