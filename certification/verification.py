@@ -79,6 +79,15 @@ class VerificationSettings:
     rate [1/s]: the margin (b) asks for, as a small share of the decay at the inner level."""
     inner_search_share: float = 0.05
     """Share of a candidate's budget for the bound behind (c) [-]."""
+    inner_level_fraction: float = 1.0 / 16.0
+    """rho as a share of the largest inner level the tolerances allow (the proved lower
+    bound of V on the tolerance box's faces) [-]. Any share in (0, 1] keeps (c). Near the
+    target the loop is nearly linear and the bounds over a box are tight relative to
+    V_dot there, so a small rho lets the first rounds prove their shells quickly; each
+    round then grows the level 4-fold outwards from the last (see verify_candidate)."""
+    face_search_share: float = 0.02
+    """Share of a candidate's budget for each branch and bound on V over a round box's
+    faces while choosing the box (see _domain_scale) [-]."""
     boundary_search_share: float = 0.15
     """Share of a candidate's budget kept for proving (a) at the level reached [-]."""
     checkpoint_seconds: float = 30.0
@@ -101,6 +110,8 @@ class VerificationSettings:
              "must be an integer >= 0 (0: one per torch thread)"),
             ("delta_fraction", 0 < self.delta_fraction < 1, "must be in (0, 1)"),
             ("inner_search_share", 0 < self.inner_search_share < 1, "must be in (0, 1)"),
+            ("inner_level_fraction", 0 < self.inner_level_fraction <= 1, "must be in (0, 1]"),
+            ("face_search_share", 0 < self.face_search_share < 0.2, "must be in (0, 0.2)"),
             ("boundary_search_share", 0 < self.boundary_search_share < 1 - self.inner_search_share,
              "must be in (0, 1 - inner_search_share)"),
             ("checkpoint_seconds", self.checkpoint_seconds > 0, "must be > 0"),
@@ -476,6 +487,17 @@ def _time_bins(rho: float, c: float, count: int = 64) -> np.ndarray:
     return np.geomspace(rho, max(c, rho * (1 + 1e-9)), count + 1)
 
 
+def _rebin(edges: np.ndarray, worst: np.ndarray, new_edges: np.ndarray) -> np.ndarray:
+    """The worst V_dot per bin of ``new_edges``: the largest of the old bins that overlap it
+    (-inf where none does), so a bound carried over is never made smaller."""
+    out = np.full(len(new_edges) - 1, -np.inf)
+    for k in range(len(out)):
+        touch = (edges[:-1] < new_edges[k + 1]) & (edges[1:] > new_edges[k])
+        if touch.any():
+            out[k] = float(worst[touch].max())
+    return out
+
+
 def reach_time(rho: float, c: float, edges: np.ndarray, worst: np.ndarray) -> float:
     """Seconds to go from level c to rho when V_dot <= worst[k] < 0 on each level bin."""
     total = 0.0
@@ -526,7 +548,8 @@ def _key(problem: CandidateProblem, settings: VerificationSettings) -> str:
         h.update(t.detach().cpu().double().numpy().tobytes())
     h.update(np.concatenate([problem.domain_lower, problem.domain_upper]).tobytes())
     h.update(repr((problem.name, problem.spec.name, dataclasses.asdict(problem.tolerances), settings.delta_fraction,
-                   settings.inner_search_share, settings.batch_boxes, settings.seed)).encode())
+                   settings.inner_search_share, settings.batch_boxes, settings.seed,
+                   settings.inner_level_fraction)).encode())
     return h.hexdigest()[:20]
 
 
@@ -537,9 +560,13 @@ def verify_candidate(problem: CandidateProblem, settings: VerificationSettings, 
 
     The search runs in rounds of growing ambition: round k aims at the level
     target_k = rho 4^(k+1) inside the box D_k = t_k D, the smallest scaling of D whose
-    faces (sampled) keep V above 2 target_k, so that a small set is not searched for over
-    all of D, where V's bounds are loose. Each round that proves its target hands on to
-    the next; the result is the largest level proved, with the box it was proved in. A
+    faces keep V above 2 target_k (sampled, then searched by branch and bound), so that a
+    small set is not searched for over all of D, where V's bounds are loose. rho starts at
+    ``settings.inner_level_fraction`` of the largest inner level (c) allows. A round that
+    covers its shell hands on to the next what it proved (every state of D_k with
+    rho <= V < target_k, and the worst V_dot per level), so round k + 1 bounds only boxes
+    that reach beyond D_k or above target_k. The result is the largest level proved,
+    with the box it was proved in. A
     checkpoint of the current round's queue is written every ``settings.checkpoint_seconds``
     and at the end; a rerun with the same problem and a larger budget continues from it.
 
@@ -569,8 +596,8 @@ def verify_candidate(problem: CandidateProblem, settings: VerificationSettings, 
             # inside T: a box with V < rho everywhere cannot cross T's faces.
             t_lo, t_hi = _tolerance_box(problem)
             inner = minimum_of_v(bounds, *_faces(t_lo, t_hi), settings.inner_search_share * budget_seconds)
-            rho = inner["lower"] * (1 - 1e-9)
-            state = {"rho": rho, "inner": inner, "delta": settings.delta_fraction * max(-gamma, 0.0) * max(rho, 0.0),
+            rho = settings.inner_level_fraction * inner["lower"] * (1 - 1e-9)
+            state = {"rho": rho, "inner": inner, "prior": None, "delta": settings.delta_fraction * max(-gamma, 0.0) * max(rho, 0.0),
                      "round": 0, "best": None, "search": None, "scale": None, "target": None, "boxes": 0,
                      "seconds": time.perf_counter() - start}
         rho, delta = state["rho"], state["delta"]
@@ -591,14 +618,20 @@ def verify_candidate(problem: CandidateProblem, settings: VerificationSettings, 
         while left() > reserve:
             if state["search"] is None:  # a new round
                 target = rho * 4.0 ** (state["round"] + 1)
-                scale, c_sample = _domain_scale(bounds, D_lo, D_hi, 2 * target, settings.seed)
+                scale, c_sample = _domain_scale(bounds, D_lo, D_hi, 2 * target, settings.seed,
+                                                settings.face_search_share * budget_seconds)
                 if state["scale"] is not None and scale <= state["scale"] and c_sample <= state["target"]:
                     break  # nothing larger to aim at: D itself caps the level
                 sub = _scaled(problem, scale)
                 z_half = np.abs(torch.linalg.inv(T).numpy()) @ np.maximum(np.abs(sub.domain_lower), sub.domain_upper)
                 zc, zr = _shell_partition(bounds, sub, rho, z_half)
-                search = _Search(zc, zr, np.zeros(len(zc)), np.zeros(len(zc), int), min(target, c_sample), None, 0, 0,
-                                 0.0, np.full(64, -np.inf), -np.inf)
+                edges = _time_bins(rho, max(min(target, c_sample), rho * 4))
+                prior = state["prior"]
+                bins = (np.full(64, -np.inf) if prior is None else
+                        _rebin(np.array(prior["edges"]), np.array(prior["bins"]), edges))
+                search = _Search(zc, zr, np.zeros(len(zc)), np.zeros(len(zc), int), min(target, c_sample), None, 0,
+                                 0 if prior is None else prior["verified"], 0.0, bins,
+                                 -np.inf if prior is None else prior["vd_max_verified"])
                 ev = _evaluate_np(bounds, zc, zr, True, settings.bound_chunk, rho, delta)
                 search.v_lo, search.dims = ev["V_lo"], np.argmax(ev["score"], 1)
                 search.boxes = len(zc)
@@ -625,8 +658,20 @@ def verify_candidate(problem: CandidateProblem, settings: VerificationSettings, 
                     "converged": done}
             if search.counterexample is not None:
                 state["counterexample"] = search.counterexample
-            if not (done and c >= state["target"] * (1 - 1e-6)):
+            log(f"{problem.name}: round {state['round']} aimed at {state['target']:.3g} in {state['scale']:.3g} D, "
+                f"{'covered' if done else 'not covered'} ({search.boxes} boxes), (a) holds to {boundary['lower']:.3g}; "
+                f"{base + time.perf_counter() - clock:.0f} s so far")
+            if not done or search.counterexample is not None:
                 break  # the round fell short of its aim: a larger one would too
+            # Every state of this round's box with rho <= V < c_cert lies in a proved box:
+            # the next round takes that as known (with the worst V_dot per level bin) and
+            # searches only the rest, in a larger box, for a 4-fold level. The level c of
+            # this round may be lower (capped by (a) on this box's faces); the next round's
+            # box is chosen for its own level, so (a) may hold there.
+            state["prior"] = {"level": float(c_cert * (1 - 1e-9)), "domain_lower": sub.domain_lower.tolist(),
+                              "domain_upper": sub.domain_upper.tolist(), "edges": edges.tolist(),
+                              "bins": search.bins.tolist(), "verified": int(search.verified),
+                              "vd_max_verified": float(search.vd_max_verified)}
             state["round"] += 1
             state["search"] = None
         state["seconds"] = base + (time.perf_counter() - clock)
@@ -653,17 +698,18 @@ def _scaled(problem: "CandidateProblem", scale: float) -> "CandidateProblem":
 
 
 def _domain_scale(bounds: ClosedLoopBounds, D_lo: np.ndarray, D_hi: np.ndarray, level: float,
-                  seed: int) -> tuple[float, float]:
+                  seed: int, seconds: float = 0.25) -> tuple[float, float]:
     """(t, c): the smallest t in (0, 1] (to 2 %) with the least V found on the faces of t D
     at or above ``level`` (1 when none), and that least V at t.
 
     The bisection uses uniform samples of the faces. For a thin ellipsoid (a quadratic
     candidate with a condition number of 10^3) they miss the faces' minimum by a factor of
-    several, and the round's box would then sit too close to the level it aims at for (a)
-    to hold there; so at the bisection's t a short branch and bound on V's lower bound
-    looks for smaller values at the box centres it visits, and t grows (V scales as t^2
-    near the target) until none is found below ``level``. Neither is a proof; (a) is proved
-    after the search."""
+    several (the NNLF's small faces too, by 2.7 times), and the round's box would then sit
+    too close to the level it aims at for (a) to hold there; so at the bisection's t a
+    branch and bound on V's lower bound (``seconds`` each, up to four) looks for smaller
+    values at the box centres it visits, and t grows (V scales as t^2 near the target)
+    until none is found below ``level``. Neither is a proof; (a) is proved after the
+    search."""
     def sampled(t):
         return _least_sampled_on_faces(bounds, *_faces(D_lo * t, D_hi * t), seed, per_face=1024)
 
@@ -675,7 +721,7 @@ def _domain_scale(bounds: ClosedLoopBounds, D_lo: np.ndarray, D_hi: np.ndarray, 
         lo, hi = (lo, mid) if sampled(mid) >= level else (mid, hi)
     t, c = hi, sampled(hi)
     for _ in range(4):
-        found = minimum_of_v(bounds, *_faces(D_lo * t, D_hi * t), 0.25, relative_gap=1e-2, stop_above=level)
+        found = minimum_of_v(bounds, *_faces(D_lo * t, D_hi * t), seconds, relative_gap=1e-2, stop_above=level)
         c = min(c, found["upper_sample"])
         if c >= level or t >= 1.0:
             break
@@ -743,6 +789,9 @@ def _branch_and_bound(bounds: ClosedLoopBounds, s: _Search, problem: CandidatePr
     base_seconds = s.seconds
     last_save = start
     K = settings.batch_boxes
+    prior = fixed.get("prior")
+    if prior is not None:
+        P_lo, P_hi, c_prev = np.array(prior["domain_lower"]), np.array(prior["domain_upper"]), prior["level"]
     with progress_bar(max(int(seconds), 1), f"verify {problem.name}", progress, unit="s") as bar:
         while len(s.v_lo) and time.perf_counter() - start < seconds:
             if s.v_lo.min() >= s.level_cap:
@@ -760,6 +809,8 @@ def _branch_and_bound(bounds: ClosedLoopBounds, s: _Search, problem: CandidatePr
             inner = (ev["V_hi"] < rho) & np.all((ev["x_lo"] > T_lo) & (ev["x_hi"] < T_hi), 1)
             proved = ev["Vd_hi"] <= -delta
             done = outside_d | above | inner | proved
+            if prior is not None:  # proved by an earlier round: in its box, below its level
+                done |= np.all((ev["x_lo"] >= P_lo) & (ev["x_hi"] <= P_hi), 1) & (ev["V_hi"] <= c_prev)
             # Level bins: the worst proved V_dot over each level the proved boxes touch.
             pv = proved & ~outside_d & ~inner & ~above
             if pv.any():

@@ -143,6 +143,7 @@ def test_planted_violation_is_never_verified(planted):
     vd = 2 * np.einsum("ij,jk,ik->i", X, P, f)
     assert (vd > 0).sum() > 1000, "the planted bump must break the decrease"
     assert rec["sound"], rec.get("reason")
+    assert rec["rounds"] >= 3, "later rounds (which take the earlier rounds' sets as proved) must be exercised"
     assert rec["level"] < v[vd > -rec["delta"]].min(), "a proved set contains a planted violation"
     if rec["counterexample"] is not None:  # a refuting state, when the search met one, is a real one
         x = np.array(rec["counterexample"]["state"])[None]
@@ -181,6 +182,21 @@ def test_without_the_bump_the_level_is_higher_and_a_growing_candidate_fails(plan
     A = closed_loop_jacobian(clean, clean.spec).numpy()
     if np.linalg.eigvalsh(A + A.T).max() > 0:  # 1/2 x^T x grows along some direction near the target
         assert not half["sound"] and half["growth_rate"] > 0
+
+
+def test_level_bins_carried_to_a_new_round_never_get_better():
+    from certification.verification import _rebin, reach_time
+
+    rng = np.random.default_rng(3)
+    old_edges = np.geomspace(1e-3, 4e-3, 65)
+    old = -rng.uniform(0.5, 2.0, 64)
+    new_edges = np.geomspace(1e-3, 1.6e-2, 65)
+    new = _rebin(old_edges, old, new_edges)
+    for k in range(64):  # each new bin is at least as bad as every old bin it overlaps
+        overlap = (old_edges[:-1] < new_edges[k + 1]) & (old_edges[1:] > new_edges[k])
+        assert (new[k] == old[overlap].max()) if overlap.any() else new[k] == -np.inf
+    # So the time bound to cross the old range never shrinks when it is read on the new bins.
+    assert reach_time(1e-3, 4e-3, new_edges, new) >= reach_time(1e-3, 4e-3, old_edges, old) * (1 - 1e-12)
 
 
 def test_adversarial_search_finds_the_planted_violation():
