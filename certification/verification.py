@@ -80,11 +80,15 @@ class VerificationSettings:
     inner_search_share: float = 0.05
     """Share of a candidate's budget for the bound behind (c) [-]."""
     inner_level_fraction: float = 1.0 / 16.0
-    """rho as a share of the largest inner level the tolerances allow (the proved lower
-    bound of V on the tolerance box's faces) [-]. Any share in (0, 1] keeps (c). Near the
-    target the loop is nearly linear and the bounds over a box are tight relative to
-    V_dot there, so a small rho lets the first rounds prove their shells quickly; each
-    round then grows the level 4-fold outwards from the last (see verify_candidate)."""
+    """The NNLF's rho as a share of the largest inner level the tolerances allow (the
+    proved lower bound of V on the tolerance box's faces) [-]. Any share in (0, 1] keeps
+    (c). The NNLF's layers are nonlinear at the tolerances' scale, and its enclosures over
+    a box tighten relative to V_dot towards the target, so a small rho lets the first
+    rounds prove their shells quickly; each round then grows the level 4-fold outwards
+    from the last (see verify_candidate)."""
+    quadratic_inner_level_fraction: float = 1.0
+    """The same share for the quadratic candidates [-]. Their V is exact at every scale
+    and the loop is nearly linear at the tolerances', so a smaller rho only adds rounds."""
     face_search_share: float = 0.02
     """Share of a candidate's budget for each branch and bound on V over a round box's
     faces while choosing the box (see _domain_scale) [-]."""
@@ -111,6 +115,7 @@ class VerificationSettings:
             ("delta_fraction", 0 < self.delta_fraction < 1, "must be in (0, 1)"),
             ("inner_search_share", 0 < self.inner_search_share < 1, "must be in (0, 1)"),
             ("inner_level_fraction", 0 < self.inner_level_fraction <= 1, "must be in (0, 1]"),
+            ("quadratic_inner_level_fraction", 0 < self.quadratic_inner_level_fraction <= 1, "must be in (0, 1]"),
             ("face_search_share", 0 < self.face_search_share < 0.2, "must be in (0, 0.2)"),
             ("boundary_search_share", 0 < self.boundary_search_share < 1 - self.inner_search_share,
              "must be in (0, 1 - inner_search_share)"),
@@ -549,7 +554,7 @@ def _key(problem: CandidateProblem, settings: VerificationSettings) -> str:
     h.update(np.concatenate([problem.domain_lower, problem.domain_upper]).tobytes())
     h.update(repr((problem.name, problem.spec.name, dataclasses.asdict(problem.tolerances), settings.delta_fraction,
                    settings.inner_search_share, settings.batch_boxes, settings.seed,
-                   settings.inner_level_fraction)).encode())
+                   settings.inner_level_fraction, settings.quadratic_inner_level_fraction)).encode())
     return h.hexdigest()[:20]
 
 
@@ -561,8 +566,9 @@ def verify_candidate(problem: CandidateProblem, settings: VerificationSettings, 
     The search runs in rounds of growing ambition: round k aims at the level
     target_k = rho 4^(k+1) inside the box D_k = t_k D, the smallest scaling of D whose
     faces keep V above 2 target_k (sampled, then searched by branch and bound), so that a
-    small set is not searched for over all of D, where V's bounds are loose. rho starts at
-    ``settings.inner_level_fraction`` of the largest inner level (c) allows. A round that
+    small set is not searched for over all of D, where V's bounds are loose. rho is
+    ``settings.inner_level_fraction`` of the largest inner level (c) allows for the NNLF
+    (``quadratic_inner_level_fraction`` for a quadratic). A round that
     covers its shell hands on to the next what it proved (every state of D_k with
     rho <= V < target_k, and the worst V_dot per level), so round k + 1 bounds only boxes
     that reach beyond D_k or above target_k. The result is the largest level proved,
@@ -596,7 +602,8 @@ def verify_candidate(problem: CandidateProblem, settings: VerificationSettings, 
             # inside T: a box with V < rho everywhere cannot cross T's faces.
             t_lo, t_hi = _tolerance_box(problem)
             inner = minimum_of_v(bounds, *_faces(t_lo, t_hi), settings.inner_search_share * budget_seconds)
-            rho = settings.inner_level_fraction * inner["lower"] * (1 - 1e-9)
+            share = settings.inner_level_fraction if graph.kind == "nnlf" else settings.quadratic_inner_level_fraction
+            rho = share * inner["lower"] * (1 - 1e-9)
             state = {"rho": rho, "inner": inner, "prior": None, "delta": settings.delta_fraction * max(-gamma, 0.0) * max(rho, 0.0),
                      "round": 0, "best": None, "search": None, "scale": None, "target": None, "boxes": 0,
                      "seconds": time.perf_counter() - start}
