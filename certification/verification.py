@@ -1030,12 +1030,15 @@ def _sdp_candidate(P, spec) -> Optional[QuadraticLyapunov]:
 
 
 def sampled_check(bounds: ClosedLoopBounds, problem: CandidateProblem, level: float, rho: float, count: int,
-                  seed: int = 11, per_ray: int = 10, chunk: int = 65536) -> dict:
+                  seed: int = 11, per_ray: int = 10, chunk: int = 4096) -> dict:
     """An independent sampled cross-check of a proved set {rho <= V <= level}: directions
     uniform on the sphere of the branching coordinates, and along each, ``per_ray``
     independent radii R U^(1/n) with R where the ray first leaves {V <= level} (or D);
     ``count`` states in all. Returns how many fell in the set and how many of those have
-    V_dot >= 0, which a proof admits none of."""
+    V_dot >= 0, which a proof admits none of. ``chunk`` rays are scanned at a time: the
+    scan holds 32 states per ray, and for the NNLF a chunk of 65,536 rays made [2 M, 300]
+    float64 layers that spent the time on memory traffic (69 s for 10^6 states against
+    3.8 s for 10^5)."""
     spec = problem.spec
     n = spec.num_states
     rng = np.random.default_rng(seed)
