@@ -488,8 +488,9 @@ class _Search:
     vd_max_verified: float
 
 
-def _time_bins(rho: float, c: float, count: int = 64) -> np.ndarray:
-    return np.geomspace(rho, max(c, rho * (1 + 1e-9)), count + 1)
+def _time_bins(rho: float, aim: float, count: int = 64) -> np.ndarray:
+    """A round's level bins: geometric from rho to its aim (at least 4 rho)."""
+    return np.geomspace(rho, max(aim, rho * 4), count + 1)
 
 
 def _rebin(edges: np.ndarray, worst: np.ndarray, new_edges: np.ndarray) -> np.ndarray:
@@ -632,7 +633,7 @@ def verify_candidate(problem: CandidateProblem, settings: VerificationSettings, 
                 sub = _scaled(problem, scale)
                 z_half = np.abs(torch.linalg.inv(T).numpy()) @ np.maximum(np.abs(sub.domain_lower), sub.domain_upper)
                 zc, zr = _shell_partition(bounds, sub, rho, z_half)
-                edges = _time_bins(rho, max(min(target, c_sample), rho * 4))
+                edges = _time_bins(rho, min(target, c_sample))
                 prior = state["prior"]
                 bins = (np.full(64, -np.inf) if prior is None else
                         _rebin(np.array(prior["edges"]), np.array(prior["bins"]), edges))
@@ -645,7 +646,7 @@ def verify_candidate(problem: CandidateProblem, settings: VerificationSettings, 
                 state.update({"search": search, "scale": scale, "target": min(target, c_sample), "c_sample": c_sample})
             sub = _scaled(problem, state["scale"])
             search = state["search"]
-            edges = _time_bins(rho, max(state["target"], rho * 4))
+            edges = _time_bins(rho, state["target"])
             _branch_and_bound(bounds, search, sub, settings, rho, delta, edges, left() - reserve, checkpoint, key,
                               state, progress)
             c_cert = min(search.level_cap, float(search.v_lo.min()) if len(search.v_lo) else search.level_cap)
@@ -705,7 +706,7 @@ def _scaled(problem: "CandidateProblem", scale: float) -> "CandidateProblem":
 
 
 def _domain_scale(bounds: ClosedLoopBounds, D_lo: np.ndarray, D_hi: np.ndarray, level: float,
-                  seed: int, seconds: float = 0.25) -> tuple[float, float]:
+                  seed: int, seconds: float) -> tuple[float, float]:
     """(t, c): the smallest t in (0, 1] (to 2 %) with the least V found on the faces of t D
     at or above ``level`` (1 when none), and that least V at t.
 
