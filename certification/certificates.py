@@ -26,6 +26,7 @@ from scipy.stats import beta
 
 from certification.lyapunov import vdot_policy
 from controllers.policy import in_dtype
+from controllers.training_loop import compute_device
 from landers.errors import raise_first_bad
 
 
@@ -122,17 +123,19 @@ def sampled_certificate(vdot_values: np.ndarray, distribution: str, p_satisfy: f
 
 
 def adversarial_search(candidate, policy, spec, starts: np.ndarray, lower: np.ndarray, upper: np.ndarray,
-                       steps: int = 100, step_size: float = 0.02, keep: int = 2048) -> dict:
+                       steps: int = 100, step_size: float = 0.02, keep: int = 2048, device=None) -> dict:
     """Projected gradient ascent on V_dot(x, clip(pi(x))) over the box [lower, upper].
 
     Starts from the ``keep`` samples with the largest V_dot among ``starts``; the step is
     a signed gradient step scaled by the box width. Returns the worst V_dot and its state.
+    ``device``: where the steps run ("cpu", the default, or "cuda").
     """
     dtype = torch.float64
-    cand, pol = in_dtype(candidate, dtype), in_dtype(policy, dtype)
-    lo = torch.as_tensor(lower, dtype=dtype)
-    hi = torch.as_tensor(upper, dtype=dtype)
-    x0 = torch.as_tensor(np.clip(starts, lower, upper), dtype=dtype)
+    dev = compute_device(device)
+    cand, pol = in_dtype(candidate, dtype).to(dev), in_dtype(policy, dtype).to(dev)
+    lo = torch.as_tensor(lower, dtype=dtype, device=dev)
+    hi = torch.as_tensor(upper, dtype=dtype, device=dev)
+    x0 = torch.as_tensor(np.clip(starts, lower, upper), dtype=dtype, device=dev)
     with torch.no_grad():
         vd0 = vdot_policy(cand, pol, x0)
     top = torch.argsort(vd0, descending=True)[:keep]
@@ -144,7 +147,7 @@ def adversarial_search(candidate, policy, spec, starts: np.ndarray, lower: np.nd
         m = int(torch.argmax(vd))
         worst = float(vd[m].detach())
         if worst > best_val:
-            best_val, best_x = worst, x[m].detach().numpy().copy()
+            best_val, best_x = worst, x[m].detach().cpu().numpy().copy()
         (g,) = torch.autograd.grad(vd.sum(), x)
         with torch.no_grad():
             x += step_size * width * torch.sign(g)
@@ -153,7 +156,7 @@ def adversarial_search(candidate, policy, spec, starts: np.ndarray, lower: np.nd
         vd = vdot_policy(cand, pol, x)
         m = int(torch.argmax(vd))
         if float(vd[m]) > best_val:
-            best_val, best_x = float(vd[m]), x[m].numpy().copy()
+            best_val, best_x = float(vd[m]), x[m].cpu().numpy().copy()
     return {"worst_vdot": best_val, "state": best_x.tolist() if best_x is not None else None,
             "box_lower": np.asarray(lower).tolist(), "box_upper": np.asarray(upper).tolist(), "steps": steps}
 

@@ -18,6 +18,7 @@ from torch import nn
 
 from controllers.files import atomic_torch_save, safe_torch_load
 from controllers.policy import in_dtype
+from controllers.training_loop import compute_device, module_device
 from landers.spec import LanderSpec
 from landers.torch_twin import torch_dynamics
 
@@ -128,8 +129,8 @@ class NeuralLyapunov(nn.Module):
 def closed_loop_jacobian(policy, spec: LanderSpec, create_graph: bool = False) -> torch.Tensor:
     """A = d f(x, pi(x)) / dx at the target, float64 (the policy is unsaturated there:
     pi(0) = u_eq lies inside the thrust bounds). Differentiable in the policy's weights
-    with ``create_graph``."""
-    x0 = torch.zeros(spec.num_states, dtype=torch.float64)
+    with ``create_graph``. On the policy's device."""
+    x0 = torch.zeros(spec.num_states, dtype=torch.float64, device=module_device(policy))
 
     def f(x):
         xb = x[None]
@@ -213,7 +214,8 @@ def closed_loop_field(policy, x: torch.Tensor) -> torch.Tensor:
         return torch_dynamics(spec, z, policy.clipped(z))
 
     out = field(x)
-    scale = torch.as_tensor(np.maximum(np.abs(spec.box_lower), np.abs(spec.box_upper)), dtype=x.dtype)
+    scale = torch.as_tensor(np.maximum(np.abs(spec.box_lower), np.abs(spec.box_upper)), dtype=x.dtype,
+                            device=x.device)
     near = (x.abs() / scale).amax(-1) < NEAR_TARGET
     if bool(near.any()):
         xn = x[near]
@@ -226,7 +228,7 @@ def closed_loop_field(policy, x: torch.Tensor) -> torch.Tensor:
 
 
 def batched_vdot(candidate, spec, X: np.ndarray, U: Optional[np.ndarray] = None, policy=None,
-                 batch: int = 65536, dtype=torch.float64) -> np.ndarray:
+                 batch: int = 65536, dtype=torch.float64, device=None) -> np.ndarray:
     """V_dot over a large array in batches, float64 by default, no gradients; the
     candidate and the policy are evaluated on copies in ``dtype`` (the modules keep theirs),
     and the closed loop's field by closed_loop_field, accurate near the target.
@@ -236,15 +238,19 @@ def batched_vdot(candidate, spec, X: np.ndarray, U: Optional[np.ndarray] = None,
         spec: the lander.
         X: states [P, n_x]; U: their controls [P, n_u] (N), or None with ``policy``.
         policy: u = clip(pi(x)) when given.
+        device: where the batches run ("cpu", the default, or "cuda"); the copies are
+            made there, the modules given stay where they are.
     """
-    cand = in_dtype(candidate, dtype)
-    pol = in_dtype(policy, dtype) if policy is not None else None
+    dev = compute_device(device)
+    cand = in_dtype(candidate, dtype).to(dev)
+    pol = in_dtype(policy, dtype).to(dev) if policy is not None else None
     out = []
     with torch.no_grad():
         for i in range(0, len(X), batch):
-            x = torch.as_tensor(X[i:i + batch], dtype=dtype)
+            x = torch.as_tensor(X[i:i + batch], dtype=dtype, device=dev)
             if pol is not None:  # the closed loop, accurate near the target (closed_loop_field)
-                out.append(cand.value_and_derivative(x, closed_loop_field(pol, x))[1].numpy())
+                out.append(cand.value_and_derivative(x, closed_loop_field(pol, x))[1].cpu().numpy())
             else:
-                out.append(vdot(cand, spec, x, torch.as_tensor(U[i:i + batch], dtype=dtype)).numpy())
+                u = torch.as_tensor(U[i:i + batch], dtype=dtype, device=dev)
+                out.append(vdot(cand, spec, x, u).cpu().numpy())
     return np.concatenate(out) if out else np.zeros(0)

@@ -27,6 +27,7 @@ from controllers.drake_policy import NeuralPolicyController
 from controllers.files import write_json_atomic
 from controllers.parallel import Executor, local_executor
 from controllers.policy import PolicyNetwork, in_dtype
+from controllers.training_loop import module_device
 from controllers.training_loop import progress_bar
 from landers.errors import raise_first_bad
 from landers.spec import LandingTolerances
@@ -256,7 +257,7 @@ def _expert_fuel(spec, x0s: np.ndarray, count: int, expert_settings, executor: E
 
 def run_monte_carlo(policy_path: Path, nnlf_path: Path, s: MonteCarloSettings, workers: int = 1,
                     expert_settings=None, cache_dir: Optional[Path] = None, progress: bool = True,
-                    executor: Optional[Executor] = None) -> MonteCarloResult:
+                    executor: Optional[Executor] = None, device=None) -> MonteCarloResult:
     """Simulates ``s.landings`` closed-loop landings.
 
     Args:
@@ -267,6 +268,8 @@ def run_monte_carlo(policy_path: Path, nnlf_path: Path, s: MonteCarloSettings, w
             ``workers``); the rows are the same whichever runs them.
         expert_settings: the expert's ExpertSettings, for the fuel gap.
         cache_dir: folder of the expert fuel cache (None: no cache).
+        device: where the NNLF's V_dot on the simulated states is computed ("cpu", the
+            default, or "cuda"); the landings run in Drake's Simulator on the CPU.
     """
     s.validate()
     policy = PolicyNetwork.load(policy_path)
@@ -306,7 +309,7 @@ def run_monte_carlo(policy_path: Path, nnlf_path: Path, s: MonteCarloSettings, w
     V = NeuralLyapunov.load(nnlf_path)
     Xall = np.concatenate([r[2] for r in results])
     landing_of_state = np.concatenate([np.full(len(r[2]), i) for i, r in enumerate(results)])
-    vd = batched_vdot(V, spec, Xall, policy=policy)
+    vd = batched_vdot(V, spec, Xall, policy=policy, device=device)
     cert = sampled_certificate(vd, f"states logged every {LOG_PERIOD} s along {s.landings} closed-loop landings "
                                f"from the initial-condition box", 0.999, trajectory_ids=landing_of_state)
     summary = {
@@ -340,8 +343,8 @@ def torch_rollout(policy: PolicyNetwork, x0s: np.ndarray, horizon: float, dt: fl
     from landers.torch_twin import torch_dynamics
 
     spec = policy.spec
-    p = in_dtype(policy, torch.float64)
-    x = torch.as_tensor(x0s, dtype=torch.float64)
+    p = in_dtype(policy, torch.float64)  # on the policy's device
+    x = torch.as_tensor(x0s, dtype=torch.float64, device=module_device(policy))
     f = lambda z: torch_dynamics(spec, z, p.clipped(z))
     record = [x.clone()] if record_every else None
     with torch.no_grad():
@@ -354,5 +357,5 @@ def torch_rollout(policy: PolicyNetwork, x0s: np.ndarray, horizon: float, dt: fl
             if record_every and (k + 1) % record_every == 0:
                 record.append(x.clone())
     if record_every:
-        return x.numpy(), torch.stack(record).numpy()
-    return x.numpy()
+        return x.cpu().numpy(), torch.stack(record).cpu().numpy()
+    return x.cpu().numpy()

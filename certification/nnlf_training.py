@@ -29,7 +29,8 @@ import torch
 from certification.lyapunov import NeuralLyapunov, closed_loop_jacobian, default_input_scale, local_growth_rate
 from controllers.files import atomic_torch_save, safe_torch_load
 from controllers.policy import PolicyNetwork
-from controllers.training_loop import BestWeights, Deadline, progress_bar, torch_threads
+from controllers.training_loop import (BestWeights, Deadline, compute_device, on_device, progress_bar,
+                                       to_cpu, torch_threads)
 from landers.errors import InputError, raise_first_bad
 from landers.spec import LanderSpec
 from landers.torch_twin import torch_dynamics
@@ -243,18 +244,26 @@ def _decay_batch(spec, s: LocalDecaySettings, rng, pool: np.ndarray) -> np.ndarr
 
 
 def train_local_decay(V: NeuralLyapunov, policy: PolicyNetwork, spec: LanderSpec, s: LocalDecaySettings,
-                      progress: bool = True) -> dict:
-    """Trains V alone (the policy frozen) as LocalDecaySettings says; returns the log
+                      progress: bool = True, device=None) -> dict:
+    """Trains V alone (the policy frozen) as LocalDecaySettings says, on ``device`` ("cpu",
+    the default, or "cuda"; both modules come back on the CPU); returns the log
     {"log": [...], "best_step", "growth_rate", "validation"}."""
     s.validate()
+    dev = compute_device(device)
+    with on_device(dev, V, policy):
+        return _train_local_decay(V, policy, spec, s, progress, dev)
+
+
+def _train_local_decay(V, policy, spec, s: LocalDecaySettings, progress: bool, dev: torch.device) -> dict:
     torch.manual_seed(s.seed)
     rng = np.random.default_rng([s.seed, 31])
     pool = closed_loop_pool(policy, spec, s.rollouts, s.rollout_horizon, np.random.default_rng([s.seed, 32]),
                             s.rollout_floor)
     val_roll = torch.as_tensor(closed_loop_pool(policy, spec, s.rollouts, s.rollout_horizon,
                                                 np.random.default_rng([s.seed, 33]), s.rollout_floor),
-                               dtype=torch.float32)
-    val_xmc = torch.as_tensor(spec.sample_xmc(np.random.default_rng([s.seed, 34]), 20000), dtype=torch.float32)
+                               dtype=torch.float32, device=dev)
+    val_xmc = torch.as_tensor(spec.sample_xmc(np.random.default_rng([s.seed, 34]), 20000), dtype=torch.float32,
+                              device=dev)
     A = closed_loop_jacobian(policy, spec).detach()
     for p in policy.parameters():
         p.requires_grad_(False)
@@ -276,7 +285,7 @@ def train_local_decay(V: NeuralLyapunov, policy: PolicyNetwork, spec: LanderSpec
     try:
         with progress_bar(s.steps, "NNLF local decay (policy frozen)", progress, unit="step") as bar:
             for step in range(1, s.steps + 1):
-                x = torch.as_tensor(_decay_batch(spec, s, rng, pool), dtype=torch.float32)
+                x = torch.as_tensor(_decay_batch(spec, s, rng, pool), dtype=torch.float32, device=dev)
                 with torch.no_grad():
                     u = policy.clipped(x)
                 r, _ = normalised_vdot(V, spec, x, u)
@@ -294,8 +303,9 @@ def train_local_decay(V: NeuralLyapunov, policy: PolicyNetwork, spec: LanderSpec
         for p in policy.parameters():
             p.requires_grad_(True)
     best.restore()
-    return {"log": log, "best_step": best.step, "growth_rate": float(local_growth_rate(V, None, None,
-                                                                                        jacobian=A.double()))}
+    with torch.no_grad():
+        gamma = float(local_growth_rate(V, None, None, jacobian=A.double()))
+    return {"log": log, "best_step": best.step, "growth_rate": gamma}
 
 
 def make_nnlf(spec: LanderSpec, s: NnlfSettings) -> NeuralLyapunov:
@@ -303,34 +313,41 @@ def make_nnlf(spec: LanderSpec, s: NnlfSettings) -> NeuralLyapunov:
 
 
 def pretrain_on_expert(V: NeuralLyapunov, spec: LanderSpec, X: np.ndarray, U: np.ndarray,
-                       s: NnlfSettings, progress: bool = True) -> list:
-    """Step 1 (eq. 15): min_phi max over the expert pairs of V_dot(x, u*)."""
+                       s: NnlfSettings, progress: bool = True, device=None) -> list:
+    """Step 1 (eq. 15): min_phi max over the expert pairs of V_dot(x, u*), on ``device``
+    ("cpu", the default, or "cuda"; V comes back on the CPU)."""
     torch.manual_seed(s.seed)
+    dev = compute_device(device)
     gen = torch.Generator().manual_seed(s.seed + 1)
-    Xt, Ut = torch.as_tensor(X, dtype=torch.float32), torch.as_tensor(U, dtype=torch.float32)
+    Xt = torch.as_tensor(X, dtype=torch.float32, device=dev)
+    Ut = torch.as_tensor(U, dtype=torch.float32, device=dev)
 
     def draw():
-        idx = torch.randint(len(Xt), (min(s.batch_size, len(Xt)),), generator=gen)
+        idx = torch.randint(len(Xt), (min(s.batch_size, len(Xt)),), generator=gen).to(dev)
         return Xt[idx], Ut[idx]
 
-    return _penalty_steps(V, spec, s, s.expert_steps, "NNLF step 1 (expert)", draw, progress)
+    with on_device(dev, V):
+        return _penalty_steps(V, spec, s, s.expert_steps, "NNLF step 1 (expert)", draw, progress)
 
 
 def pretrain_on_policy(V: NeuralLyapunov, policy: PolicyNetwork, spec: LanderSpec, s: NnlfSettings,
-                       progress: bool = True) -> list:
-    """Step 2 (eq. 17): min_phi max over X_MC of V_dot(x, clip(pi(x))), pi fixed."""
+                       progress: bool = True, device=None) -> list:
+    """Step 2 (eq. 17): min_phi max over X_MC of V_dot(x, clip(pi(x))), pi fixed, on
+    ``device`` ("cpu", the default, or "cuda"; both modules come back on the CPU)."""
     torch.manual_seed(s.seed)
+    dev = compute_device(device)
     rng = np.random.default_rng([s.seed, 17])
 
     def draw():
-        x = torch.as_tensor(spec.sample_xmc(rng, s.batch_size), dtype=torch.float32)
+        x = torch.as_tensor(spec.sample_xmc(rng, s.batch_size), dtype=torch.float32, device=dev)
         with torch.no_grad():
             return x, policy.clipped(x)
 
     for p in policy.parameters():
         p.requires_grad_(False)
     try:
-        return _penalty_steps(V, spec, s, s.policy_steps, "NNLF step 2 (X_MC, policy)", draw, progress)
+        with on_device(dev, V, policy):
+            return _penalty_steps(V, spec, s, s.policy_steps, "NNLF step 2 (X_MC, policy)", draw, progress)
     finally:
         for p in policy.parameters():
             p.requires_grad_(True)
@@ -364,7 +381,7 @@ CHECKPOINT_FORMAT = "pinpoint-constrained-checkpoint-v1"
 def constrained_training(V: NeuralLyapunov, policy: PolicyNetwork, spec: LanderSpec,
                          X: np.ndarray, U: np.ndarray, Xv: np.ndarray, Uv: np.ndarray,
                          s: ConstrainedSettings, checkpoint: Optional[Path] = None,
-                         progress: bool = True, rollout=None) -> dict:
+                         progress: bool = True, rollout=None, device=None) -> dict:
     """Maximin co-training; resumable from ``checkpoint`` (written after every episode).
 
     Args:
@@ -375,7 +392,11 @@ def constrained_training(V: NeuralLyapunov, policy: PolicyNetwork, spec: LanderS
         checkpoint: file written after every episode; an existing one is resumed, a
             damaged one is moved aside to ``<name>.damaged`` and the stage restarts.
         rollout: a controllers.refinement.RolloutObjective, required when
-            ``s.rollout_weight > 0``; its loss joins the policy's imitation term.
+            ``s.rollout_weight > 0``; its loss joins the policy's imitation term. It must
+            have been made for ``device``.
+        device: where the episodes run ("cpu", the default, or "cuda"); V and the
+            policy come back on the CPU, and the checkpoint holds CPU tensors, so a run
+            can resume on either device.
 
     Returns {"episodes": [...log...], "converged": bool, "lambda": float,
     "stopping_pairs": "validation" | "training", "checkpoint": what happened to it}.
@@ -385,6 +406,15 @@ def constrained_training(V: NeuralLyapunov, policy: PolicyNetwork, spec: LanderS
     if s.rollout_weight > 0 and rollout is None:
         raise InputError("constrained.rollout_weight > 0 needs the rollout objective (expert starts); "
                          "pass rollout= or set rollout_weight to 0")
+    dev = compute_device(device)
+    if rollout is not None and rollout.device != dev:
+        raise ValueError(f"the rollout objective runs on {rollout.device}, the co-training on {dev}")
+    with on_device(dev, V, policy):
+        return _constrained_training(V, policy, spec, X, U, Xv, Uv, s, checkpoint, progress, rollout, dev)
+
+
+def _constrained_training(V, policy, spec, X, U, Xv, Uv, s: ConstrainedSettings, checkpoint, progress: bool,
+                          rollout, dev: torch.device) -> dict:
     torch.manual_seed(s.seed)
     opt = torch.optim.Adam([
         {"params": list(policy.parameters()), "lr": s.policy_learning_rate},
@@ -417,9 +447,12 @@ def constrained_training(V: NeuralLyapunov, policy: PolicyNetwork, spec: LanderS
     stopping_pairs = "validation"
     if len(Xv) == 0:
         Xv, Uv, stopping_pairs = X, U, "training"
-    Xt, Ut = torch.as_tensor(X, dtype=torch.float32), torch.as_tensor(U, dtype=torch.float32)
-    Xvt, Uvt = torch.as_tensor(Xv, dtype=torch.float32), torch.as_tensor(Uv, dtype=torch.float32)
-    xval = torch.as_tensor(spec.sample_xmc(np.random.default_rng([s.seed, 99]), s.validation_samples), dtype=torch.float32)
+    Xt = torch.as_tensor(X, dtype=torch.float32, device=dev)
+    Ut = torch.as_tensor(U, dtype=torch.float32, device=dev)
+    Xvt = torch.as_tensor(Xv, dtype=torch.float32, device=dev)
+    Uvt = torch.as_tensor(Uv, dtype=torch.float32, device=dev)
+    xval = torch.as_tensor(spec.sample_xmc(np.random.default_rng([s.seed, 99]), s.validation_samples),
+                           dtype=torch.float32, device=dev)
     deadline = Deadline(s.max_minutes)
     with progress_bar(s.max_episodes, "constrained training", progress, initial=state["episode"], unit="episode") as bar:
         while state["episode"] < s.max_episodes and not state["converged"]:
@@ -444,8 +477,9 @@ def constrained_training(V: NeuralLyapunov, policy: PolicyNetwork, spec: LanderS
             state["log"].append(entry)
             state["episode"] = ep + 1
             if checkpoint is not None:
-                atomic_torch_save({"format": CHECKPOINT_FORMAT, "policy": policy.state_dict(), "nnlf": V.state_dict(),
-                                   "optimizer": opt.state_dict(), "state": json.dumps(state)}, Path(checkpoint))
+                atomic_torch_save({"format": CHECKPOINT_FORMAT, "policy": to_cpu(policy.state_dict()),
+                                   "nnlf": to_cpu(V.state_dict()), "optimizer": to_cpu(opt.state_dict()),
+                                   "state": json.dumps(state)}, Path(checkpoint))
             bar.update(1)
             bar.set_postfix(lam=f"{lam:.3g}", max_vdot=f"{max_vd:.2e}", sat=f"{frac:.5f}", mse=f"{mse_val:.3f}",
                             refresh=False)
@@ -460,11 +494,11 @@ def _constrained_episode(V, policy, spec, s: ConstrainedSettings, opt, Xt, Ut, e
     rollout and hover terms). Returns the rollout terms of the last batch (or {})."""
     rng = np.random.default_rng([s.seed, 1000 + ep])
     gen = torch.Generator().manual_seed(s.seed * 100003 + ep)
-    xmc = torch.as_tensor(spec.sample_xmc(rng, s.samples_per_episode), dtype=torch.float32)
+    xmc = torch.as_tensor(spec.sample_xmc(rng, s.samples_per_episode), dtype=torch.float32, device=Xt.device)
     last = {}
     for i in range(0, len(xmc), s.batch_size):
         x = xmc[i:i + s.batch_size]
-        idx = torch.randint(len(Xt), (min(s.batch_size, len(Xt)),), generator=gen)
+        idx = torch.randint(len(Xt), (min(s.batch_size, len(Xt)),), generator=gen).to(Xt.device)
         mse = policy.imitation_loss(Xt[idx], Ut[idx])
         r, _ = normalised_vdot(V, spec, x, policy.clipped(x))
         loss = mse + lam * penalty(r, s.margin)

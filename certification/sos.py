@@ -200,7 +200,8 @@ def _poly_closed_loop(spec, x, C, degree):
 
 
 def roa_certificate(policy, spec, degree: int = 1, radius: float = 0.5, multiplier_degree: int = 2,
-                    solver: str = "scs", bisections: int = 12, check_samples: int = 200000) -> dict:
+                    solver: str = "scs", bisections: int = 12, check_samples: int = 200000,
+                    device=None) -> dict:
     """Largest rho with {x^T P x <= rho} certified for the surrogate closed loop (SOS),
     inside the box where the surrogate was fitted; cross-checked by sampling the true loop.
 
@@ -273,7 +274,7 @@ def roa_certificate(policy, spec, degree: int = 1, radius: float = 0.5, multipli
     z = z / np.linalg.norm(z, axis=1, keepdims=True) * rng.uniform(0, 1, (check_samples, 1)) ** (1 / n)
     Xs = z @ L.T
     q = QuadraticLyapunov(P, n)
-    vd_true = batched_vdot(q, spec, Xs, policy=policy) if rho > 0 else np.zeros(0)
+    vd_true = batched_vdot(q, spec, Xs, policy=policy, device=device) if rho > 0 else np.zeros(0)
     Phi = _monomial_values(Xs, degree)[:, 1:]
     U_hat = Phi @ C + spec.hover_thrust
     with torch.no_grad():

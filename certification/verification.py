@@ -30,6 +30,7 @@ anytime one, resumable from a checkpoint of its queue.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import hashlib
 import math
@@ -44,7 +45,7 @@ from certification.lyapunov import NeuralLyapunov, QuadraticLyapunov, closed_loo
 from certification.enclosures import DTYPE, AffineForm, EnclosureMath, QuadraticForm, TaylorForm, sum_of_products
 from controllers.files import atomic_torch_save, safe_torch_load
 from controllers.policy import PolicyNetwork, in_dtype
-from controllers.training_loop import progress_bar
+from controllers.training_loop import compute_device, progress_bar
 from landers.errors import InputError, raise_first_bad
 from landers.spec import LanderSpec, LandingTolerances
 from landers.torch_twin import torch_dynamics
@@ -171,10 +172,13 @@ class ClosedLoopBounds:
     """Sound bounds of V and V_dot over boxes of the coordinates z, x = T z."""
 
     def __init__(self, graph: CandidateGraph, policy: PolicyNetwork, spec: LanderSpec, T: torch.Tensor,
-                 intervals_only: bool = False, order: int = 2):
+                 intervals_only: bool = False, order: int = 2, sample_device=None):
         """``order``: 2 for second-order enclosures (TaylorForm), 1 for affine forms;
         ``intervals_only``: plain interval arithmetic (the same operations with no box
-        coordinates), the baseline benchmarks/verification.py compares against."""
+        coordinates), the baseline benchmarks/verification.py compares against;
+        ``sample_device``: where the sampled values (:meth:`true_value`,
+        :meth:`true_values`: refutation and the cross-check) are computed ("cpu", the
+        default, or "cuda"); the bounds are always computed on the CPU."""
         self.graph, self.spec, self.intervals_only, self.order = graph, spec, intervals_only, order
         self.T = T.to(DTYPE)
         self.layers = [(torch.as_tensor(W, dtype=DTYPE), torch.as_tensor(b, dtype=DTYPE))
@@ -184,11 +188,23 @@ class ClosedLoopBounds:
         self.policy64 = in_dtype(policy, DTYPE)
         self.boxes_bounded = 0
         self._processes, self._scheduler, self._pool, self._threads = 1, None, None, None
+        self.sample_device = compute_device(sample_device)
+        self._sample_modules = None  # (V, policy) on sample_device, made at first use
 
     def __getstate__(self):
         state = self.__dict__.copy()  # what a worker gets: the graph, not the pool
-        state.update({"_processes": 1, "_scheduler": None, "_pool": None, "_threads": None})
+        state.update({"_processes": 1, "_scheduler": None, "_pool": None, "_threads": None,
+                      "sample_device": torch.device("cpu"), "_sample_modules": None})
         return state
+
+    def _sampling(self):
+        """(V, policy64, device) for the sampled values."""
+        if self.sample_device.type == "cpu":
+            return self.graph.module, self.policy64, self.sample_device
+        if self._sample_modules is None:
+            self._sample_modules = (copy.deepcopy(self.graph.module).to(self.sample_device),
+                                    copy.deepcopy(self.policy64).to(self.sample_device))
+        return (*self._sample_modules, self.sample_device)
 
     def start_pool(self, processes: int, scheduler: Optional[str] = None) -> None:
         """Bound the chunks of each call on ``processes`` local processes, this one
@@ -271,17 +287,20 @@ class ClosedLoopBounds:
         return out
 
     def true_value(self, x: np.ndarray) -> np.ndarray:
-        """V at states x [B, n_x] (float64, the torch path)."""
+        """V at states x [B, n_x] (float64, the torch path, on ``sample_device``)."""
+        V, _, dev = self._sampling()
         with torch.no_grad():
-            return self.graph.module(torch.as_tensor(x, dtype=DTYPE)).numpy()
+            return V(torch.as_tensor(x, dtype=DTYPE, device=dev)).cpu().numpy()
 
     def true_values(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """V and V_dot at states x [B, n_x], by the torch path (float64), for refutation."""
+        """V and V_dot at states x [B, n_x], by the torch path (float64, on
+        ``sample_device``), for refutation."""
+        V, policy64, dev = self._sampling()
         with torch.no_grad():
-            xt = torch.as_tensor(x, dtype=DTYPE)
-            f = torch_dynamics(self.spec, xt, self.policy64.clipped(xt))
-            v, vd = self.graph.module.value_and_derivative(xt, f)
-        return v.numpy(), vd.numpy()
+            xt = torch.as_tensor(x, dtype=DTYPE, device=dev)
+            f = torch_dynamics(self.spec, xt, policy64.clipped(xt))
+            v, vd = V.value_and_derivative(xt, f)
+        return v.cpu().numpy(), vd.cpu().numpy()
 
 
 # ----------------------------------------------------------------------------- searches
@@ -561,7 +580,8 @@ def _key(problem: CandidateProblem, settings: VerificationSettings) -> str:
 
 def verify_candidate(problem: CandidateProblem, settings: VerificationSettings, budget_seconds: float,
                      checkpoint: Optional[Path] = None, progress: bool = True,
-                     log: Callable[[str], None] = lambda m: None, scheduler: Optional[str] = None) -> dict:
+                     log: Callable[[str], None] = lambda m: None, scheduler: Optional[str] = None,
+                     device=None) -> dict:
     """Proves (a)-(c) for the largest level c it reaches within ``budget_seconds``.
 
     The search runs in rounds of growing ambition: round k aims at the level
@@ -580,12 +600,13 @@ def verify_candidate(problem: CandidateProblem, settings: VerificationSettings, 
     Returns the ``verification.<candidate>`` record of report.json (see the module
     docstring and the README for each field). Boxes are bounded on ``settings.processes``
     local processes, or with ``scheduler`` (a Dask scheduler's address) on this process
-    and the cluster's worker threads."""
+    and the cluster's worker threads; ``device`` is where its sampled values are computed
+    (ClosedLoopBounds' ``sample_device``)."""
     spec, pol = problem.spec, problem.policy
     start = time.perf_counter()
     graph = CandidateGraph(problem.candidate)
     T, gamma = _branching_map(graph, pol, spec)
-    bounds = ClosedLoopBounds(graph, pol, spec, T)
+    bounds = ClosedLoopBounds(graph, pol, spec, T, sample_device=device)
     bounds.start_pool(settings.processes or torch.get_num_threads(), scheduler)
     try:
         D_lo, D_hi = problem.domain_lower.astype(float), problem.domain_upper.astype(float)
@@ -958,7 +979,7 @@ def verify_lander(policy: PolicyNetwork, nnlf: NeuralLyapunov, settings: Verific
                   tolerances: LandingTolerances, domain_lower: np.ndarray, domain_upper: np.ndarray,
                   sdp_P: Optional[np.ndarray] = None, checkpoint_dir: Optional[Path] = None,
                   progress: bool = True, log: Callable[[str], None] = print,
-                  scheduler: Optional[str] = None) -> dict:
+                  scheduler: Optional[str] = None, device=None) -> dict:
     """{candidate: record} for the candidates in ``settings.candidates``.
 
     The candidates share ``settings.budget_minutes``: each, in the order quadratic_half,
@@ -973,6 +994,9 @@ def verify_lander(policy: PolicyNetwork, nnlf: NeuralLyapunov, settings: Verific
         sdp_P: the SOS stage's best quadratic on expert pairs (None: not available).
         checkpoint_dir: where each candidate's queue is checkpointed (None: nowhere).
         scheduler: a Dask scheduler's address to bound boxes on (None: local processes).
+        device: where the sampled values run ("cpu", the default, or "cuda"): the
+            search's refutation samples and the cross-check of each proved set; the
+            bounds are computed on the CPU.
     """
     settings.validate()
     spec = policy.spec
@@ -1001,10 +1025,11 @@ def verify_lander(policy: PolicyNetwork, nnlf: NeuralLyapunov, settings: Verific
                                    np.asarray(domain_upper, float), tolerances)
         ck = Path(checkpoint_dir) / f"verify_{name}.ckpt" if checkpoint_dir is not None else None
         size_share = 0.1
-        rec = verify_candidate(problem, settings, per * (1 - size_share), ck, progress, log, scheduler)
+        rec = verify_candidate(problem, settings, per * (1 - size_share), ck, progress, log, scheduler, device)
         if rec["sound"]:
             graph = CandidateGraph(candidate)
-            bounds = ClosedLoopBounds(graph, policy, spec, _branching_map(graph, policy, spec)[0])
+            bounds = ClosedLoopBounds(graph, policy, spec, _branching_map(graph, policy, spec)[0],
+                                      sample_device=device)
             proved_in = _scaled(problem, rec["scale"])  # the box the set was proved in
             rec.update(describe_verified_set(bounds, proved_in, rec["level"], settings, per * size_share))
             rec["sampled_check"] = sampled_check(bounds, proved_in, rec["level"], rec["inner_level"],

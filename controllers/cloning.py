@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from controllers.policy import PolicyNetwork, in_dtype
-from controllers.training_loop import BestWeights, Deadline, progress_bar
+from controllers.training_loop import BestWeights, Deadline, compute_device, on_device, progress_bar
 from landers.errors import InputError, raise_first_bad
 
 
@@ -74,7 +74,8 @@ def normalisation(X: np.ndarray, U: np.ndarray):
 
 
 def train_policy(lander: str, X: np.ndarray, U: np.ndarray, Xv: np.ndarray, Uv: np.ndarray,
-                 settings: Optional[ImitationSettings] = None, progress: bool = True) -> ImitationResult:
+                 settings: Optional[ImitationSettings] = None, progress: bool = True,
+                 device=None) -> ImitationResult:
     """Behavioral cloning on (X, U) with early stopping on (Xv, Uv).
 
     Args:
@@ -83,6 +84,9 @@ def train_policy(lander: str, X: np.ndarray, U: np.ndarray, Xv: np.ndarray, Uv: 
         Xv, Uv: validation pairs; when empty, the training pairs stand in for them.
         settings: ImitationSettings (defaults: the authors').
         progress: draw a progress bar.
+        device: where the epochs run ("cpu", the default, or "cuda"); the returned
+            policy is on the CPU either way, and the batches are drawn on the CPU, so
+            both devices see the same batches.
     """
     s = settings or ImitationSettings()
     s.validate()
@@ -91,39 +95,43 @@ def train_policy(lander: str, X: np.ndarray, U: np.ndarray, Xv: np.ndarray, Uv: 
     torch.manual_seed(s.seed)
     gen = torch.Generator().manual_seed(s.seed)
     policy = PolicyNetwork(lander, s.hidden, *normalisation(X, U), pin_equilibrium=s.pin_equilibrium)
-    Xt, Ut = torch.as_tensor(X, dtype=torch.float32), torch.as_tensor(U, dtype=torch.float32)
+    dev = compute_device(device)
+    Xt = torch.as_tensor(X, dtype=torch.float32, device=dev)
+    Ut = torch.as_tensor(U, dtype=torch.float32, device=dev)
     if len(Xv) == 0:  # tiny datasets: validate on the training pairs
         Xv, Uv = X, U
-    Xvt, Uvt = torch.as_tensor(Xv, dtype=torch.float32), torch.as_tensor(Uv, dtype=torch.float32)
-    opt = torch.optim.Adam(policy.parameters(), lr=s.learning_rate)
-    best = BestWeights(policy)
-    stale = 0
-    train_hist, val_hist = [], []
-    deadline = Deadline(s.max_minutes)
-    with progress_bar(s.max_epochs, "behavioral cloning", progress, unit="epoch") as bar:
-        for epoch in range(s.max_epochs):
-            perm = torch.randperm(len(Xt), generator=gen)
-            total = 0.0
-            for i in range(0, len(Xt), s.batch_size):
-                idx = perm[i:i + s.batch_size]
-                loss = policy.imitation_loss(Xt[idx], Ut[idx])
-                opt.zero_grad()
-                loss.backward()
-                opt.step()
-                total += float(loss.detach()) * len(idx)
-            train_hist.append(total / len(Xt))
-            with torch.no_grad():
-                val = float(torch.mean((policy(Xvt) - Uvt) ** 2))
-            val_hist.append(val)
-            stale = 0 if best.offer(val, epoch) else stale + 1
-            bar.update(1)
-            bar.set_postfix(val_mse=f"{val:.4f}", refresh=False)
-            if stale >= s.patience or deadline.passed():
-                break
+    Xvt = torch.as_tensor(Xv, dtype=torch.float32, device=dev)
+    Uvt = torch.as_tensor(Uv, dtype=torch.float32, device=dev)
+    with on_device(dev, policy):
+        opt = torch.optim.Adam(policy.parameters(), lr=s.learning_rate)
+        best = BestWeights(policy)
+        stale = 0
+        train_hist, val_hist = [], []
+        deadline = Deadline(s.max_minutes)
+        with progress_bar(s.max_epochs, "behavioral cloning", progress, unit="epoch") as bar:
+            for epoch in range(s.max_epochs):
+                perm = torch.randperm(len(Xt), generator=gen).to(dev)
+                total = 0.0
+                for i in range(0, len(Xt), s.batch_size):
+                    idx = perm[i:i + s.batch_size]
+                    loss = policy.imitation_loss(Xt[idx], Ut[idx])
+                    opt.zero_grad()
+                    loss.backward()
+                    opt.step()
+                    total += float(loss.detach()) * len(idx)
+                train_hist.append(total / len(Xt))
+                with torch.no_grad():
+                    val = float(torch.mean((policy(Xvt) - Uvt) ** 2))
+                val_hist.append(val)
+                stale = 0 if best.offer(val, epoch) else stale + 1
+                bar.update(1)
+                bar.set_postfix(val_mse=f"{val:.4f}", refresh=False)
+                if stale >= s.patience or deadline.passed():
+                    break
+        best.restore()
     if not np.isfinite(best.score):
         raise FloatingPointError(f"behavioral cloning diverged: validation MSE {val_hist[-1]} after "
                                  f"{len(val_hist)} epochs; lower imitation.learning_rate")
-    best.restore()
     return ImitationResult(policy, train_hist, val_hist, best.step, deadline.elapsed())
 
 

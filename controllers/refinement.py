@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from controllers.policy import PolicyNetwork
-from controllers.training_loop import BestWeights, Deadline, progress_bar, torch_threads
+from controllers.training_loop import BestWeights, Deadline, compute_device, on_device, progress_bar, torch_threads
 from landers.errors import InputError, raise_first_bad
 from landers.spec import LanderSpec
 from landers.torch_twin import torch_dynamics
@@ -139,19 +139,23 @@ class ExpertStarts:
     def __len__(self) -> int:
         return len(self.x)
 
-    def draw(self, count: int, generator: torch.Generator):
+    def draw(self, count: int, generator: torch.Generator, device=None):
+        """``count`` starts drawn with ``generator`` (a CPU generator, so that every device
+        sees the same draws): (x [count, n_x], time to go [count], fuel to go [count]), on
+        ``device`` (default: the CPU)."""
         i = torch.randint(len(self.x), (count,), generator=generator)
-        return self.x[i], self.time_to_go[i], self.fuel_to_go[i]
+        out = self.x[i], self.time_to_go[i], self.fuel_to_go[i]
+        return out if device is None else tuple(t.to(device) for t in out)
 
 
 def rollout(policy: PolicyNetwork, spec: LanderSpec, x0: torch.Tensor, horizon: torch.Tensor, dt: float):
     """RK4 rollouts of the saturated policy, each to its own horizon [s] (rounded to a
     multiple of dt). Returns (x(horizon) [B, n_x], fuel integral of |u| [B] in N s)."""
-    lo = torch.as_tensor(spec.control_lower, dtype=x0.dtype)
-    hi = torch.as_tensor(spec.control_upper, dtype=x0.dtype)
+    lo = torch.as_tensor(spec.control_lower, dtype=x0.dtype, device=x0.device)
+    hi = torch.as_tensor(spec.control_upper, dtype=x0.dtype, device=x0.device)
     n = torch.round(horizon / dt).long().clamp_min(1)
     x, x_end = x0, x0
-    fuel = torch.zeros(len(x0), dtype=x0.dtype)
+    fuel = torch.zeros(len(x0), dtype=x0.dtype, device=x0.device)
 
     pi = policy.repeated(x0)
 
@@ -175,10 +179,12 @@ def rollout(policy: PolicyNetwork, spec: LanderSpec, x0: torch.Tensor, horizon: 
 class RolloutObjective:
     """The closed-loop loss on draws from ``starts`` (see the module docstring)."""
 
-    def __init__(self, spec: LanderSpec, starts: ExpertStarts, settings: RefinementSettings):
+    def __init__(self, spec: LanderSpec, starts: ExpertStarts, settings: RefinementSettings, device=None):
         settings.validate()
         self.spec, self.starts, self.s = spec, starts, settings
-        self.scale = torch.as_tensor(state_scale(spec, settings), dtype=torch.float32)
+        self.device = compute_device(device)
+        """Where the rollouts run (the policy must be there too)."""
+        self.scale = torch.as_tensor(state_scale(spec, settings), dtype=torch.float32, device=self.device)
 
     def loss(self, policy: PolicyNetwork, x0, time_to_go, fuel_to_go):
         """(loss, terminal term, relative fuel excess), all scalars."""
@@ -188,7 +194,7 @@ class RolloutObjective:
         return terminal + self.s.fuel_weight * excess, terminal, excess
 
     def sampled_loss(self, policy: PolicyNetwork, count: int, generator: torch.Generator):
-        return self.loss(policy, *self.starts.draw(count, generator))
+        return self.loss(policy, *self.starts.draw(count, generator, self.device))
 
 
 @dataclasses.dataclass
@@ -202,8 +208,10 @@ class RefinementResult:
 
 
 def refine_policy(policy: PolicyNetwork, train: ExpertStarts, validation: Optional[ExpertStarts],
-                  X: np.ndarray, U: np.ndarray, s: RefinementSettings, progress: bool = True) -> RefinementResult:
-    """Adam on normalised imitation MSE + rollout loss, from the clone's weights.
+                  X: np.ndarray, U: np.ndarray, s: RefinementSettings, progress: bool = True,
+                  device=None) -> RefinementResult:
+    """Adam on normalised imitation MSE + rollout loss, from the clone's weights, on
+    ``device`` ("cpu", the default, or "cuda"; the policy comes back on the CPU).
 
     ``validation`` (None: the training starts) gives a fixed draw of starts whose rollout
     loss picks the weights that are kept; step 0 (the clone itself) is a candidate, so
@@ -212,11 +220,12 @@ def refine_policy(policy: PolicyNetwork, train: ExpertStarts, validation: Option
     spec = policy.spec
     torch.manual_seed(s.seed)
     gen = torch.Generator().manual_seed(s.seed)
-    objective = RolloutObjective(spec, train, s)
+    dev = compute_device(device)
+    objective = RolloutObjective(spec, train, s, dev)
     val = validation if validation is not None else train
-    x_val = val.draw(s.validation_rollouts, torch.Generator().manual_seed(s.seed + 7))
-    Xt, Ut = torch.as_tensor(X, dtype=torch.float32), torch.as_tensor(U, dtype=torch.float32)
-    opt = torch.optim.Adam(policy.parameters(), lr=s.learning_rate)
+    x_val = val.draw(s.validation_rollouts, torch.Generator().manual_seed(s.seed + 7), dev)
+    Xt = torch.as_tensor(X, dtype=torch.float32, device=dev)
+    Ut = torch.as_tensor(U, dtype=torch.float32, device=dev)
 
     def evaluate(step):
         with torch.no_grad():
@@ -225,7 +234,8 @@ def refine_policy(policy: PolicyNetwork, train: ExpertStarts, validation: Option
         return {"step": step, "loss": float(loss), "terminal": float(term), "fuel_excess": float(excess),
                 "mse_normalised": float(mse)}
 
-    with torch_threads(s.rollout_threads):
+    with torch_threads(s.rollout_threads), on_device(dev, policy):
+        opt = torch.optim.Adam(policy.parameters(), lr=s.learning_rate)
         return _refine(policy, objective, x_val, Xt, Ut, opt, evaluate, gen, s, progress)
 
 
@@ -235,7 +245,7 @@ def _refine(policy, objective, x_val, Xt, Ut, opt, evaluate, gen, s: RefinementS
     deadline = Deadline(s.max_minutes)
     with progress_bar(s.steps, "refinement (closed-loop rollouts)", progress, unit="step") as bar:
         for step in range(1, s.steps + 1):
-            j = torch.randint(len(Xt), (min(s.imitation_batch_size, len(Xt)),), generator=gen)
+            j = torch.randint(len(Xt), (min(s.imitation_batch_size, len(Xt)),), generator=gen).to(Xt.device)
             mse = policy.imitation_loss(Xt[j], Ut[j])
             roll, _, _ = objective.sampled_loss(policy, s.batch_size, gen)
             loss = mse + roll

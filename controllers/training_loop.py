@@ -34,6 +34,70 @@ def torch_threads(count: int):
         torch.set_num_threads(old)
 
 
+DEVICES = ("cpu", "cuda")
+"""The values of ``--device`` and of the ``device`` setting."""
+
+
+def compute_device(name=None) -> torch.device:
+    """The torch device for a ``device`` setting: None or "cpu" (the default), or "cuda"
+    (torch's current CUDA device). Raises InputError naming the fix when CUDA is asked for
+    and torch sees none, or for another name."""
+    from landers.errors import InputError
+
+    if name is None:
+        return torch.device("cpu")
+    if isinstance(name, torch.device):
+        name = name.type
+    if name not in DEVICES:
+        raise InputError(f"setting device must be one of {', '.join(DEVICES)}, got {name!r}")
+    if name == "cuda":
+        if not torch.cuda.is_available():
+            raise InputError("--device cuda: no CUDA device is visible to torch; use --device cpu")
+        # float32 products in full float32, not TF32: the numbers a GPU run gives
+        # should differ from a CPU run's by rounding only.
+        torch.backends.cuda.matmul.allow_tf32 = False
+        torch.backends.cudnn.allow_tf32 = False
+    return torch.device(name)
+
+
+def module_device(module) -> torch.device:
+    """The device of ``module``'s first parameter or buffer (the CPU for an empty one)."""
+    for t in module.parameters():
+        return t.device
+    for t in module.buffers():
+        return t.device
+    return torch.device("cpu")
+
+
+def to_cpu(obj):
+    """``obj`` (a tensor, or dicts, lists and tuples of them, e.g. a state dict or an
+    optimizer's) with every tensor copied to the CPU, for files that must load anywhere."""
+    if torch.is_tensor(obj):
+        return obj.detach().cpu()
+    if isinstance(obj, dict):
+        return {k: to_cpu(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(to_cpu(v) for v in obj)
+    return obj
+
+
+@contextlib.contextmanager
+def on_device(device: torch.device, *modules):
+    """``modules`` moved to ``device`` inside the block and back to the CPU after it (in
+    place, as nn.Module.to does), so that what a stage saves and returns lives on the CPU.
+    A no-op on the CPU."""
+    if device.type == "cpu":
+        yield
+        return
+    for m in modules:
+        m.to(device)
+    try:
+        yield
+    finally:
+        for m in modules:
+            m.to("cpu")
+
+
 _LABEL = {"prefix": "", "position": None}
 
 

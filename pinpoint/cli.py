@@ -8,6 +8,7 @@ and the exit status is 1.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -114,6 +115,17 @@ def _settings_for(run_dir: Path):
     return settings_from_record(meta) if meta else load_settings("quick")
 
 
+def _with_device(s, device: "str | None"):
+    """The settings with ``--device`` applied (None: as they are), checked at once, so
+    that a missing GPU stops the command before any stage runs."""
+    from controllers.training_loop import compute_device
+
+    if device is not None:
+        s = dataclasses.replace(s, device=device)
+    compute_device(s.device)
+    return s
+
+
 def _landers_of(run, lander_arg=None) -> list[str]:
     from landers.spec import canonical_lander_name
 
@@ -141,7 +153,7 @@ def cmd_train(args) -> int:
     data = Path(args.data)
     ds = TrajectoryDataset(data)
     run = Run(Path(args.out))
-    s = load_settings(args.preset, args.config)
+    s = _with_device(load_settings(args.preset, args.config), args.device)
     _positive("--workers", args.workers)
     lander = ds.spec.name
     s = s.for_lander(lander)
@@ -165,7 +177,7 @@ def _per_lander(args, stage) -> int:
 
     run = Run(Path(args.run))
     landers = _landers_of(run, getattr(args, "lander", None))
-    s = _settings_for(run.root)
+    s = _with_device(_settings_for(run.root), getattr(args, "device", None))
     with _locked(run.root, args):
         for lander in landers:
             stage(run, lander, s.for_lander(lander))
@@ -230,13 +242,7 @@ def cmd_run(args) -> int:
 
     landers = list(LANDER_NAMES) if args.lander == "both" else [canonical_lander_name(args.lander)]
     _positive("--workers", args.workers)
-    if args.device == "cuda":
-        import torch
-
-        if not torch.cuda.is_available():
-            raise InputError("--device cuda: no CUDA device is visible to torch; use --device cpu")
-        _log("note: training runs on the CPU in this version; --device cuda is accepted but not yet used")
-    s = load_settings(args.preset, args.config)
+    s = _with_device(load_settings(args.preset, args.config), args.device)
     run = Run(Path(args.out))
     with _locked(run.root, args):
         stages.record_run_metadata(run, s, landers, sys.argv)
@@ -328,6 +334,11 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
 
 
+def _device_option(parser, default: str = "the settings'") -> None:
+    parser.add_argument("--device", choices=["cpu", "cuda"],
+                        help=f"where the torch stages run (default: {default} device setting, cpu unless set)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="pinpoint", description="Certified neural feedback control for pinpoint landers.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -367,6 +378,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--terminal-data", help="terminal-phase dataset folder (default: solve data.terminal_trajectories "
                                            "into RUN/<lander>/data_terminal; 0 of them: none)")
     t.add_argument("--workers", type=int, default=1, help="processes for the terminal-phase campaign")
+    _device_option(t)
     t.set_defaults(func=cmd_train)
 
     for name, func, helptext in (("certify", cmd_certify, "sampled certificates and V_dot phase plots"),
@@ -374,6 +386,7 @@ def build_parser() -> argparse.ArgumentParser:
         c = sub.add_parser(name, help=helptext)
         c.add_argument("run")
         c.add_argument("--lander")
+        _device_option(c, "the run's")
         c.set_defaults(func=func)
 
     m = sub.add_parser("simulate", help="closed-loop Monte Carlo landings in Drake's Simulator")
@@ -382,6 +395,7 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--workers", type=int, default=2)
     m.add_argument("--scheduler", help="a Dask scheduler's address (tcp://HOST:PORT) to run on instead of local processes")
     m.add_argument("--lander")
+    _device_option(m, "the run's")
     m.set_defaults(func=cmd_simulate)
 
     v = sub.add_parser("verify", help="sound certificates of the true closed loop (branch and bound, resumable)")
@@ -391,6 +405,7 @@ def build_parser() -> argparse.ArgumentParser:
                                                          "(default: verification.budget_minutes)")
     v.add_argument("--scheduler", help="a Dask scheduler's address (tcp://HOST:PORT) whose workers bound boxes "
                                        "beside this process (default: verification.processes local processes)")
+    _device_option(v, "the run's")
     v.set_defaults(func=cmd_verify)
 
     r = sub.add_parser("run", help="the whole study: data, training, certificates, Monte Carlo, SOS, "
@@ -404,7 +419,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--one-lander-at-a-time", action="store_true",
                    help="with --lander both: run the landers one after the other (default: side by side "
                         "after the expert campaigns)")
-    r.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    _device_option(r)
     r.add_argument("--config")
     r.set_defaults(func=cmd_run)
 
@@ -417,6 +432,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
+        if getattr(args, "device", None) is not None:  # a missing GPU stops the command before it reads anything
+            from controllers.training_loop import compute_device
+
+            compute_device(args.device)
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         print("pinpoint: interrupted; rerun the same command to resume", file=sys.stderr)

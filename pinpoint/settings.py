@@ -21,6 +21,7 @@ from certification.verification import VerificationSettings
 from controllers.cloning import ImitationSettings
 from controllers.expert import ExpertSettings
 from controllers.refinement import RefinementSettings
+from controllers.training_loop import DEVICES
 from landers.errors import InputError, raise_first_bad
 from landers.spec import canonical_lander_name
 
@@ -75,6 +76,9 @@ class StudySettings:
     """Everything a study needs; recorded in RUN/settings.json."""
 
     preset: str = "quick"
+    device: str = "cpu"
+    """Where the torch stages run: "cpu" or "cuda" (``--device``). Not part of any stage's
+    key: a run may resume on the other device, and its numbers then differ by rounding."""
     data: DataSettings = dataclasses.field(default_factory=DataSettings)
     imitation: ImitationSettings = dataclasses.field(default_factory=ImitationSettings)
     refinement: RefinementSettings = dataclasses.field(default_factory=RefinementSettings)
@@ -106,6 +110,8 @@ class StudySettings:
         """Raises InputError naming the first bad setting (section.field)."""
         if self.preset not in PRESETS:
             raise InputError(f"setting preset must be one of {', '.join(PRESETS)}, got {self.preset!r}")
+        if self.device not in DEVICES:
+            raise InputError(f"setting device must be one of {', '.join(DEVICES)}, got {self.device!r}")
         for f in dataclasses.fields(self):
             section = getattr(self, f.name)
             if dataclasses.is_dataclass(section):

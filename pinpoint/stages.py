@@ -170,11 +170,11 @@ def stage_imitation(run: Run, lander: str, s: StudySettings, pairs: TrainingPair
     d = run.lander_dir(lander)
 
     def fn():
-        res = train_policy(pairs.spec.name, pairs.X, pairs.U, pairs.Xv, pairs.Uv, s.imitation)
+        res = train_policy(pairs.spec.name, pairs.X, pairs.U, pairs.Xv, pairs.Uv, s.imitation, device=s.device)
         res.policy.save(d / "policy_pretrained.pt", {"best_epoch": res.best_epoch})
         write_json_atomic(d / "bc_log.json", {"train_loss": res.train_loss, "validation_loss": res.validation_loss,
                                               "best_epoch": res.best_epoch, "seconds": res.seconds})
-        return {"best_epoch": res.best_epoch}
+        return {"best_epoch": res.best_epoch, "device": s.device}
 
     key = {"data": pairs.data_key, "imitation": dataclasses.asdict(s.imitation)}
     if pairs.terminal_key is not None:  # absent when unused, so earlier runs stay cached
@@ -189,10 +189,10 @@ def stage_refinement(run: Run, lander: str, s: StudySettings, pairs: TrainingPai
 
     def fn():
         res = refine_policy(PolicyNetwork.load(d / "policy_pretrained.pt"), pairs.starts("train"),
-                            pairs.starts("validation"), pairs.X, pairs.U, s.refinement)
+                            pairs.starts("validation"), pairs.X, pairs.U, s.refinement, device=s.device)
         res.policy.save(d / "policy_refined.pt", {"best_step": res.best_step})
         write_json_atomic(d / "refine_log.json", {"log": res.log, "best_step": res.best_step, "seconds": res.seconds})
-        return {"best_step": res.best_step}
+        return {"best_step": res.best_step, "device": s.device}
 
     key = {"bc": upstream["key"], "refinement": dataclasses.asdict(s.refinement)}
     return run.stage(lander, "train.refinement", key, ["policy_refined.pt"], fn, log)
@@ -205,12 +205,12 @@ def stage_nnlf(run: Run, lander: str, s: StudySettings, pairs: TrainingPairs, po
 
     def fn():
         V = make_nnlf(pairs.spec, s.nnlf)
-        log1 = pretrain_on_expert(V, pairs.spec, pairs.X, pairs.U, s.nnlf)
+        log1 = pretrain_on_expert(V, pairs.spec, pairs.X, pairs.U, s.nnlf, device=s.device)
         V.save(d / "nnlf_step1.pt")
-        log2 = pretrain_on_policy(V, PolicyNetwork.load(d / policy_file), pairs.spec, s.nnlf)
+        log2 = pretrain_on_policy(V, PolicyNetwork.load(d / policy_file), pairs.spec, s.nnlf, device=s.device)
         V.save(d / "nnlf_step2.pt")
         write_json_atomic(d / "nnlf_log.json", {"step1": log1, "step2": log2})
-        return {}
+        return {"device": s.device}
 
     key = {"bc": upstream["key"], "nnlf": dataclasses.asdict(s.nnlf)}
     return run.stage(lander, "train.nnlf", key, ["nnlf_step1.pt", "nnlf_step2.pt"], fn, log)
@@ -230,14 +230,15 @@ def stage_constrained(run: Run, lander: str, s: StudySettings, pairs: TrainingPa
     def fn():
         policy = PolicyNetwork.load(d / policy_file)
         V = NeuralLyapunov.load(d / "nnlf_step2.pt")
-        objective = (RolloutObjective(pairs.spec, pairs.starts("train"), s.refinement)
+        objective = (RolloutObjective(pairs.spec, pairs.starts("train"), s.refinement, s.device)
                      if s.constrained.rollout_weight > 0 else None)
         out = constrained_training(V, policy, pairs.spec, pairs.X, pairs.U, pairs.Xv, pairs.Uv, s.constrained,
-                                   checkpoint=checkpoint, rollout=objective)
+                                   checkpoint=checkpoint, rollout=objective, device=s.device)
         policy.save(d / "policy.pt", {"converged": out["converged"]})
         V.save(d / "nnlf_constrained.pt")
         write_json_atomic(d / "constrained_log.json", out)
-        return {"converged": out["converged"], "episodes": len(out["episodes"]), "checkpoint": out["checkpoint"]}
+        return {"converged": out["converged"], "episodes": len(out["episodes"]), "checkpoint": out["checkpoint"],
+                "device": s.device}
 
     rec = run.stage(lander, "train.constrained", key, ["policy.pt", "nnlf_constrained.pt"], fn, log)
     for old in d.glob("constrained_checkpoint_*.pt"):
@@ -255,10 +256,10 @@ def stage_local_decay(run: Run, lander: str, s: StudySettings, upstream: dict, l
         out = {"log": [], "best_step": 0}
         if s.local_decay.steps > 0:
             policy = PolicyNetwork.load(d / "policy.pt")
-            out = train_local_decay(V, policy, policy.spec, s.local_decay)
+            out = train_local_decay(V, policy, policy.spec, s.local_decay, device=s.device)
         V.save(d / "nnlf.pt")
         write_json_atomic(d / "local_decay_log.json", out)
-        return {"best_step": out["best_step"]}
+        return {"best_step": out["best_step"], "device": s.device}
 
     key = {"constrained": upstream["key"], "local_decay": dataclasses.asdict(s.local_decay)}
     return run.stage(lander, "train.local_decay", key, ["nnlf.pt"], fn, log)
@@ -323,13 +324,14 @@ def stage_certify(run: Run, lander: str, s: StudySettings, data: Path, log: Log 
                     "and are left out" if status["failed"] else "")
         certs = {}
         q = QuadraticLyapunov(num_states=spec.num_states)
-        vq = batched_vdot(q, spec, Xt, Ut)
+        dev = s.device
+        vq = batched_vdot(q, spec, Xt, Ut, device=dev)
         certs["quadratic_expert_test"] = sampled_certificate(
             vq, "expert test states and controls (all nodes of the test trajectories), V = x^T x / 2" + excluded,
             cs.p_satisfy, trajectory_ids=test_ids)
         figures.phase_plot(figs / "vdot_quadratic_expert_test.png", spec, Xt, vq, "V = ½xᵀx on expert test pairs")
         V1 = NeuralLyapunov.load(d / "nnlf_step1.pt")
-        v1 = batched_vdot(V1, spec, Xt, Ut)
+        v1 = batched_vdot(V1, spec, Xt, Ut, device=dev)
         certs["nnlf_expert_test"] = sampled_certificate(
             v1, "expert test states and controls, NNLF after step 1" + excluded, cs.p_satisfy, trajectory_ids=test_ids)
         figures.phase_plot(figs / "vdot_nnlf_expert_test.png", spec, Xt, v1, "NNLF (step 1) on expert test pairs")
@@ -338,15 +340,15 @@ def stage_certify(run: Run, lander: str, s: StudySettings, data: Path, log: Log 
         V = NeuralLyapunov.load(d / "nnlf.pt")
         policy = PolicyNetwork.load(d / "policy.pt")
         xmc = spec.sample_xmc(np.random.default_rng([cs.seed, 1]), cs.xmc_test_samples)
-        vm = batched_vdot(V, spec, xmc, policy=policy)
+        vm = batched_vdot(V, spec, xmc, policy=policy, device=dev)
         lo, hi = xmc_support_box(spec)
-        adv = adversarial_search(V, policy, spec, xmc, lo, hi, steps=cs.adversarial_steps)
+        adv = adversarial_search(V, policy, spec, xmc, lo, hi, steps=cs.adversarial_steps, device=dev)
         certs["nnlf_mc_test"] = sampled_certificate(
             vm, spec.xmc_description() + ", independent test sample, u = clip(pi(x))", cs.p_satisfy,
             adversarial_worst=adv["worst_vdot"])
         certs["nnlf_mc_test"]["adversarial"] = adv
         figures.phase_plot(figs / "vdot_nnlf_mc_test.png", spec, xmc, vm, "NNLF, X_MC test under π_θ")
-        vqm = batched_vdot(q, spec, xmc, policy=policy)
+        vqm = batched_vdot(q, spec, xmc, policy=policy, device=dev)
         certs["quadratic_mc_test"] = sampled_certificate(
             vqm, spec.xmc_description() + ", V = x^T x / 2, u = clip(pi(x))", cs.p_satisfy)
         write_json_atomic(d / "certificates.json", certs)
@@ -394,7 +396,7 @@ def stage_simulate(run: Run, lander: str, s: StudySettings, workers: int, log: L
     def fn():
         with open_executor(workers, scheduler) as executor:
             res = run_monte_carlo(d / "policy.pt", d / "nnlf.pt", mc, expert_settings=s.data.expert, cache_dir=d,
-                                  executor=executor)
+                                  executor=executor, device=s.device)
         write_json_atomic(d / "monte_carlo.json", {"summary": res.summary, "certificate": res.certificate,
                                                    "rows": res.rows})
         spec = PolicyNetwork.load(d / "policy.pt").spec
@@ -426,20 +428,22 @@ def stage_sos(run: Run, lander: str, s: StudySettings, data: Path, log: Log = pr
     def fn():
         best = best_quadratic_on_pairs(spec, Xt, numeric_derivatives(spec, Xt, Ut), solver="clarabel")
         if best["best_P"] is not None:  # the SDP's share on all test pairs in physical units
-            vq = batched_vdot(QuadraticLyapunov(np.array(best["best_P"]), spec.num_states), spec, Xt, Ut)
+            vq = batched_vdot(QuadraticLyapunov(np.array(best["best_P"]), spec.num_states), spec, Xt, Ut,
+                              device=s.device)
             best["quadratic_expert_best_fraction_all_test_pairs"] = float(np.mean(vq <= 0))
         else:
             best["quadratic_expert_best_fraction_all_test_pairs"] = float("nan")
         policy = PolicyNetwork.load(d / "policy.pt")
         roa = roa_certificate(policy, spec, s.sos.surrogate_degree, s.sos.surrogate_radius,
-                              s.sos.multiplier_degree, s.sos.solver, check_samples=s.sos.check_samples)
+                              s.sos.multiplier_degree, s.sos.solver, check_samples=s.sos.check_samples,
+                              device=s.device)
         V = NeuralLyapunov.load(d / "nnlf.pt")
         rng = np.random.default_rng(77)
         xmc = spec.sample_xmc(rng, 50000)
         box = spec.sample_initial_states(rng, 50000)
-        vd_xmc = batched_vdot(V, spec, xmc, policy=policy)
-        cov = coverage(spec, roa["P"], roa["roa_rho"], vd_xmc, xmc, box, batched_vdot(V, spec, box, policy=policy)) \
-            if "P" in roa else None
+        vd_xmc = batched_vdot(V, spec, xmc, policy=policy, device=s.device)
+        cov = (coverage(spec, roa["P"], roa["roa_rho"], vd_xmc, xmc, box,
+                        batched_vdot(V, spec, box, policy=policy, device=s.device)) if "P" in roa else None)
         write_json_atomic(d / "sos.json", {"best_quadratic": best, "roa": roa, "coverage": cov})
         figures.coverage_figure(d / "figures" / "sos_vs_nnlf_coverage.png", spec, roa, xmc, vd_xmc)
         return {}
@@ -494,7 +498,7 @@ def stage_verify(run: Run, lander: str, s: StudySettings, log: Log = print,
         V = NeuralLyapunov.load(d / "nnlf.pt")
         spec = policy.spec
         out = verify_lander(policy, V, vs, tolerances, spec.domain_lower, spec.domain_upper, sdp_P,
-                            checkpoint_dir=d / "verification", log=log, scheduler=scheduler)
+                            checkpoint_dir=d / "verification", log=log, scheduler=scheduler, device=s.device)
         write_json_atomic(d / "verification.json", out)
         states = read_json(d / "monte_carlo.json", {}).get("rows")
         figures.verified_sets_figure(d / "figures" / "verified_sets.png", spec, out, V, states)
