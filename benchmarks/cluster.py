@@ -2,11 +2,15 @@
 landings on a LocalCluster of 1 and then 2 single-threaded worker processes, beside the
 local process pool, in the same run; and the scheduler's cost per task.
 
-    python benchmarks/cluster.py [--trajectories 40] [--landings 1000] [--run runs/quick]
+    python benchmarks/cluster.py [--trajectories 60] [--landings 1000] [--run runs/quick]
 
-The landings use RUN's trained point-mass policy (RUN/point-mass/policy.pt, nnlf.pt);
-without one, the landing rows are left out. Target (issue 12): campaign speedup >= 1.8x
-on 2 workers.
+Each Dask configuration runs the campaign twice, into two folders: first on fresh
+workers ("cold": every worker first imports pydrake and builds its expert, a cost paid
+once per worker process), then again on the same workers ("warm": what every later
+chunk of a long campaign costs). The landings use RUN's trained point-mass policy
+(RUN/point-mass/policy.pt, nnlf.pt); without one, the landing rows are left out.
+Target (issue 12): campaign speedup >= 1.8x on 2 workers; the warm speedup is the one a
+campaign of the paper's 90,000 trajectories sees.
 """
 
 from __future__ import annotations
@@ -28,7 +32,7 @@ def _noop(x):
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--trajectories", type=int, default=40)
+    p.add_argument("--trajectories", type=int, default=60)
     p.add_argument("--landings", type=int, default=1000)
     p.add_argument("--run", default="runs/quick", help="a run folder with a trained point-mass policy")
     p.add_argument("--tasks", type=int, default=2000, help="no-op tasks for the per-task overhead")
@@ -49,17 +53,23 @@ def main() -> int:
     tmp = Path(tempfile.mkdtemp(prefix="pinpoint-cluster-"))
     rows, reference = [], {}
     try:
-        def measure(label, make_executor, workers):
+        def campaign_seconds(executor, out):
+            t = time.perf_counter()
+            run_campaign(out, campaign, executor=executor, progress=False)
+            seconds = time.perf_counter() - t
+            recs = TrajectoryDataset(out).records()
+            ref = reference.setdefault("campaign", recs)
+            same = sorted(recs) == sorted(ref) and all((recs[i]["states"] == ref[i]["states"]).all() for i in recs)
+            return seconds, same
+
+        def measure(label, make_executor, workers, warm_too):
             executor = make_executor()
             try:
-                out = tmp / f"{label}-{workers}"
-                t = time.perf_counter()
-                run_campaign(out, campaign, executor=executor, progress=False)
-                camp = time.perf_counter() - t
-                recs = TrajectoryDataset(out).records()
-                ref = reference.setdefault("campaign", recs)
-                same = sorted(recs) == sorted(ref) and all(
-                    (recs[i]["states"] == ref[i]["states"]).all() for i in recs)
+                cold, same = campaign_seconds(executor, tmp / f"{label}-{workers}-cold")
+                warm = float("nan")
+                if warm_too:
+                    warm, same_warm = campaign_seconds(executor, tmp / f"{label}-{workers}-warm")
+                    same = same and same_warm
                 land, landed = float("nan"), None
                 if have_policy:
                     t = time.perf_counter()
@@ -68,17 +78,18 @@ def main() -> int:
                     land = time.perf_counter() - t
                     landed = res.summary["landed"]
                     same = same and landed == reference.setdefault("landed", landed)
-                rows.append((label, workers, camp, land, landed, same))
+                rows.append((label, workers, cold, warm, land, landed, same))
             finally:
                 if isinstance(executor, DaskExecutor):
                     executor.close()
 
-        measure("local pool", lambda: LocalProcessExecutor(2), 2)
+        # The local pool starts fresh processes for every campaign: it has no warm run.
+        measure("local pool", lambda: LocalProcessExecutor(2), 2, warm_too=False)
         overhead = None
         for workers in (1, 2):
             with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                               dashboard_address=None) as cluster:
-                measure("dask", lambda: DaskExecutor(cluster.scheduler_address), workers)
+                measure("dask", lambda: DaskExecutor(cluster.scheduler_address), workers, warm_too=True)
                 if workers == 2:
                     with Client(cluster.scheduler_address) as client:
                         client.submit(_noop, 0).result()
@@ -90,15 +101,17 @@ def main() -> int:
         shutil.rmtree(tmp, ignore_errors=True)
     print(f"cluster scaling: {args.trajectories} point-mass expert solves (tol 1e-5), "
           f"{args.landings if have_policy else 0} landings of {run_dir if have_policy else '(no policy)'}")
-    print(f"{'executor':<12} {'workers':>7} {'campaign [s]':>13} {'landings [s]':>13} {'landed':>7}  same data")
-    print("-" * 70)
-    for label, w, camp, land, landed, same in rows:
-        print(f"{label:<12} {w:>7} {camp:>13.1f} {land:>13.1f} {'' if landed is None else landed:>7}  {same}")
+    print(f"{'executor':<12} {'workers':>7} {'campaign, cold [s]':>19} {'campaign, warm [s]':>19} "
+          f"{'landings [s]':>13} {'landed':>7}  same data")
+    print("-" * 96)
+    for label, w, cold, warm, land, landed, same in rows:
+        print(f"{label:<12} {w:>7} {cold:>19.1f} {warm:>19.1f} {land:>13.1f} {'' if landed is None else landed:>7}  {same}")
     d1 = next(r for r in rows if r[0] == "dask" and r[1] == 1)
     d2 = next(r for r in rows if r[0] == "dask" and r[1] == 2)
-    print(f"campaign speedup, 2 workers over 1: {d1[2] / d2[2]:.2f}x (target >= 1.8x)")
+    print(f"campaign speedup, 2 workers over 1: warm {d1[3] / d2[3]:.2f}x (target >= 1.8x), "
+          f"cold {d1[2] / d2[2]:.2f}x (each worker's pydrake import and expert build included)")
     if have_policy:
-        print(f"landings speedup, 2 workers over 1: {d1[3] / d2[3]:.2f}x")
+        print(f"landings speedup, 2 workers over 1: {d1[4] / d2[4]:.2f}x")
     print(f"scheduler cost per task ({args.tasks} no-op tasks, 2 workers): {1e6 * overhead:.0f} us")
     return 0
 

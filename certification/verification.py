@@ -59,7 +59,8 @@ class VerificationSettings:
     """The sound verification stage (YAML section ``verification``)."""
 
     budget_minutes: float = 3.0
-    """Wall-clock budget per lander [min], shared by the candidates (see verify_lander)."""
+    """Wall-clock budget per lander [min], shared by the candidates, the cross-checks of
+    their proved sets included (see verify_lander)."""
     candidates: tuple = CANDIDATES
     """Which candidates to verify: nnlf, quadratic_lyapunov (A^T P + P A = -I at hover),
     quadratic_sdp (the SOS stage's best P on expert pairs), quadratic_half (V = x^T x / 2)."""
@@ -286,21 +287,33 @@ class ClosedLoopBounds:
         self.boxes_bounded += len(zc)
         return out
 
+    SAMPLE_ROWS = 8192
+    """States per torch call of true_value(s): larger batches of the NNLF's 300-wide float64
+    layers cost more per state (memory traffic; up to 2x at 65,536 rows)."""
+
     def true_value(self, x: np.ndarray) -> np.ndarray:
         """V at states x [B, n_x] (float64, the torch path, on ``sample_device``)."""
         V, _, dev = self._sampling()
+        out = []
         with torch.no_grad():
-            return V(torch.as_tensor(x, dtype=DTYPE, device=dev)).cpu().numpy()
+            for i in range(0, len(x), self.SAMPLE_ROWS):
+                out.append(V(torch.as_tensor(x[i:i + self.SAMPLE_ROWS], dtype=DTYPE, device=dev)).cpu().numpy())
+        return np.concatenate(out) if out else np.zeros(0)
 
     def true_values(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """V and V_dot at states x [B, n_x], by the torch path (float64, on
         ``sample_device``), for refutation."""
         V, policy64, dev = self._sampling()
+        vs, vds = [], []
         with torch.no_grad():
-            xt = torch.as_tensor(x, dtype=DTYPE, device=dev)
-            f = torch_dynamics(self.spec, xt, policy64.clipped(xt))
-            v, vd = V.value_and_derivative(xt, f)
-        return v.cpu().numpy(), vd.cpu().numpy()
+            for i in range(0, len(x), self.SAMPLE_ROWS):
+                xt = torch.as_tensor(x[i:i + self.SAMPLE_ROWS], dtype=DTYPE, device=dev)
+                v, vd = V.value_and_derivative(xt, torch_dynamics(self.spec, xt, policy64.clipped(xt)))
+                vs.append(v.cpu().numpy())
+                vds.append(vd.cpu().numpy())
+        if not vs:
+            return np.zeros(0), np.zeros(0)
+        return np.concatenate(vs), np.concatenate(vds)
 
 
 # ----------------------------------------------------------------------------- searches
@@ -1025,15 +1038,20 @@ def verify_lander(policy: PolicyNetwork, nnlf: NeuralLyapunov, settings: Verific
                                    np.asarray(domain_upper, float), tolerances)
         ck = Path(checkpoint_dir) / f"verify_{name}.ckpt" if checkpoint_dir is not None else None
         size_share = 0.1
-        rec = verify_candidate(problem, settings, per * (1 - size_share), ck, progress, log, scheduler, device)
+        graph = CandidateGraph(candidate)
+        bounds = ClosedLoopBounds(graph, policy, spec, _branching_map(graph, policy, spec)[0], sample_device=device)
+        # The cross-check of a proved set comes out of the candidate's share too (at most
+        # half of it), at the time a pilot batch says it will take.
+        reserve = min(check_seconds(bounds, problem, settings.check_samples), 0.5 * per)
+        rec = verify_candidate(problem, settings, per * (1 - size_share) - reserve, ck, progress, log, scheduler,
+                               device)
         if rec["sound"]:
-            graph = CandidateGraph(candidate)
-            bounds = ClosedLoopBounds(graph, policy, spec, _branching_map(graph, policy, spec)[0],
-                                      sample_device=device)
             proved_in = _scaled(problem, rec["scale"])  # the box the set was proved in
             rec.update(describe_verified_set(bounds, proved_in, rec["level"], settings, per * size_share))
+            t = time.perf_counter()
             rec["sampled_check"] = sampled_check(bounds, proved_in, rec["level"], rec["inner_level"],
                                                  settings.check_samples, settings.seed + 1)
+            rec["sampled_check"].update({"seconds": time.perf_counter() - t, "seconds_reserved": reserve})
         else:
             rec.update({"box_fraction": 0.0, "xmc_mass": 0.0, "inner_box_half_widths": None, "inner_box_proved": False})
         if isinstance(candidate, QuadraticLyapunov):
@@ -1055,16 +1073,24 @@ def _sdp_candidate(P, spec) -> Optional[QuadraticLyapunov]:
     return QuadraticLyapunov(P, spec.num_states)
 
 
+CHECK_PER_RAY = 20
+"""States drawn along each direction by sampled_check."""
+CHECK_SCAN_POINTS = 16
+"""Radii of sampled_check's geometric scan along a ray, from 10^-4 of D's reach to all of it."""
+CHECK_BISECTIONS = 12
+"""Bisection steps after the scan: the boundary's radius to 2^-12 of a scan step (a
+factor 1.85), so to 0.02 %; a state drawn beyond it has V > level and is left out."""
+
+
 def sampled_check(bounds: ClosedLoopBounds, problem: CandidateProblem, level: float, rho: float, count: int,
-                  seed: int = 11, per_ray: int = 10, chunk: int = 4096) -> dict:
+                  seed: int = 11, per_ray: int = CHECK_PER_RAY, chunk: int = 4096) -> dict:
     """An independent sampled cross-check of a proved set {rho <= V <= level}: directions
     uniform on the sphere of the branching coordinates, and along each, ``per_ray``
     independent radii R U^(1/n) with R where the ray first leaves {V <= level} (or D);
     ``count`` states in all. Returns how many fell in the set and how many of those have
-    V_dot >= 0, which a proof admits none of. ``chunk`` rays are scanned at a time: the
-    scan holds 32 states per ray, and for the NNLF a chunk of 65,536 rays made [2 M, 300]
-    float64 layers that spent the time on memory traffic (69 s for 10^6 states against
-    3.8 s for 10^5)."""
+    V_dot >= 0, which a proof admits none of. ``chunk`` rays are scanned at a time: for
+    the NNLF a chunk of 65,536 rays made [2 M, 300] float64 layers that spent the time on
+    memory traffic (69 s for 10^6 states against 3.8 s for 10^5)."""
     spec = problem.spec
     n = spec.num_states
     rng = np.random.default_rng(seed)
@@ -1081,13 +1107,13 @@ def sampled_check(bounds: ClosedLoopBounds, problem: CandidateProblem, level: fl
         with np.errstate(divide="ignore", invalid="ignore"):
             reach = np.where(step > 0, D_hi / step, np.where(step < 0, D_lo / step, np.inf)).min(1)
         # The first radius where V exceeds the level: a geometric scan, then bisection.
-        grid = reach[:, None] * np.geomspace(1e-4, 1.0, 32)[None]
+        grid = reach[:, None] * np.geomspace(1e-4, 1.0, CHECK_SCAN_POINTS)[None]
         v = bounds.true_value((step[:, None, :] * grid[..., None]).reshape(-1, n)).reshape(m, -1)
         above = v > level
         k = np.where(above.any(1), above.argmax(1), grid.shape[1] - 1)
         lo = np.where(k > 0, grid[np.arange(m), np.maximum(k - 1, 0)], 0.0)
         hi = np.where(above.any(1), grid[np.arange(m), k], reach)
-        for _ in range(20):
+        for _ in range(CHECK_BISECTIONS):
             mid = 0.5 * (lo + hi)
             up = bounds.true_value(step * mid[:, None]) > level
             lo, hi = np.where(up, lo, mid), np.where(up, mid, hi)
@@ -1101,3 +1127,22 @@ def sampled_check(bounds: ClosedLoopBounds, problem: CandidateProblem, level: fl
             worst = max(worst, float(vd[keep].max()))
     return {"samples": int(rays * per_ray), "directions": int(rays), "inside": inside, "violations": violations,
             "worst_vdot": worst}
+
+
+def check_seconds(bounds: ClosedLoopBounds, problem: CandidateProblem, count: int,
+                  pilot: int = ClosedLoopBounds.SAMPLE_ROWS) -> float:
+    """The expected wall time of ``sampled_check(..., count)`` [s], from one timed batch of
+    ``pilot`` states: V at (scan points + bisections) radii per ray, then V and V_dot at
+    every state drawn."""
+    if count <= 0:
+        return 0.0
+    x = np.random.default_rng(0).uniform(problem.domain_lower, problem.domain_upper, (pilot, problem.spec.num_states))
+    bounds.true_value(x[:8]), bounds.true_values(x[:8])  # first calls build what later calls reuse
+    t = time.perf_counter()
+    bounds.true_value(x)
+    per_v = (time.perf_counter() - t) / pilot
+    t = time.perf_counter()
+    bounds.true_values(x)
+    per_vd = (time.perf_counter() - t) / pilot
+    rays = max(1, count // CHECK_PER_RAY)
+    return rays * (CHECK_SCAN_POINTS + CHECK_BISECTIONS) * per_v + rays * CHECK_PER_RAY * per_vd

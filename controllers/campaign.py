@@ -136,15 +136,21 @@ def split_assignment(trajectories: int, seed: int, split=(4, 1, 4)) -> dict:
 _WORKER_EXPERTS: dict = {}
 
 
-def solve_task(task: tuple) -> tuple:
-    """Worker entry point: (lander, expert settings dict, id, x0) -> (id, solution)."""
-    lander, expert_dict, trajectory_id, x0 = task
+def worker_expert(lander: str, expert_dict: dict) -> FuelOptimalExpert:
+    """This process's expert for (lander, settings), built at the first call (pydrake's
+    import and the symbolic dynamics: seconds) and reused by every later task."""
     key = (lander, json.dumps(expert_dict, sort_keys=True))
     expert = _WORKER_EXPERTS.get(key)
     if expert is None:
         expert = FuelOptimalExpert(lander, ExpertSettings(**expert_dict))
         _WORKER_EXPERTS[key] = expert
-    return trajectory_id, expert.solve(x0)
+    return expert
+
+
+def solve_task(task: tuple) -> tuple:
+    """Worker entry point: (lander, expert settings dict, id, x0) -> (id, solution)."""
+    lander, expert_dict, trajectory_id, x0 = task
+    return trajectory_id, worker_expert(lander, expert_dict).solve(x0)
 
 
 # ----------------------------------------------------------------------------- storage
