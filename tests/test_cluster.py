@@ -14,6 +14,10 @@ from distributed import Client, LocalCluster
 
 from controllers.campaign import TrajectoryDataset
 from controllers.parallel import DaskExecutor
+# Imported here, not inside the tests: pytest rewrites a test module's asserts as it
+# imports it, and CPython 3.11's compiler is not safe to run beside the LocalCluster's
+# threads ("SystemError: AST constructor recursion depth mismatch", seen once).
+from tests.test_verification import _pd_policy, _problem
 
 ARGS = ["--lander", "point-mass", "--trajectories", "12", "--nodes", "30", "--seed", "11"]
 
@@ -71,7 +75,6 @@ def test_monte_carlo_on_dask_equals_the_local_pool(tmp_path, cluster):
     from certification.lyapunov import NeuralLyapunov
     from certification.monte_carlo import MonteCarloSettings, run_monte_carlo
     from controllers.expert import ExpertSettings
-    from tests.test_verification import _pd_policy
 
     _pd_policy(bump=0.0).float().save(tmp_path / "policy.pt")
     NeuralLyapunov(6, (8, 8, 8)).save(tmp_path / "nnlf.pt")
@@ -104,7 +107,6 @@ def test_verifier_bounds_on_dask_equal_the_serial_ones_and_a_search_proves_the_s
     rounding, and a whole candidate search (planted PD loop) proves a set as it does here."""
     from certification.verification import (CandidateGraph, ClosedLoopBounds, VerificationSettings, _branching_map,
                                             _evaluate_np, verify_candidate)
-    from tests.test_verification import _pd_policy, _problem
 
     policy = _pd_policy(bump=6.0)
     problem = _problem(policy)
