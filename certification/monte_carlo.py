@@ -25,12 +25,11 @@ from certification.certificates import clopper_pearson_interval, sampled_certifi
 from certification.lyapunov import NeuralLyapunov, batched_vdot
 from controllers.drake_policy import NeuralPolicyController
 from controllers.files import write_json_atomic
-from controllers.parallel import Executor, local_executor
+from controllers.parallel import Executor, SerialExecutor, local_executor
 from controllers.policy import PolicyNetwork, in_dtype
-from controllers.training_loop import module_device
-from controllers.training_loop import progress_bar
+from controllers.training_loop import module_device, progress_bar
 from landers.errors import raise_first_bad
-from landers.spec import LandingTolerances
+from landers.spec import LandingTolerances, get_spec
 from landers.systems import make_lander
 
 LOG_PERIOD = 0.02  # s, logging period of the state and thrust
@@ -178,14 +177,18 @@ def read_fuel_cache(path: Optional[Path]) -> tuple[dict, str]:
     if path is None or not path.exists():
         return {}, "none"
     try:
-        nan = float("nan")
-        cache = {k: (nan if v[0] is None else float(v[0]), nan if v[1] is None else float(v[1]))
-                 for k, v in json.loads(path.read_text()).items()}
-        return cache, "read"
+        return _load_fuel_cache(path), "read"
     except (ValueError, TypeError, IndexError, AttributeError, KeyError) as err:
         damaged = path.with_name(path.name + ".damaged")
         os.replace(path, damaged)
         return {}, f"damaged ({type(err).__name__}); moved to {damaged.name}, the expert solves were made again"
+
+
+def _load_fuel_cache(path: Path) -> dict:
+    """The cache file's entries; raises ValueError (and the like) for a damaged file."""
+    nan = float("nan")
+    return {k: (nan if v[0] is None else float(v[0]), nan if v[1] is None else float(v[1]))
+            for k, v in json.loads(path.read_text()).items()}
 
 
 def _write_fuel_cache(path: Path, cache: dict) -> None:
@@ -255,6 +258,42 @@ def _expert_fuel(spec, x0s: np.ndarray, count: int, expert_settings, executor: E
     return fuel, t_final, status
 
 
+def landing_initial_states(spec, s: MonteCarloSettings) -> np.ndarray:
+    """The ``s.landings`` initial states of the Monte Carlo [landings, n_x] (seeded by
+    ``s.seed``; the first ``s.expert_fuel_landings`` also get an expert solve)."""
+    return spec.sample_initial_states(np.random.default_rng(s.seed), s.landings)
+
+
+def expert_fuel_missing(lander: str, s: MonteCarloSettings, expert_settings, cache_dir: Path) -> Optional[int]:
+    """How many of the Monte Carlo's expert solves RUN's fuel cache (in ``cache_dir``)
+    lacks; None when the cache file is damaged (it is left as it is, for run_monte_carlo
+    to move aside and report)."""
+    spec = get_spec(lander)
+    n = min(s.expert_fuel_landings, s.landings)
+    path = Path(cache_dir) / EXPERT_FUEL_CACHE
+    try:
+        cache = _load_fuel_cache(path) if path.exists() else {}
+    except (ValueError, TypeError, IndexError, AttributeError, KeyError):
+        return None
+    return sum(_fuel_key(spec.name, expert_settings, x0) not in cache
+               for x0 in landing_initial_states(spec, s)[:n])
+
+
+def prefetch_expert_fuel(lander: str, s: MonteCarloSettings, expert_settings, cache_dir: Path) -> int:
+    """Solves the expert from the Monte Carlo's first ``s.expert_fuel_landings`` initial
+    states that RUN's fuel cache lacks, here, one after the other, and writes the cache;
+    returns how many it solved. The expert does not depend on the policy, so this can run
+    while the policy trains (pinpoint's pipeline runs it in a background process); a
+    later run_monte_carlo with the same settings then finds every solve in the cache. A
+    damaged cache is left alone (0 solved): run_monte_carlo moves it aside and says so."""
+    spec = get_spec(lander)
+    missing = expert_fuel_missing(lander, s, expert_settings, cache_dir)
+    if missing:
+        _expert_fuel(spec, landing_initial_states(spec, s), min(s.expert_fuel_landings, s.landings),
+                     expert_settings, SerialExecutor(), Path(cache_dir) / EXPERT_FUEL_CACHE, False)
+    return missing or 0
+
+
 def run_monte_carlo(policy_path: Path, nnlf_path: Path, s: MonteCarloSettings, workers: int = 1,
                     expert_settings=None, cache_dir: Optional[Path] = None, progress: bool = True,
                     executor: Optional[Executor] = None, device=None) -> MonteCarloResult:
@@ -274,8 +313,7 @@ def run_monte_carlo(policy_path: Path, nnlf_path: Path, s: MonteCarloSettings, w
     s.validate()
     policy = PolicyNetwork.load(policy_path)
     spec = policy.spec
-    rng = np.random.default_rng(s.seed)
-    x0s = spec.sample_initial_states(rng, s.landings)
+    x0s = landing_initial_states(spec, s)
     n_expert = min(s.expert_fuel_landings, s.landings)
     cache_path = Path(cache_dir) / EXPERT_FUEL_CACHE if cache_dir is not None else None
     executor = executor or local_executor(workers)

@@ -57,23 +57,67 @@ def die_with_parent(parent_pid: int) -> None:
         os._exit(1)
 
 
+def _start_worker(parent_pid: int, niceness: int) -> None:
+    """Pool-worker initializer: die with the parent, then lower this worker's priority by
+    ``niceness`` (os.nice; 0: as the parent)."""
+    die_with_parent(parent_pid)
+    if niceness:
+        os.nice(niceness)
+
+
 @contextlib.contextmanager
-def single_thread_process_pool(workers: int):
-    """A spawn ProcessPoolExecutor whose workers run one OpenMP thread each (they inherit
-    OMP_NUM_THREADS=1, restored here afterwards) and die with this process
-    (:func:`die_with_parent`). One thread each keeps SPRAL deterministic and stops K
-    workers from oversubscribing the cores."""
+def _one_openmp_thread():
+    """OMP_NUM_THREADS=1 in this process's environment inside the block (restored after),
+    so that the processes started in it inherit it."""
     old = os.environ.get("OMP_NUM_THREADS")
     os.environ["OMP_NUM_THREADS"] = "1"
     try:
-        with cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                                    initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
-            yield pool
+        yield
     finally:
         if old is None:
             os.environ.pop("OMP_NUM_THREADS", None)
         else:
             os.environ["OMP_NUM_THREADS"] = old
+
+
+@contextlib.contextmanager
+def single_thread_process_pool(workers: int):
+    """A spawn ProcessPoolExecutor whose workers run one OpenMP thread each (they inherit
+    OMP_NUM_THREADS=1; the pool starts them as tasks arrive, so the variable stays set
+    for the whole block) and die with this process (:func:`die_with_parent`). One thread
+    each keeps SPRAL deterministic and stops K workers from oversubscribing the cores."""
+    with _one_openmp_thread():
+        with cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                                    initializer=_start_worker, initargs=(os.getpid(), 0)) as pool:
+            yield pool
+
+
+class BackgroundTask:
+    """``fn(*args)`` in one spawned, single-threaded process at the lowest priority
+    (nice 19), so that it runs on the cores the foreground leaves idle and barely slows
+    the foreground otherwise. :meth:`wait` returns its result (or raises its exception);
+    :meth:`cancel` stops it. The process dies with this one."""
+
+    def __init__(self, fn: Callable, *args):
+        with _one_openmp_thread():  # the pool's one worker starts at the first submit
+            self._pool = cf.ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
+                                                initializer=_start_worker, initargs=(os.getpid(), 19))
+            self._future = self._pool.submit(fn, *args)
+
+    def done(self) -> bool:
+        return self._future.done()
+
+    def wait(self):
+        try:
+            return self._future.result()
+        finally:
+            self._pool.shutdown(wait=True)
+
+    def cancel(self) -> None:
+        """Stops the task whether or not it has finished (its work is lost)."""
+        for proc in list(getattr(self._pool, "_processes", {}).values()):
+            proc.terminate()
+        self._pool.shutdown(wait=True, cancel_futures=True)
 
 
 class LocalProcessExecutor:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import time
 from pathlib import Path
 from typing import Callable, Optional
 
@@ -378,6 +379,21 @@ def local_linearisation(d: Path) -> dict:
 
 
 # ----------------------------------------------------------------------------- Monte Carlo
+def _start_expert_fuel_prefetch(run: Run, lander: str, s: StudySettings, log: Log):
+    """A BackgroundTask solving the Monte Carlo's expert problems into RUN's fuel cache, or
+    None when the cache holds them all already (or is damaged: the simulate stage then
+    moves it aside and reports it)."""
+    from certification.monte_carlo import expert_fuel_missing, prefetch_expert_fuel
+    from controllers.parallel import BackgroundTask
+
+    d = run.lander_dir(lander)
+    missing = expert_fuel_missing(lander, s.monte_carlo, s.data.expert, d)
+    if not missing:
+        return None
+    log(f"[{lander}] expert fuel for the Monte Carlo: {missing} solves start in a background process (nice 19)")
+    return BackgroundTask(prefetch_expert_fuel, lander, s.monte_carlo, s.data.expert, d)
+
+
 def _require_policy(d: Path) -> None:
     if not (d / "policy.pt").exists():
         raise InputError(f"{d} has no trained policy; run 'pinpoint train' (or 'pinpoint run') first")
@@ -512,11 +528,27 @@ def stage_verify(run: Run, lander: str, s: StudySettings, log: Log = print,
 
 def lander_pipeline(run: Run, lander: str, s: StudySettings, workers: int, log: Log = print,
                     scheduler: Optional[str] = None) -> None:
-    """Every stage of 'pinpoint run' for one lander, in order (cached stages are skipped)."""
+    """Every stage of 'pinpoint run' for one lander, in order (cached stages are skipped).
+
+    The Monte Carlo's expert solves do not depend on the policy: without a scheduler they
+    run in a background process at the lowest priority while the policy trains (the
+    refinement's rollouts and the co-training leave a core idle), and the simulate stage
+    finds them in the run's fuel cache."""
     data = stage_data(run, lander, s, workers, log, scheduler=scheduler)
     terminal = stage_terminal_data(run, lander, s, workers, log, scheduler=scheduler)
-    stage_train(run, lander, s, data, log, terminal=terminal)
-    stage_certify(run, lander, s, data, log)
+    prefetch = None if scheduler else _start_expert_fuel_prefetch(run, lander, s, log)
+    try:
+        stage_train(run, lander, s, data, log, terminal=terminal)
+        stage_certify(run, lander, s, data, log)
+    except BaseException:
+        if prefetch is not None:
+            prefetch.cancel()
+        raise
+    if prefetch is not None:
+        start = time.perf_counter()
+        solved = prefetch.wait()
+        log(f"[{lander}] expert fuel for the Monte Carlo: {solved} solves in the background"
+            + (f" (waited {time.perf_counter() - start:.0f} s for them)" if time.perf_counter() - start > 1 else ""))
     stage_simulate(run, lander, s, workers, log, scheduler=scheduler)
     stage_sos(run, lander, s, data, log)
     stage_verify(run, lander, s, log, scheduler=scheduler)

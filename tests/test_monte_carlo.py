@@ -47,3 +47,47 @@ def test_monte_carlo_rows_line_up_with_their_initial_states(tmp_path):
         assert res.rows[i]["final_position_error"] == pytest.approx(np.linalg.norm(X[-1, :3]), rel=1e-9)
         np.testing.assert_array_equal(res.histories[i][1][0], x0s[i])
     assert res.certificate["total"] == 7 and res.summary["expert_fuel_cache"] == "unused"
+
+
+def test_expert_fuel_prefetched_in_the_background_is_what_the_monte_carlo_reads(tmp_path):
+    """The pipeline solves the Monte Carlo's expert problems in a background process while
+    the policy trains; run_monte_carlo then reads every one from the cache, with the same
+    numbers it would have solved itself. A damaged cache is left for it to report."""
+    from certification.lyapunov import NeuralLyapunov
+    from certification.monte_carlo import EXPERT_FUEL_CACHE, expert_fuel_missing, prefetch_expert_fuel
+    from controllers.expert import ExpertSettings
+    from controllers.parallel import BackgroundTask
+    from tests.test_verification import _pd_policy
+
+    _pd_policy(bump=0.0).float().save(tmp_path / "policy.pt")
+    NeuralLyapunov(6, (8, 8, 8)).save(tmp_path / "nnlf.pt")
+    s = MonteCarloSettings(landings=4, expert_fuel_landings=3, min_horizon=4.0)
+    expert = ExpertSettings(nodes=30, tolerance=1e-5)
+    assert expert_fuel_missing("point-mass", s, expert, tmp_path) == 3
+    task = BackgroundTask(prefetch_expert_fuel, "point-mass", s, expert, tmp_path)
+    assert task.wait() == 3 and expert_fuel_missing("point-mass", s, expert, tmp_path) == 0
+    pre = run_monte_carlo(tmp_path / "policy.pt", tmp_path / "nnlf.pt", s, expert_settings=expert,
+                          cache_dir=tmp_path, progress=False)
+    assert pre.summary["expert_fuel_cache"] == "read"
+    (tmp_path / EXPERT_FUEL_CACHE).unlink()
+    own = run_monte_carlo(tmp_path / "policy.pt", tmp_path / "nnlf.pt", s, expert_settings=expert,
+                          cache_dir=tmp_path, progress=False)
+    assert own.summary["expert_fuel_cache"] == "none"
+    gaps = [[r["fuel_gap_pct"] for r in res.rows] for res in (pre, own)]
+    np.testing.assert_array_equal(gaps[0], gaps[1])
+    assert np.isfinite(gaps[0][:3]).sum() >= 1 and np.isnan(gaps[0][3])
+    (tmp_path / EXPERT_FUEL_CACHE).write_text("{damaged")
+    assert expert_fuel_missing("point-mass", s, expert, tmp_path) is None
+    assert prefetch_expert_fuel("point-mass", s, expert, tmp_path) == 0
+    assert (tmp_path / EXPERT_FUEL_CACHE).read_text() == "{damaged"  # untouched, for the stage to report
+
+
+def test_background_task_can_be_cancelled():
+    import time
+
+    from controllers.parallel import BackgroundTask
+
+    task = BackgroundTask(time.sleep, 60)
+    t = time.perf_counter()
+    task.cancel()
+    assert time.perf_counter() - t < 20
