@@ -998,7 +998,10 @@ def verify_lander(policy: PolicyNetwork, nnlf: NeuralLyapunov, settings: Verific
     The candidates share ``settings.budget_minutes``: each, in the order quadratic_half,
     quadratic_sdp, quadratic_lyapunov, nnlf (cheapest first), gets an equal share of the
     time still left, so what a candidate does not need (one that grows near the target is
-    refused in milliseconds) goes to those after it.
+    refused in milliseconds) goes to those after it. Of a share, 10 % describes a proved
+    set (describe_verified_set), the cross-check's expected time (check_seconds, at most
+    half the share) is kept for sampled_check, and the branch and bound gets the rest.
+    Each record's ``sampled_check`` gives the check's seconds and the seconds kept.
 
     Args:
         policy, nnlf: the trained policy and NNLF.
