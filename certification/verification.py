@@ -999,8 +999,9 @@ def verify_lander(policy: PolicyNetwork, nnlf: NeuralLyapunov, settings: Verific
     quadratic_sdp, quadratic_lyapunov, nnlf (cheapest first), gets an equal share of the
     time still left, so what a candidate does not need (one that grows near the target is
     refused in milliseconds) goes to those after it. Of a share, 10 % describes a proved
-    set (describe_verified_set), the cross-check's expected time (check_seconds, at most
-    half the share) is kept for sampled_check, and the branch and bound gets the rest.
+    set (describe_verified_set), the cross-check's expected time (check_seconds) is kept
+    for sampled_check when it is at most CHECK_SHARE of the share (else the check runs
+    past the budget), and the branch and bound gets the rest.
     Each record's ``sampled_check`` gives the check's seconds and the seconds kept.
 
     Args:
@@ -1043,9 +1044,13 @@ def verify_lander(policy: PolicyNetwork, nnlf: NeuralLyapunov, settings: Verific
         size_share = 0.1
         graph = CandidateGraph(candidate)
         bounds = ClosedLoopBounds(graph, policy, spec, _branching_map(graph, policy, spec)[0], sample_device=device)
-        # The cross-check of a proved set comes out of the candidate's share too (at most
-        # half of it), at the time a pilot batch says it will take.
-        reserve = min(check_seconds(bounds, problem, settings.check_samples), 0.5 * per)
+        # The cross-check of a proved set comes out of the candidate's share too, at the
+        # time a pilot batch says it will take, when that is at most CHECK_SHARE of it.
+        # When it is more (one torch thread, as beside another lander; a slow machine),
+        # the search keeps the whole share, which it then needs, and the check runs past
+        # the budget.
+        expected = check_seconds(bounds, problem, settings.check_samples)
+        reserve = expected if expected <= CHECK_SHARE * per else 0.0
         rec = verify_candidate(problem, settings, per * (1 - size_share) - reserve, ck, progress, log, scheduler,
                                device)
         if rec["sound"]:
@@ -1076,6 +1081,9 @@ def _sdp_candidate(P, spec) -> Optional[QuadraticLyapunov]:
     return QuadraticLyapunov(P, spec.num_states)
 
 
+CHECK_SHARE = 0.25
+"""The most of a candidate's share that is kept for the cross-check of its proved set
+[-]; a check expected to take longer is not kept for and runs past the budget."""
 CHECK_PER_RAY = 20
 """States drawn along each direction by sampled_check."""
 CHECK_SCAN_POINTS = 16

@@ -69,7 +69,7 @@ def test_report_has_every_section(tiny_run):
             if v["sound"]:  # a proved set: its own cross-check found nothing, and its levels are ordered
                 assert v["level"] > v["inner_level"] > 0 and v["delta"] > 0 and v["inner_within_tolerance"]
                 assert v["sampled_check"]["violations"] == 0
-                assert 0 < v["sampled_check"]["seconds_reserved"] <= 0.5 * v["budget_seconds"]
+                assert 0 < v["sampled_check"]["seconds_reserved"] <= 0.25 * v["budget_seconds"]
             else:
                 assert v["reason"]
     md = (tiny_run / "report.md").read_text()
