@@ -104,9 +104,6 @@ class BackgroundTask:
                                                 initializer=_start_worker, initargs=(os.getpid(), 19))
             self._future = self._pool.submit(fn, *args)
 
-    def done(self) -> bool:
-        return self._future.done()
-
     def wait(self):
         try:
             return self._future.result()
