@@ -260,15 +260,21 @@ def cmd_run(args) -> int:
                  + ", ".join(f"{k} {v / 60:.1f}" for k, v in est.items()))
         start = time.perf_counter()
         if len(landers) > 1 and not args.one_lander_at_a_time:
-            # The expert campaigns use every worker, one lander after the other. Then the
-            # landers run side by side, a process and a torch thread each: the rollouts
+            # The landers run side by side, a process and a torch thread each: the rollouts
             # gain nothing from a second thread (the V_dot batches and the verifier do),
             # so two single-threaded landers keep both cores busier than one lander on two.
-            for lander in landers:
+            # The lander with the longest estimated study (the rigid body) is the critical
+            # path: its campaigns first use every worker, then it trains while each other
+            # lander solves its own campaigns on its share of the workers. With a
+            # scheduler, every campaign uses the whole cluster before the landers start.
+            share = max(1, args.workers // len(landers))
+            first = landers if args.scheduler else [max(
+                landers, key=lambda ld: sum(estimate_seconds(s.for_lander(ld), ld, share).values()))]
+            for lander in first:
                 sl = s.for_lander(lander)
                 stages.stage_data(run, lander, sl, args.workers, _log, scheduler=args.scheduler)
                 stages.stage_terminal_data(run, lander, sl, args.workers, _log, scheduler=args.scheduler)
-            _landers_side_by_side(run.root, landers, s, max(1, args.workers // len(landers)), args.scheduler)
+            _landers_side_by_side(run.root, landers, s, share, args.scheduler)
         else:
             for lander in landers:
                 stages.lander_pipeline(run, lander, s.for_lander(lander), args.workers, _log, args.scheduler)

@@ -72,6 +72,12 @@ def test_report_has_every_section(tiny_run):
                 assert 0 < v["sampled_check"]["seconds_reserved"] <= 0.25 * v["budget_seconds"]
             else:
                 assert v["reason"]
+    # --lander both: the rigid body (the longer study) solved its campaigns on every worker
+    # before the landers' processes started; the point mass solved its own in its process,
+    # after the rigid body's.
+    st = {lander: json.loads((tiny_run / lander / "stages.json").read_text()) for lander in ("point-mass", "rigid-body")}
+    pm_data_start = st["point-mass"]["data"]["finished"] - st["point-mass"]["data"]["seconds"]
+    assert st["rigid-body"]["data.terminal"]["finished"] <= pm_data_start + 0.5
     md = (tiny_run / "report.md").read_text()
     for needle in ("74.8 %", "Monte Carlo", "surrogate only, not a certificate of the true loop", "### Verified",
                    "figures/vdot_nnlf_mc_test.png", "Stage timings", "## Settings", "sampling unit"):
