@@ -163,10 +163,9 @@ def preset(name: str) -> StudySettings:
         # keep RK4 at 0.04 s and its co-training 200 episodes: at 0.08 s and 150 episodes
         # its median fuel gap rose from 1.7 % to 5.5 % (README, "Where the quick
         # preset's minutes go").
-        # Its local decay kept the weights of step 100 and of step 150 in the two runs
-        # measured, and no later evaluation up to 1,200 scored better: 300 steps give the
-        # same NNLF, bit for bit, in about a third of the time (README, "Where the quick
-        # preset's minutes go").
+        # Its local decay keeps its best validated weights, and in the runs measured those
+        # came early, with nothing later scoring better: 300 steps give the same NNLF as
+        # 1,200 (README, "Where the quick preset's minutes go").
         s.by_lander = {"rigid-body": {"local_decay": {"learning_rate": 1e-4, "rollout_share": 0.2,
                                                       "near_target_share": 0.15, "steps": 300},
                                       "refinement": {"time_step": 0.04},

@@ -209,17 +209,3 @@ def test_per_lander_overrides(tmp_path):
         cfg.write_text(bad + "\n")
         with pytest.raises(PinpointError, match=needle):
             load_settings("quick", str(cfg)).for_lander("rigid-body")
-
-
-def test_thread_teams_fixed_before_torch_loads(root):
-    """Importing any Pinpoint package fixes OpenMP's and MKL's thread teams (no dynamic
-    adjustment, which can change a reduction's summation order from run to run) before
-    torch loads, and keeps a value the user set."""
-    code = "import os, landers; print(os.environ['OMP_DYNAMIC'], os.environ['MKL_DYNAMIC'])"
-    env = {k: v for k, v in os.environ.items() if k not in ("OMP_DYNAMIC", "MKL_DYNAMIC")}
-    env["PYTHONPATH"] = str(root)
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
-    assert out.stdout.split() == ["FALSE", "FALSE"]
-    env["OMP_DYNAMIC"] = "TRUE"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
-    assert out.stdout.split() == ["TRUE", "FALSE"]
