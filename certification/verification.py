@@ -1002,7 +1002,8 @@ def verify_lander(policy: PolicyNetwork, nnlf: NeuralLyapunov, settings: Verific
     set (describe_verified_set), the cross-check's expected time (check_seconds) is kept
     for sampled_check when it is at most CHECK_SHARE of the share (else the check runs
     past the budget), and the branch and bound gets the rest.
-    Each record's ``sampled_check`` gives the check's seconds and the seconds kept.
+    Each record's ``sampled_check`` gives the check's seconds, the pilot's estimate of
+    them and the seconds kept.
 
     Args:
         policy, nnlf: the trained policy and NNLF.
@@ -1059,7 +1060,8 @@ def verify_lander(policy: PolicyNetwork, nnlf: NeuralLyapunov, settings: Verific
             t = time.perf_counter()
             rec["sampled_check"] = sampled_check(bounds, proved_in, rec["level"], rec["inner_level"],
                                                  settings.check_samples, settings.seed + 1)
-            rec["sampled_check"].update({"seconds": time.perf_counter() - t, "seconds_reserved": reserve})
+            rec["sampled_check"].update({"seconds": time.perf_counter() - t, "seconds_expected": expected,
+                                         "seconds_reserved": reserve})
         else:
             rec.update({"box_fraction": 0.0, "xmc_mass": 0.0, "inner_box_half_widths": None, "inner_box_proved": False})
         if isinstance(candidate, QuadraticLyapunov):

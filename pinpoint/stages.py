@@ -547,8 +547,9 @@ def lander_pipeline(run: Run, lander: str, s: StudySettings, workers: int, log: 
     if prefetch is not None:
         start = time.perf_counter()
         solved = prefetch.wait()
+        waited = time.perf_counter() - start
         log(f"[{lander}] expert fuel for the Monte Carlo: {solved} solves in the background"
-            + (f" (waited {time.perf_counter() - start:.0f} s for them)" if time.perf_counter() - start > 1 else ""))
+            + (f" (waited {waited:.0f} s for them)" if waited > 1 else ""))
     stage_simulate(run, lander, s, workers, log, scheduler=scheduler)
     stage_sos(run, lander, s, data, log)
     stage_verify(run, lander, s, log, scheduler=scheduler)

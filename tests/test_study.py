@@ -26,6 +26,7 @@ def tiny_run(tmp_path_factory, root):
 
 def test_report_has_every_section(tiny_run):
     from certification.certificates import clopper_pearson_lower
+    from certification.verification import CHECK_SHARE
     from certification.lyapunov import NeuralLyapunov, batched_vdot
     from controllers.campaign import TrajectoryDataset
 
@@ -69,7 +70,9 @@ def test_report_has_every_section(tiny_run):
             if v["sound"]:  # a proved set: its own cross-check found nothing, and its levels are ordered
                 assert v["level"] > v["inner_level"] > 0 and v["delta"] > 0 and v["inner_within_tolerance"]
                 assert v["sampled_check"]["violations"] == 0
-                assert 0 < v["sampled_check"]["seconds_reserved"] <= 0.25 * v["budget_seconds"]
+                chk = v["sampled_check"]  # its pilot estimate is kept when at most CHECK_SHARE of the share
+                kept = chk["seconds_expected"] <= CHECK_SHARE * v["budget_seconds"]
+                assert chk["seconds_expected"] > 0 and chk["seconds_reserved"] == (chk["seconds_expected"] if kept else 0.0)
             else:
                 assert v["reason"]
     # --lander both: the rigid body (the longer study) solved its campaigns on every worker
