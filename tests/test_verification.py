@@ -254,3 +254,40 @@ def test_bounds_on_two_processes_equal_the_serial_ones():
     for key in serial:
         np.testing.assert_allclose(pooled[key], serial[key], rtol=1e-9, atol=1e-12, err_msg=key)
     assert bounds.boxes_bounded == 600
+
+
+@pytest.mark.parametrize("name", ["nnlf", "quadratic_lyapunov"])
+def test_closed_loop_bounds_hold_on_sampled_states(name):
+    """The whole graph the search bounds (policy with its hover pin, the saturation, the
+    dynamics and the candidate's V_dot, dual-tightened where asked): on 256 boxes from a
+    thousandth of D to D around the target, every sampled state (64 random points and the
+    64 corners of each box) lies within the bounds of x, V and V_dot."""
+    from certification.lyapunov import NeuralLyapunov, default_input_scale
+    from certification.verification import CandidateGraph, ClosedLoopBounds, _branching_map
+
+    policy = _pd_policy(bump=6.0)
+    spec = policy.spec
+    torch.manual_seed(3)
+    candidate = (NeuralLyapunov(6, (16, 16, 16), input_scale=default_input_scale(spec)).double() if name == "nnlf"
+                 else QuadraticLyapunov(lyapunov_equation_P(policy), 6))
+    graph = CandidateGraph(candidate)
+    T, _ = _branching_map(graph, policy, spec)
+    bounds = ClosedLoopBounds(graph, policy, spec, T)
+    rng = np.random.default_rng(7)
+    B = 256
+    u = rng.normal(size=(B, 6))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    radius = 10.0 ** rng.uniform(-3, 0, (B, 1))
+    zc, zr = torch.as_tensor(u * radius), torch.as_tensor(np.repeat(radius / 4 / np.sqrt(6), 6, 1))
+    s = np.concatenate([rng.uniform(-1, 1, (64, B, 6)),
+                        np.broadcast_to(np.array(list(itertools.product([-1.0, 1.0], repeat=6)))[:, None], (64, B, 6))])
+    X = ((zc.numpy()[None] + zr.numpy()[None] * s) @ T.numpy().T)  # [128, B, 6]
+    v, vd = (a.reshape(len(s), B) for a in bounds.true_values(X.reshape(-1, 6)))
+    # rho at V's median makes V's upper bound tightened where it straddles rho; a huge
+    # delta makes V_dot's upper bound and V's lower bound tightened on every box.
+    out = bounds.evaluate(zc, zr, True, float(np.median(v)), 1e9)
+    tol = lambda a: 1e-12 * (1.0 + np.abs(a))  # the float64 samples' own rounding
+    assert np.all(X >= out["x_lo"].numpy()[None] - tol(X)) and np.all(X <= out["x_hi"].numpy()[None] + tol(X))
+    assert np.all(v >= out["V_lo"].numpy()[None] - tol(v)) and np.all(v <= out["V_hi"].numpy()[None] + tol(v))
+    assert np.all(vd <= out["Vd_hi"].numpy()[None] + tol(vd))
+    assert all(np.isfinite(out[k].numpy()).all() for k in ("V_lo", "V_hi", "Vd_hi"))  # not vacuous
