@@ -2,7 +2,10 @@
 
 Diagram per landing: lander (Drake LeafSystem) <- NeuralPolicyController (C++
 MultilayerPerceptron + Saturation), with VectorLogSinks on "state" and "thrust".
-All initial states come from one seeded generator. A landing counts as *landed* when,
+The initial states are independent uniform draws from the initial-condition box:
+the first ones can be the initial states of expert trajectories already solved (the
+campaign's held-out test split, an :class:`ExpertReference`), whose fuel then serves for
+the fuel gap; the rest come from one seeded generator. A landing counts as *landed* when,
 at the end of the horizon, the state is inside the landing tolerances
 (:class:`landers.spec.LandingTolerances`) and |phi| never exceeded the tilt limit. The
 time to land is the first logged time after which the state stays inside those
@@ -230,22 +233,95 @@ class MonteCarloResult:
     """... the NNLF's V_dot at each of them."""
 
 
+@dataclasses.dataclass
+class ExpertReference:
+    """Expert solutions already at hand (a campaign's held-out test split): the Monte
+    Carlo's first landings start from their initial states, and their fuel gap uses their
+    fuel, so that the expert is not solved again from the same states."""
+
+    lander: str
+    """The lander's canonical name."""
+    initial_states: np.ndarray
+    """[k, n_x] initial states, in the campaign's trajectory-id order."""
+    fuel: np.ndarray
+    """[k] the expert's fuel, the integral of |u| over its trajectory [N s] (NaN: the
+    expert found no validated solution from that state)."""
+    t_final: np.ndarray
+    """[k] the expert's final time [s] (NaN where it failed)."""
+    source: str
+    """Where they come from, for the report."""
+
+    def __len__(self) -> int:
+        return len(self.fuel)
+
+
+def trajectory_fuel(times: np.ndarray, controls: np.ndarray) -> float:
+    """Fuel of a trajectory: the trapezoidal integral of |u| over ``times`` [N s]."""
+    return float(np.trapezoid(np.linalg.norm(controls, axis=1), times))
+
+
+def reference_mismatch(root: Path, lander: str, expert_settings) -> Optional[str]:
+    """Why the campaign folder ``root`` cannot serve as the Monte Carlo's expert
+    reference for ``lander`` with ``expert_settings`` (None: it can): another lander, other
+    lander parameters, another expert, or initial positions not drawn from the full box."""
+    from controllers.campaign import CampaignSettings, TrajectoryDataset
+
+    spec = get_spec(lander)
+    ident = TrajectoryDataset(root).identity
+    expected = json.loads(json.dumps(CampaignSettings(lander=spec.name, expert=expert_settings).identity()))
+    for field in ("lander", "parameters", "expert"):
+        if ident.get(field) != expected[field]:
+            return f"its {field} ({ident.get(field)}) is not the Monte Carlo's ({expected[field]})"
+    if ident.get("position_scale", 1.0) != 1.0:
+        return f"its initial positions are scaled by {ident['position_scale']}, not drawn from the whole box"
+    return None
+
+
+def expert_reference_from_dataset(root: Path, lander: str, expert_settings, split: str = "test") -> ExpertReference:
+    """The expert solutions of a campaign folder's ``split`` (default: the held-out test
+    split) as an ExpertReference. Their initial states are independent draws from the
+    initial-condition box, like the Monte Carlo's own. Raises ValueError when the folder
+    cannot serve (:func:`reference_mismatch`: its fuel would not be the same expert's),
+    and DatasetError (bad input) when a trajectory of the split is missing or damaged."""
+    from controllers.campaign import DatasetError, TrajectoryDataset
+
+    why = reference_mismatch(root, lander, expert_settings)
+    if why is not None:
+        raise ValueError(f"{root} cannot be the Monte Carlo's expert reference: {why}")
+    ds = TrajectoryDataset(root)
+    x0, fuel, tf = [], [], []
+    for i in ds.splits[split]:
+        rec = ds.trajectory(i)
+        if rec is None:
+            raise DatasetError(f"{root}: trajectory {i} of the {split} split has no file; rerun 'pinpoint generate' "
+                               "with the same settings to solve it")
+        x0.append(np.asarray(rec["x0"], float))
+        ok = bool(rec["success"])
+        fuel.append(trajectory_fuel(rec["times"], rec["controls"]) if ok else np.nan)
+        tf.append(float(rec["t_final"]) if ok else np.nan)
+    spec = get_spec(lander)
+    return ExpertReference(spec.name, np.asarray(x0, float).reshape(-1, spec.num_states), np.asarray(fuel, float),
+                           np.asarray(tf, float), f"the {split} split of {root} ({len(fuel)} expert trajectories)")
+
+
 def _expert_fuel(spec, x0s: np.ndarray, count: int, expert_settings, executor: Executor, cache_path: Optional[Path],
-                 progress: bool):
-    """(fuel [N s], t_f [s], cache status): the expert solved from the first ``count``
-    initial states (NaN elsewhere and for failed solves), through the run's cache."""
+                 progress: bool, start: int = 0):
+    """(fuel [N s], t_f [s], cache status): the expert solved from initial states
+    ``start`` to ``count - 1`` (NaN elsewhere and for failed solves), through the run's
+    cache."""
     from controllers.campaign import solve_task
 
     fuel = np.full(len(x0s), np.nan)
     t_final = np.full(len(x0s), np.nan)
-    if count == 0:
+    if count <= start:
         return fuel, t_final, "unused"
     cache, status = read_fuel_cache(cache_path)
-    keys = [_fuel_key(spec.name, expert_settings, x0) for x0 in x0s[:count]]
-    for i, k in enumerate(keys):
+    keys = {i: _fuel_key(spec.name, expert_settings, x0s[i]) for i in range(start, count)}
+    for i, k in keys.items():
         if k in cache:
             fuel[i], t_final[i] = cache[k]
-    tasks = [(spec.name, dataclasses.asdict(expert_settings), i, x0s[i]) for i in range(count) if keys[i] not in cache]
+    tasks = [(spec.name, dataclasses.asdict(expert_settings), i, x0s[i]) for i in range(start, count)
+             if keys[i] not in cache]
     with progress_bar(len(tasks), "expert fuel (same x0)", progress and bool(tasks)) as bar:
         for i, sol in executor.map_unordered(solve_task, tasks):
             if sol.success:
@@ -258,28 +334,44 @@ def _expert_fuel(spec, x0s: np.ndarray, count: int, expert_settings, executor: E
     return fuel, t_final, status
 
 
-def landing_initial_states(spec, s: MonteCarloSettings) -> np.ndarray:
-    """The ``s.landings`` initial states of the Monte Carlo [landings, n_x] (seeded by
-    ``s.seed``; the first ``s.expert_fuel_landings`` also get an expert solve)."""
-    return spec.sample_initial_states(np.random.default_rng(s.seed), s.landings)
+def reference_count(s: MonteCarloSettings, reference: Optional[ExpertReference]) -> int:
+    """How many of the Monte Carlo's first landings take their initial state and expert
+    fuel from ``reference``: as many as it holds, up to ``s.expert_fuel_landings``."""
+    return 0 if reference is None else min(len(reference), s.expert_fuel_landings, s.landings)
 
 
-def expert_fuel_missing(lander: str, s: MonteCarloSettings, expert_settings, cache_dir: Path) -> Optional[int]:
-    """How many of the Monte Carlo's expert solves RUN's fuel cache (in ``cache_dir``)
-    lacks; None when the cache file is damaged (it is left as it is, for run_monte_carlo
-    to move aside and report)."""
+def landing_initial_states(spec, s: MonteCarloSettings, reference: Optional[ExpertReference] = None) -> np.ndarray:
+    """The ``s.landings`` initial states of the Monte Carlo [landings, n_x]: the first
+    :func:`reference_count` from ``reference``, the rest drawn from the box by a generator
+    seeded with ``s.seed`` (each landing's draw is the same with or without a reference).
+    The first ``s.expert_fuel_landings`` get the expert's fuel: from the reference, or
+    solved."""
+    x0s = spec.sample_initial_states(np.random.default_rng(s.seed), s.landings)
+    k = reference_count(s, reference)
+    if k:
+        x0s[:k] = reference.initial_states[:k]
+    return x0s
+
+
+def expert_fuel_missing(lander: str, s: MonteCarloSettings, expert_settings, cache_dir: Path,
+                        reference: Optional[ExpertReference] = None) -> Optional[int]:
+    """How many of the Monte Carlo's expert solves (those the reference does not hold)
+    RUN's fuel cache (in ``cache_dir``) lacks; None when the cache file is damaged (it is
+    left as it is, for run_monte_carlo to move aside and report)."""
     spec = get_spec(lander)
     n = min(s.expert_fuel_landings, s.landings)
+    k = reference_count(s, reference)
     path = Path(cache_dir) / EXPERT_FUEL_CACHE
     try:
         cache = _load_fuel_cache(path) if path.exists() else {}
     except (ValueError, TypeError, IndexError, AttributeError, KeyError):
         return None
     return sum(_fuel_key(spec.name, expert_settings, x0) not in cache
-               for x0 in landing_initial_states(spec, s)[:n])
+               for x0 in landing_initial_states(spec, s, reference)[k:n])
 
 
-def prefetch_expert_fuel(lander: str, s: MonteCarloSettings, expert_settings, cache_dir: Path) -> int:
+def prefetch_expert_fuel(lander: str, s: MonteCarloSettings, expert_settings, cache_dir: Path,
+                         reference: Optional[ExpertReference] = None) -> int:
     """Solves the expert from the Monte Carlo's first ``s.expert_fuel_landings`` initial
     states that RUN's fuel cache lacks, here, one after the other, and writes the cache;
     returns how many it solved. The expert does not depend on the policy, so this can run
@@ -287,16 +379,18 @@ def prefetch_expert_fuel(lander: str, s: MonteCarloSettings, expert_settings, ca
     later run_monte_carlo with the same settings then finds every solve in the cache. A
     damaged cache is left alone (0 solved): run_monte_carlo moves it aside and says so."""
     spec = get_spec(lander)
-    missing = expert_fuel_missing(lander, s, expert_settings, cache_dir)
+    missing = expert_fuel_missing(lander, s, expert_settings, cache_dir, reference)
     if missing:
-        _expert_fuel(spec, landing_initial_states(spec, s), min(s.expert_fuel_landings, s.landings),
-                     expert_settings, SerialExecutor(), Path(cache_dir) / EXPERT_FUEL_CACHE, False)
+        _expert_fuel(spec, landing_initial_states(spec, s, reference), min(s.expert_fuel_landings, s.landings),
+                     expert_settings, SerialExecutor(), Path(cache_dir) / EXPERT_FUEL_CACHE, False,
+                     start=reference_count(s, reference))
     return missing or 0
 
 
 def run_monte_carlo(policy_path: Path, nnlf_path: Path, s: MonteCarloSettings, workers: int = 1,
                     expert_settings=None, cache_dir: Optional[Path] = None, progress: bool = True,
-                    executor: Optional[Executor] = None, device=None) -> MonteCarloResult:
+                    executor: Optional[Executor] = None, device=None,
+                    reference: Optional[ExpertReference] = None) -> MonteCarloResult:
     """Simulates ``s.landings`` closed-loop landings.
 
     Args:
@@ -309,17 +403,27 @@ def run_monte_carlo(policy_path: Path, nnlf_path: Path, s: MonteCarloSettings, w
         cache_dir: folder of the expert fuel cache (None: no cache).
         device: where the NNLF's V_dot on the simulated states is computed ("cpu", the
             default, or "cuda"); the landings run in Drake's Simulator on the CPU.
+        reference: expert solutions at hand (e.g. the campaign's test split,
+            :func:`expert_reference_from_dataset`): the first landings start from their
+            initial states and take their fuel, and only the rest of the
+            ``s.expert_fuel_landings`` are solved.
     """
     s.validate()
     policy = PolicyNetwork.load(policy_path)
     spec = policy.spec
-    x0s = landing_initial_states(spec, s)
+    if reference is not None and reference.lander != spec.name:
+        raise ValueError(f"the expert reference is of the {reference.lander}, the policy of the {spec.name}")
+    x0s = landing_initial_states(spec, s, reference)
     n_expert = min(s.expert_fuel_landings, s.landings)
+    n_reference = reference_count(s, reference)
     cache_path = Path(cache_dir) / EXPERT_FUEL_CACHE if cache_dir is not None else None
     executor = executor or local_executor(workers)
     parallelism = int(getattr(executor, "workers", workers))
     expert_fuel, expert_tf, cache_status = _expert_fuel(spec, x0s, n_expert, expert_settings, executor, cache_path,
-                                                        progress)
+                                                        progress, start=n_reference)
+    if n_reference:
+        expert_fuel[:n_reference] = reference.fuel[:n_reference]
+        expert_tf[:n_reference] = reference.t_final[:n_reference]
     horizons = np.where(np.isfinite(expert_tf), np.maximum(s.horizon_factor * expert_tf, s.min_horizon), 3 * s.min_horizon)
     start = time.perf_counter()
     chunks = [c for c in np.array_split(np.arange(s.landings), max(1, parallelism * 4)) if len(c)]
@@ -360,6 +464,9 @@ def run_monte_carlo(policy_path: Path, nnlf_path: Path, s: MonteCarloSettings, w
         "expert_fuel_landings": int(n_expert),
         "expert_fuel_failed": int(np.sum(~np.isfinite(expert_fuel[:n_expert]))),
         "expert_fuel_cache": cache_status,
+        "expert_fuel_from_reference": int(n_reference),
+        "expert_fuel_reference": reference.source if n_reference else None,
+        "expert_fuel_solved": int(n_expert - n_reference),
         "time_to_land_median": float(np.nanmedian([r["time_to_land"] for r in rows])) if landed else float("nan"),
         "max_tilt": float(max(r["max_tilt"] for r in rows)),
         "simulation_seconds": sim_seconds,

@@ -379,19 +379,40 @@ def local_linearisation(d: Path) -> dict:
 
 
 # ----------------------------------------------------------------------------- Monte Carlo
+def _expert_reference(run: Run, lander: str, s: StudySettings, log: Log):
+    """The Monte Carlo's expert reference: the held-out test split of the run's dataset,
+    whose expert solutions give the first landings their initial states and fuel (None,
+    said in the log, when the run has no dataset of its own or it used another expert)."""
+    from certification.monte_carlo import expert_reference_from_dataset, reference_mismatch
+
+    rec = run.stages(lander).get("data")
+    data = Path(rec["data_dir"]) if rec and rec.get("data_dir") else run.lander_dir(lander) / "data"
+    if not (data / "manifest.json").exists():
+        log(f"[{lander}] Monte Carlo: no dataset in the run, so the expert is solved from every fuel landing")
+        return None
+    why = reference_mismatch(data, lander, s.data.expert)
+    if why is not None:
+        log(f"[{lander}] Monte Carlo: the dataset {data} is no expert reference ({why}); the expert is solved "
+            "from every fuel landing")
+        return None
+    return expert_reference_from_dataset(data, lander, s.data.expert)
+
+
 def _start_expert_fuel_prefetch(run: Run, lander: str, s: StudySettings, log: Log):
-    """A BackgroundTask solving the Monte Carlo's expert problems into RUN's fuel cache, or
-    None when the cache holds them all already (or is damaged: the simulate stage then
-    moves it aside and reports it)."""
+    """A BackgroundTask solving the Monte Carlo's expert problems that the reference (the
+    dataset's test split) does not hold into RUN's fuel cache, or None when there are none
+    left to solve (or the cache is damaged: the simulate stage then moves it aside and
+    reports it)."""
     from certification.monte_carlo import expert_fuel_missing, prefetch_expert_fuel
     from controllers.parallel import BackgroundTask
 
     d = run.lander_dir(lander)
-    missing = expert_fuel_missing(lander, s.monte_carlo, s.data.expert, d)
+    reference = _expert_reference(run, lander, s, lambda msg: None)
+    missing = expert_fuel_missing(lander, s.monte_carlo, s.data.expert, d, reference)
     if not missing:
         return None
     log(f"[{lander}] expert fuel for the Monte Carlo: {missing} solves start in a background process (nice 19)")
-    return BackgroundTask(prefetch_expert_fuel, lander, s.monte_carlo, s.data.expert, d)
+    return BackgroundTask(prefetch_expert_fuel, lander, s.monte_carlo, s.data.expert, d, reference)
 
 
 def _require_policy(d: Path) -> None:
@@ -409,10 +430,12 @@ def stage_simulate(run: Run, lander: str, s: StudySettings, workers: int, log: L
     mc = dataclasses.replace(s.monte_carlo, landings=landings or s.monte_carlo.landings)
     _require_policy(d)
 
+    reference = _expert_reference(run, lander, s, log)
+
     def fn():
         with open_executor(workers, scheduler) as executor:
             res = run_monte_carlo(d / "policy.pt", d / "nnlf.pt", mc, expert_settings=s.data.expert, cache_dir=d,
-                                  executor=executor, device=s.device)
+                                  executor=executor, device=s.device, reference=reference)
         write_json_atomic(d / "monte_carlo.json", {"summary": res.summary, "certificate": res.certificate,
                                                    "rows": res.rows})
         spec = PolicyNetwork.load(d / "policy.pt").spec
@@ -421,7 +444,8 @@ def stage_simulate(run: Run, lander: str, s: StudySettings, workers: int, log: L
                            "NNLF on simulated closed-loop states")
         return {}
 
-    key = {"train": _final_key(run, lander), "mc": dataclasses.asdict(mc), "expert": dataclasses.asdict(s.data.expert)}
+    key = {"train": _final_key(run, lander), "mc": dataclasses.asdict(mc), "expert": dataclasses.asdict(s.data.expert),
+           "reference": None if reference is None else {"data": run.key(lander, "data"), "source": reference.source}}
     run.stage(lander, "simulate", key, ["monte_carlo.json"], fn, log)
     out = read_json(d / "monte_carlo.json")
     run.update_report(lander, "monte_carlo", out["summary"])
@@ -530,10 +554,11 @@ def lander_pipeline(run: Run, lander: str, s: StudySettings, workers: int, log: 
                     scheduler: Optional[str] = None) -> None:
     """Every stage of 'pinpoint run' for one lander, in order (cached stages are skipped).
 
-    The Monte Carlo's expert solves do not depend on the policy: without a scheduler they
-    run in a background process at the lowest priority while the policy trains (the
-    refinement's rollouts and the co-training leave a core idle), and the simulate stage
-    finds them in the run's fuel cache."""
+    The Monte Carlo's first landings start from the dataset's held-out test trajectories
+    and take the expert's fuel from them. The expert solves it still needs (landings
+    beyond the test split's count) do not depend on the policy: without a scheduler they
+    run in a background process at the lowest priority while the policy trains, and the
+    simulate stage finds them in the run's fuel cache."""
     data = stage_data(run, lander, s, workers, log, scheduler=scheduler)
     terminal = stage_terminal_data(run, lander, s, workers, log, scheduler=scheduler)
     prefetch = None if scheduler else _start_expert_fuel_prefetch(run, lander, s, log)

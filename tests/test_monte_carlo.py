@@ -1,6 +1,9 @@
 """Closed-loop Monte Carlo: the landing judgement on hand-made logs, and rows that line up
 with their initial states."""
 
+import dataclasses
+import json
+
 import numpy as np
 import pytest
 
@@ -80,6 +83,50 @@ def test_expert_fuel_prefetched_in_the_background_is_what_the_monte_carlo_reads(
     assert expert_fuel_missing("point-mass", s, expert, tmp_path) is None
     assert prefetch_expert_fuel("point-mass", s, expert, tmp_path) == 0
     assert (tmp_path / EXPERT_FUEL_CACHE).read_text() == "{damaged"  # untouched, for the stage to report
+
+
+def test_monte_carlo_takes_its_first_landings_and_their_fuel_from_the_campaigns_test_split(tmp_path):
+    """The first landings start from the dataset's held-out test trajectories and take the
+    expert's fuel from them: it is the fuel the Monte Carlo would have solved itself from
+    those states. Only the remaining fuel landings are solved, from the seeded draws; a
+    dataset of another expert is refused as a reference."""
+    from certification.lyapunov import NeuralLyapunov
+    from certification.monte_carlo import (expert_fuel_missing, expert_reference_from_dataset,
+                                           landing_initial_states, reference_mismatch)
+    from controllers.campaign import CampaignSettings, initial_state, run_campaign, worker_expert
+    from controllers.expert import ExpertSettings
+    from tests.test_verification import _pd_policy
+
+    expert = ExpertSettings(nodes=30, tolerance=1e-5)
+    campaign = CampaignSettings(lander="point-mass", trajectories=5, seed=3, expert=expert)
+    run_campaign(tmp_path / "d", campaign, progress=False)
+    ref = expert_reference_from_dataset(tmp_path / "d", "point-mass", expert)
+    test_ids = sorted(json.loads((tmp_path / "d" / "manifest.json").read_text())["splits"]["test"])
+    assert len(ref) == len(test_ids) >= 2
+    np.testing.assert_array_equal(ref.initial_states, [initial_state(campaign, i) for i in test_ids])
+    sol = worker_expert("point-mass", dataclasses.asdict(expert)).solve(ref.initial_states[0])
+    assert sol.success and ref.fuel[0] == pytest.approx(np.trapezoid(np.linalg.norm(sol.controls, axis=1), sol.times),
+                                                        rel=1e-9)
+    assert ref.t_final[0] == pytest.approx(sol.t_final, rel=1e-9)
+
+    _pd_policy(bump=0.0).float().save(tmp_path / "policy.pt")
+    NeuralLyapunov(6, (8, 8, 8)).save(tmp_path / "nnlf.pt")
+    k = len(ref)
+    s = MonteCarloSettings(landings=k + 2, expert_fuel_landings=k + 1, min_horizon=4.0)
+    assert expert_fuel_missing("point-mass", s, expert, tmp_path, ref) == 1  # only the landing past the split
+    res = run_monte_carlo(tmp_path / "policy.pt", tmp_path / "nnlf.pt", s, expert_settings=expert,
+                          cache_dir=tmp_path, progress=False, reference=ref)
+    drawn = landing_initial_states(get_spec("point-mass"), s)
+    for i, row in enumerate(res.rows):
+        np.testing.assert_array_equal(row["x0"], ref.initial_states[i] if i < k else drawn[i])
+    np.testing.assert_array_equal([r["expert_fuel"] for r in res.rows[:k]], ref.fuel)
+    assert np.isfinite(res.rows[k]["expert_fuel"]) and np.isnan(res.rows[k + 1]["expert_fuel"])
+    assert (res.summary["expert_fuel_from_reference"], res.summary["expert_fuel_solved"]) == (k, 1)
+    other = ExpertSettings(nodes=40, tolerance=1e-5)
+    assert "expert" in reference_mismatch(tmp_path / "d", "point-mass", other)
+    assert "lander" in reference_mismatch(tmp_path / "d", "rigid-body", expert)
+    with pytest.raises(ValueError, match="expert reference"):
+        expert_reference_from_dataset(tmp_path / "d", "point-mass", other)
 
 
 def test_background_task_can_be_cancelled():

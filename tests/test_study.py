@@ -11,8 +11,8 @@ import pytest
 from landers.errors import InputError as PinpointError
 
 
-def _cli(root, *args):
-    env = dict(os.environ, PYTHONPATH=str(root), MPLBACKEND="Agg")
+def _cli(root, *args, **env_vars):
+    env = dict(os.environ, PYTHONPATH=str(root), MPLBACKEND="Agg", **env_vars)
     return subprocess.run([sys.executable, "-m", "pinpoint", *args], capture_output=True, text=True, env=env)
 
 
@@ -55,6 +55,14 @@ def test_report_has_every_section(tiny_run):
         rows = json.loads((d / "monte_carlo.json").read_text())["rows"]
         assert mc["landed"] == sum(row["landed"] for row in rows)
         assert mc["fuel_gap_samples"] == sum(np.isfinite(row["fuel_gap_pct"]) for row in rows)
+        # The first landings are the test split's trajectories, with the expert's fuel from
+        # their files; the other 2 fuel landings were solved in the background.
+        test = [ds.trajectory(i) for i in ds.splits["test"]]
+        assert (mc["expert_fuel_from_reference"], mc["expert_fuel_solved"]) == (len(test), 6 - len(test))
+        for row, rec in zip(rows, test):
+            assert row["x0"] == rec["x0"].tolist()
+            assert row["expert_fuel"] == pytest.approx(np.trapezoid(np.linalg.norm(rec["controls"], axis=1),
+                                                                    rec["times"]), rel=1e-12)
         assert r["policy"]["equilibrium_error"] < 1e-9
         assert np.isfinite(r["policy"]["open_loop_test_mse_refined"]) and r["policy"]["constrained_rollout_weight"] == 1.0
         loc = r["local_linearisation"]
@@ -107,8 +115,12 @@ def test_late_stage_change_redoes_only_that_stage(tiny_run, root, tmp_path):
     assert "simulate: running" in r.stderr and "train.nnlf: cached" in r.stderr and "data: cached" in r.stderr
     rep = json.loads((tiny_run / "report.json").read_text())
     assert rep["point-mass"]["monte_carlo"]["landings"] == 4
-    # The expert's fuel from the same initial states came from the run's cache, not new solves.
+    # The expert's fuel from the same initial states came from the dataset's test split and
+    # the run's cache, not new solves: the 4 landings are the test split's trajectories.
     assert "expert fuel (same x0)" not in r.stderr
+    mc = rep["point-mass"]["monte_carlo"]
+    test_ids = json.loads((tiny_run / "point-mass" / "data" / "manifest.json").read_text())["splits"]["test"]
+    assert len(test_ids) == 4 and (mc["expert_fuel_from_reference"], mc["expert_fuel_solved"]) == (4, 0)
     rows = json.loads((tiny_run / "point-mass" / "monte_carlo.json").read_text())["rows"]
     assert all(np.isfinite(row["expert_fuel"]) for row in rows)
 
@@ -168,13 +180,16 @@ def test_train_certify_simulate_sos_verify_from_the_cli(tiny_run, root, tmp_path
     """Each stage command on its own, on the tiny run's point-mass dataset."""
     run = tmp_path / "RUN2"
     cfg = str(root / "tests" / "tiny.yaml")
+    # One torch thread, as each lander of the tiny run's '--lander both' had: at two threads
+    # the matrix products may sum in another order, and the networks then differ in the
+    # last bits (seen on an AMD EPYC machine for the NNLF's pretraining).
     r = _cli(root, "train", "--data", str(tiny_run / "point-mass" / "data"), "--out", str(run), "--config", cfg,
-             "--terminal-data", str(tiny_run / "point-mass" / "data_terminal"))
+             "--terminal-data", str(tiny_run / "point-mass" / "data_terminal"), OMP_NUM_THREADS="1")
     assert r.returncode == 0, r.stderr[-2000:]
     d = run / "point-mass"
     for f in ("policy_pretrained.pt", "policy_refined.pt", "nnlf_step1.pt", "nnlf_step2.pt", "policy.pt", "nnlf.pt"):
         assert (d / f).stat().st_size > 1000
-    # The same data and settings give the same networks as the full run's.
+    # The same data, settings and thread count give the same networks as the full run's.
     import torch
     a = torch.load(d / "policy.pt", weights_only=True)["state_dict"]
     b = torch.load(tiny_run / "point-mass" / "policy.pt", weights_only=True)["state_dict"]
