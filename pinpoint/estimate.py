@@ -33,7 +33,13 @@ def estimate_seconds(s: StudySettings, lander: str, workers: int) -> dict:
         con += steps * s.constrained.rollout_batch_size / rollouts_per_second
     decay = s.local_decay.steps * s.local_decay.batch_size / SAMPLES_PER_SECOND + (10 if s.local_decay.steps else 0)
     cert = s.certificates.xmc_test_samples / 400000.0 + 5
-    mc = s.monte_carlo.landings * 0.1 / max(workers, 1) + min(s.monte_carlo.expert_fuel_landings, s.monte_carlo.landings) * per_solve / max(workers, 1)
+    # The Monte Carlo's first fuel landings take the expert's fuel from the dataset's test
+    # split; only those beyond its count are solved.
+    from controllers.campaign import CampaignSettings, split_assignment
+
+    test = len(split_assignment(s.data.trajectories_for(lander), s.data.seed, CampaignSettings().split)["test"])
+    solves = max(0, min(s.monte_carlo.expert_fuel_landings, s.monte_carlo.landings) - test)
+    mc = s.monte_carlo.landings * 0.1 / max(workers, 1) + solves * per_solve / max(workers, 1)
     return {"data": data, "train.imitation": min(bc, 60 * s.imitation.max_minutes),
             "train.refinement": min(refine, 60 * s.refinement.max_minutes), "train.nnlf": nnlf,
             "train.constrained": min(con, 60 * s.constrained.max_minutes), "train.local_decay": decay,
