@@ -185,10 +185,10 @@ def write_report(run_dir: Path) -> Path:
                 ("95 % interval on the median gap (order statistics)", _interval(mc.get('fuel_gap_median_ci95'))),
                 ("landings with an expert solve from the same x0 / with a gap",
                  f"{mc.get('expert_fuel_landings', '—')} / {mc.get('fuel_gap_samples', '—')}"),
-                ("of which the expert's trajectory came from",
-                 f"{mc['expert_fuel_from_reference']}: {mc['expert_fuel_reference']}; solved here: "
+                ("their expert trajectories: from the dataset / solved by the Monte Carlo",
+                 f"{mc['expert_fuel_from_reference']} from {mc['expert_fuel_reference']} / "
                  f"{mc['expert_fuel_solved']}" if mc.get('expert_fuel_from_reference')
-                 else f"none: all {mc.get('expert_fuel_landings', '—')} solved here"),
+                 else f"0 / {mc.get('expert_fuel_landings', '—')}"),
                 ("median time to land [s]", _f(mc.get('time_to_land_median'))),
                 ("landed thresholds", mc.get('thresholds')),
                 ("simulation wall time [s]", _f(mc.get('simulation_seconds'))),
