@@ -325,7 +325,7 @@ def _expert_fuel(spec, x0s: np.ndarray, count: int, expert_settings, executor: E
     with progress_bar(len(tasks), "expert fuel (same x0)", progress and bool(tasks)) as bar:
         for i, sol in executor.map_unordered(solve_task, tasks):
             if sol.success:
-                fuel[i] = float(np.trapezoid(np.linalg.norm(sol.controls, axis=1), sol.times))
+                fuel[i] = trajectory_fuel(sol.times, sol.controls)
                 t_final[i] = sol.t_final
             cache[keys[i]] = (float(fuel[i]), float(t_final[i]))
             bar.update(1)
@@ -372,8 +372,9 @@ def expert_fuel_missing(lander: str, s: MonteCarloSettings, expert_settings, cac
 
 def prefetch_expert_fuel(lander: str, s: MonteCarloSettings, expert_settings, cache_dir: Path,
                          reference: Optional[ExpertReference] = None) -> int:
-    """Solves the expert from the Monte Carlo's first ``s.expert_fuel_landings`` initial
-    states that RUN's fuel cache lacks, here, one after the other, and writes the cache;
+    """Solves the expert from those of the Monte Carlo's first ``s.expert_fuel_landings``
+    initial states that the reference does not hold and RUN's fuel cache lacks, here, one
+    after the other, and writes the cache;
     returns how many it solved. The expert does not depend on the policy, so this can run
     while the policy trains (pinpoint's pipeline runs it in a background process); a
     later run_monte_carlo with the same settings then finds every solve in the cache. A
