@@ -128,6 +128,24 @@ def test_monte_carlo_takes_its_first_landings_and_their_fuel_from_the_campaigns_
     with pytest.raises(ValueError, match="expert reference"):
         expert_reference_from_dataset(tmp_path / "d", "point-mass", other)
 
+    # The pipeline's choice: the run's own dataset when it matches the study's expert;
+    # otherwise no reference, and the log says why (the Monte Carlo then solves them all).
+    from pinpoint.run_folder import Run
+    from pinpoint.settings import StudySettings
+    from pinpoint.stages import _expert_reference
+
+    run = Run(tmp_path / "RUN")
+    run.lander_dir("point-mass").mkdir(parents=True)
+    (tmp_path / "d").rename(run.lander_dir("point-mass") / "data")
+    study, logged = StudySettings(), []
+    study.data.expert = expert
+    assert _expert_reference(run, "point-mass", study, logged.append).fuel.tolist() == ref.fuel.tolist()
+    study.data.expert = other
+    assert _expert_reference(run, "point-mass", study, logged.append) is None
+    assert len(logged) == 1 and "no expert reference" in logged[0] and "expert" in logged[0]
+    assert _expert_reference(Run(tmp_path / "empty"), "point-mass", study, logged.append) is None
+    assert "no dataset in the run" in logged[1]
+
 
 def test_background_task_can_be_cancelled():
     import time
