@@ -27,6 +27,7 @@ import numpy as np
 from certification.certificates import clopper_pearson_interval, sampled_certificate
 from certification.lyapunov import NeuralLyapunov, batched_vdot
 from controllers.drake_policy import NeuralPolicyController
+from controllers.expert import trajectory_cost
 from controllers.files import write_json_atomic
 from controllers.parallel import Executor, SerialExecutor, local_executor
 from controllers.policy import PolicyNetwork, in_dtype
@@ -244,7 +245,7 @@ class ExpertReference:
     initial_states: np.ndarray
     """[k, n_x] initial states, in the campaign's trajectory-id order."""
     fuel: np.ndarray
-    """[k] the expert's fuel, the integral of |u| over its trajectory [N s] (NaN: the
+    """[k] the expert's fuel, the trapezoidal integral of |u| over its nodes [N s] (NaN: the
     expert found no validated solution from that state)."""
     t_final: np.ndarray
     """[k] the expert's final time [s] (NaN where it failed)."""
@@ -253,11 +254,6 @@ class ExpertReference:
 
     def __len__(self) -> int:
         return len(self.fuel)
-
-
-def trajectory_fuel(times: np.ndarray, controls: np.ndarray) -> float:
-    """Fuel of a trajectory: the trapezoidal integral of |u| over ``times`` [N s]."""
-    return float(np.trapezoid(np.linalg.norm(controls, axis=1), times))
 
 
 def reference_mismatch(root: Path, lander: str, expert_settings) -> Optional[str]:
@@ -289,6 +285,7 @@ def expert_reference_from_dataset(root: Path, lander: str, expert_settings, spli
     if why is not None:
         raise ValueError(f"{root} cannot be the Monte Carlo's expert reference: {why}")
     ds = TrajectoryDataset(root)
+    spec = get_spec(lander)
     x0, fuel, tf = [], [], []
     for i in ds.splits[split]:
         rec = ds.trajectory(i)
@@ -297,9 +294,8 @@ def expert_reference_from_dataset(root: Path, lander: str, expert_settings, spli
                                "with the same settings to solve it")
         x0.append(np.asarray(rec["x0"], float))
         ok = bool(rec["success"])
-        fuel.append(trajectory_fuel(rec["times"], rec["controls"]) if ok else np.nan)
+        fuel.append(trajectory_cost(spec, rec["times"], rec["controls"], 0.0) if ok else np.nan)
         tf.append(float(rec["t_final"]) if ok else np.nan)
-    spec = get_spec(lander)
     return ExpertReference(spec.name, np.asarray(x0, float).reshape(-1, spec.num_states), np.asarray(fuel, float),
                            np.asarray(tf, float), f"the {split} split of {root} ({len(fuel)} expert trajectories)")
 
@@ -325,7 +321,7 @@ def _expert_fuel(spec, x0s: np.ndarray, count: int, expert_settings, executor: E
     with progress_bar(len(tasks), "expert fuel (same x0)", progress and bool(tasks)) as bar:
         for i, sol in executor.map_unordered(solve_task, tasks):
             if sol.success:
-                fuel[i] = trajectory_fuel(sol.times, sol.controls)
+                fuel[i] = trajectory_cost(spec, sol.times, sol.controls, 0.0)
                 t_final[i] = sol.t_final
             cache[keys[i]] = (float(fuel[i]), float(t_final[i]))
             bar.update(1)

@@ -76,10 +76,15 @@ def register_external_data(run: Run, lander: str, stage: str, data: Path, log: L
     run.stage(lander, stage, {"external": str(data)}, [], lambda: {"data_dir": str(data)}, log)
 
 
+def _recorded_dataset_dir(run: Run, lander: str, stage: str = "data") -> Path:
+    """The dataset folder the data stage recorded (default: RUN/<lander>/data); it may not exist."""
+    rec = run.stages(lander).get(stage)
+    return Path(rec["data_dir"]) if rec and rec.get("data_dir") else run.lander_dir(lander) / "data"
+
+
 def dataset_dir(run: Run, lander: str, stage: str = "data") -> Path:
     """The dataset folder a finished data stage used."""
-    rec = run.stages(lander).get(stage)
-    d = Path(rec["data_dir"]) if rec and rec.get("data_dir") else run.lander_dir(lander) / "data"
+    d = _recorded_dataset_dir(run, lander, stage)
     if not (d / "manifest.json").exists():
         raise InputError(f"no dataset for {lander} in {run.root}; run 'pinpoint train --data DIR --out {run.root}' first")
     return d
@@ -385,8 +390,7 @@ def _expert_reference(run: Run, lander: str, s: StudySettings, log: Log):
     said in the log, when the run has no dataset of its own or it used another expert)."""
     from certification.monte_carlo import expert_reference_from_dataset, reference_mismatch
 
-    rec = run.stages(lander).get("data")
-    data = Path(rec["data_dir"]) if rec and rec.get("data_dir") else run.lander_dir(lander) / "data"
+    data = _recorded_dataset_dir(run, lander)
     if not (data / "manifest.json").exists():
         log(f"[{lander}] Monte Carlo: no dataset in the run, so the expert is solved from every fuel landing")
         return None
