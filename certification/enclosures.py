@@ -285,6 +285,11 @@ class AffineForm:
         out = self._unary(torch.tanh, lambda y: 1 - torch.tanh(y) ** 2, critical)
         return out.narrowed(torch.tanh(lo) - pad, torch.tanh(hi) + pad)
 
+    def tanh_and_slope(self) -> tuple["AffineForm", "AffineForm"]:
+        """(tanh y, 1 - tanh(y)^2): the slope from the enclosure of tanh."""
+        h = self.tanh()
+        return h, 1.0 - h.square()
+
     def sin(self) -> "AffineForm":
         # sin' = cos = alpha at +-acos(alpha) + 2 pi k.
         return self._periodic(torch.sin, torch.cos,
@@ -479,8 +484,12 @@ class TaylorForm(AffineForm):
         cx, cy, gx, gy, ax, ay = self.c, other.c, self.g, other.g, self.a, other.a
         gxb = gx[:, :b]
         gyb = gxb if self is other else gy[:, :b]  # a square: _packed_outer's cheaper path
-        coef = torch.cat([(cx * cy)[:, None], cx[:, None] * gy + cy[:, None] * gx,
-                          cx[:, None] * ay + cy[:, None] * ax + _packed_outer(gxb, gyb, b)], 1)
+        d = self._d
+        coef = torch.empty(cx.shape[0], 1 + d + b * (b + 1) // 2, cx.shape[1], dtype=DTYPE)
+        torch.mul(cx, cy, out=coef[:, 0])
+        torch.mul(gy, cx[:, None], out=coef[:, 1:1 + d]).addcmul_(gx, cy[:, None])
+        torch.mul(ay, cx[:, None], out=coef[:, 1 + d:]).addcmul_(ax, cy[:, None])
+        _add_packed_outer(coef[:, 1 + d:], gxb, gyb, b)
         Gxb, Gxe, Ax = self._abs_sums()
         Gyb, Gye, Ay = other._abs_sums()
         Px, Py = cx.abs() + Gxb + Gxe + Ax, cy.abs() + Gyb + Gye + Ay
@@ -495,10 +504,44 @@ class TaylorForm(AffineForm):
 
     def _second_order(self, lo, hi, f0, f1, f2, m3) -> "TaylorForm":
         """f(y) = f0 + f1 (y - p) + f2 (y - p)^2 + R, p = (lo + hi) / 2, |R| <= m3 |y - p|^3 / 6."""
+        return self._expansions(lo, hi, [(f0, f1, f2, m3)])[0]
+
+    def _expansions(self, lo, hi, terms) -> list:
+        """For each (f0, f1, f2, m3) of ``terms``, the second-order form of
+        f0 + f1 delta + f2 delta^2 + R with delta = y - p, p = (lo + hi) / 2 and
+        |R| <= m3 w^3 / 6, w = (hi - lo) / 2, built in one pass over the coefficients.
+
+        delta = dc + L + E + Q + e (dc = c - p; L, E, Q the box-linear, symbol and
+        quadratic parts, bounded by Gb, Ge and A; |e| <= r). Of delta^2 the terms up to
+        degree two in the box's coordinates are kept exactly: dc^2 + 2 dc (L + E + Q) + L^2;
+        the rest, 2 L E + E^2 + 2 (L + E) Q + Q^2 + 2 e delta + e^2, is at most
+        2 Gb Ge + Ge^2 + 2 (Gb + Ge) A + A^2 + 2 r P + r^2 with P = |dc| + Gb + Ge + A.
+        The float64 rounding of the few operations per coefficient (a few u of the terms'
+        magnitudes) is covered by ELEMENTWISE_MARGIN times those magnitudes. The
+        expansions share delta's sums and its outer product (tanh and its slope)."""
+        b, d = self._b, self._d
+        c, g, a, r = self.c, self.g, self.a, self.r
+        p = 0.5 * (lo + hi)
         w = 0.5 * (hi - lo)
-        delta = self.add_constant(-0.5 * (lo + hi))
-        out = (delta.scale(f1) + delta.square().scale(f2)).add_constant(f0)
-        return self._new(out.coef, out.r + m3 / 6.0 * w ** 3 + ELEMENTWISE_MARGIN * (f0.abs() + 1.0))
+        dc = c - p
+        Gb, Ge, A = self._abs_sums()
+        P = dc.abs() + Gb + Ge + A
+        rest = 2.0 * (Gb + Ge) * A + A * A + (2.0 * Gb + Ge) * Ge + r * (2.0 * P + r)
+        outer = _packed_outer(g[:, :b], g[:, :b], b)  # the kept L^2
+        Pr = P + r
+        out = []
+        for f0, f1, f2, m3 in terms:
+            k1 = f1 + 2.0 * f2 * dc  # d(f0 + f1 delta + f2 delta^2)/d delta at dc
+            coef = torch.empty_like(self.coef)
+            coef[:, 0] = f0 + dc * (f1 + f2 * dc)
+            torch.mul(g, k1[:, None], out=coef[:, 1:1 + d])
+            torch.mul(a, k1[:, None], out=coef[:, 1 + d:])
+            coef[:, 1 + d:].addcmul_(outer, f2[:, None])
+            a1, a2 = f1.abs(), f2.abs()
+            remainder = a1 * r + a2 * rest + m3 / 6.0 * w ** 3
+            err = ELEMENTWISE_MARGIN * (f0.abs() + 1.0 + a1 * (Pr + w) + a2 * (Pr * Pr + w * w) + remainder)
+            out.append(TaylorForm(coef, remainder + err, d, b))
+        return out
 
     def _pick(self, first: "TaylorForm", second: "TaylorForm", keep_first=None) -> "TaylorForm":
         """Per quantity, the expansion ``first`` unless the relaxation ``second`` is less
@@ -513,6 +556,27 @@ class TaylorForm(AffineForm):
         return self._new(torch.where(use[:, None], first.coef, second.coef), torch.where(use, first.r, second.r))
 
     def tanh(self) -> "TaylorForm":
+        return self._tanh(False)[0]
+
+    def tanh_and_slope(self) -> tuple["TaylorForm", "TaylorForm"]:
+        """(tanh y, 1 - tanh(y)^2), the slope a network's tangent needs. Where tanh keeps
+        its expansion, the slope s = sech^2 gets its own, around the same point and from
+        the same delta^2: s = 1 - t^2, s' = -2 t s, s''/2 = s (3 t^2 - 1), and the third
+        derivative 8 T (1 - T^2)(2 - 3 T^2) in T = tanh(y), bounded over T's range.
+        Elsewhere (inputs wide enough for the relaxation to be considered) it is 1 - h^2
+        of the enclosure h of tanh, as for affine forms."""
+        return self._tanh(True)
+
+    _SLOPE_CRITICAL = tuple(sign * math.sqrt(0.5 + k * math.sqrt(6720.0) / 240.0) for sign in (-1, 1) for k in (-1, 1))
+    """Where sech^2's third derivative, 16 T - 40 T^3 + 24 T^5, has its extremes in T."""
+
+    @staticmethod
+    def _slope_third(T):
+        """|16 T - 40 T^3 + 24 T^5|: the size of sech^2's third derivative at tanh(y) = T."""
+        T2 = T * T
+        return (T * (16.0 - T2 * (40.0 - 24.0 * T2))).abs()
+
+    def _tanh(self, with_slope: bool):
         lo, hi = self.bounds()
         t = torch.tanh(0.5 * (lo + hi))
         # tanh''' = -2 + 8 t^2 - 6 t^4 in t = tanh(y); over [lo, hi], s = t^2 spans [s_lo, s_hi].
@@ -525,8 +589,26 @@ class TaylorForm(AffineForm):
 
         m3 = torch.maximum(third(s_lo), third(s_hi))
         m3 = torch.where((s_lo <= 2 / 3) & (s_hi >= 2 / 3), torch.maximum(m3, torch.full_like(m3, 2 / 3)), m3)
-        taylor = self._second_order(lo, hi, t, 1 - t * t, -t * (1 - t * t), m3 * (1 + 1e-12) + 1e-15)
-        return self._pick_wide(lo, hi, taylor, AffineForm.tanh)
+        sech2 = 1 - t * t
+        terms = [(t, sech2, -t * sech2, m3 * (1 + 1e-12) + 1e-15)]
+        if with_slope:
+            m3s = torch.maximum(self._slope_third(tl), self._slope_third(th))
+            for point in self._SLOPE_CRITICAL:  # an extreme inside T's range (padded)
+                value = float(self._slope_third(torch.tensor(point, dtype=DTYPE)))
+                inside = (tl <= point + 1e-12) & (th >= point - 1e-12)
+                m3s = torch.where(inside, m3s.clamp_min(value), m3s)
+            terms.append((sech2, -2.0 * t * sech2, sech2 * (3.0 * t * t - 1.0), m3s * (1 + 1e-12) + 1e-13))
+        forms = self._expansions(lo, hi, terms)
+        narrow = (hi - lo) < self.WIDE
+        h = self._pick_wide(lo, hi, forms[0], AffineForm.tanh, narrow)
+        if not with_slope:
+            return h, None
+        slope = forms[1]
+        if not bool(narrow.all()):  # where h may be the relaxation: 1 - h^2, per quantity
+            fallback = 1.0 - h.square()
+            slope = self._new(torch.where(narrow[:, None], slope.coef, fallback.coef),
+                              torch.where(narrow, slope.r, fallback.r))
+        return h, slope
 
     def sin(self) -> "TaylorForm":
         lo, hi = self.bounds()
@@ -544,10 +626,11 @@ class TaylorForm(AffineForm):
     """Inputs narrower than this everywhere keep the expansion (its remainder, ~ w^3, is
     then far below a relaxation's ~ w^2) without computing the relaxation to compare."""
 
-    def _pick_wide(self, lo, hi, taylor: "TaylorForm", relaxation) -> "TaylorForm":
+    def _pick_wide(self, lo, hi, taylor: "TaylorForm", relaxation, narrow=None) -> "TaylorForm":
         # Decided per box and quantity, so a box's bounds do not depend on the others in
         # its batch; the relaxation is computed only when some input is wide.
-        narrow = (hi - lo) < self.WIDE
+        if narrow is None:
+            narrow = (hi - lo) < self.WIDE
         if bool(narrow.all()):
             return taylor
         return self._pick(taylor, relaxation(self), keep_first=narrow)
@@ -577,24 +660,31 @@ def _packed_indices(d: int):
 
 
 def _packed_outer(gx: torch.Tensor, gy: torch.Tensor, d: int) -> torch.Tensor:
-    """The packed coefficients of (g_x^T s)(g_y^T s): [B, d(d+1)/2, n].
+    """The packed coefficients of (g_x^T s)(g_y^T s): [B, d(d+1)/2, n]."""
+    out = torch.zeros(gx.shape[0], d * (d + 1) // 2, gx.shape[-1], dtype=gx.dtype)
+    _add_packed_outer(out, gx, gy, d)
+    return out
 
-    Built row by row of the upper triangle (the packed order): row i holds g_x,i g_y,i
-    and, for j > i, g_x,i g_y,j + g_x,j g_y,i (2 g_i g_j for a square, the same float64
-    value). No [B, d, d, n] temporary and no gather: this runs for every product of the
+
+def _add_packed_outer(out: torch.Tensor, gx: torch.Tensor, gy: torch.Tensor, d: int) -> None:
+    """Adds the packed coefficients of (g_x^T s)(g_y^T s) to ``out`` [B, d(d+1)/2, n].
+
+    Row by row of the upper triangle (the packed order): row i gets g_x,i g_y,i and, for
+    j > i, g_x,i g_y,j + g_x,j g_y,i (2 g_i g_j for a square, ``gx is gy``). No
+    [B, d, d, n] temporary and no gather: this runs for every product of the
     second-order forms, on the verifier's largest tensors."""
-    rows = []
     square = gx is gy
+    start = 0
     for i in range(d):
         gxi, gyi = gx[:, i:i + 1], gy[:, i:i + 1]
-        row = gxi * gy[:, i:d]
+        row = out[:, start:start + d - i]
+        row.addcmul_(gy[:, i:d], gxi)
         if i + 1 < d:
             if square:
-                row[:, 1:] *= 2.0
+                row[:, 1:].addcmul_(gx[:, i + 1:d], gxi)
             else:
-                row[:, 1:] += gx[:, i + 1:d] * gyi
-        rows.append(row)
-    return torch.cat(rows, 1)
+                row[:, 1:].addcmul_(gx[:, i + 1:d], gyi)
+        start += d - i
 
 
 class EnclosureMath:
@@ -684,9 +774,7 @@ def sum_of_products(x: AffineForm, y: AffineForm) -> QuadraticForm:
     affine parts (for second-order forms, everything up to degree two), the rest enclosed,
     and the interval sum of the factors' ranges as a second bound."""
     if isinstance(x, TaylorForm):
-        q = (x.square() if x is y else x.product(y)).sum().to_quadratic()
-        q.known = _interval_sum_of_products(x, y)
-        return q
+        return _taylor_sum_of_products(x, y)
     same = x is y
     x, y = _aligned(x, y)
     if same:
@@ -701,6 +789,59 @@ def sum_of_products(x: AffineForm, y: AffineForm) -> QuadraticForm:
     r = (x.r * (cy.abs() + sy) + y.r * (cx.abs() + sx) + x.r * y.r).sum(-1)
     r = r + (_gamma(n) + ELEMENTWISE_MARGIN) * (x.magnitude() * y.magnitude()).sum(-1)
     return QuadraticForm(c, g, H, r, _interval_sum_of_products(x, y))
+
+
+def _taylor_sum_of_products(x: "TaylorForm", y: "TaylorForm") -> QuadraticForm:
+    """sum_i x_i y_i of second-order forms as one quadratic form, summed as it is built.
+
+    Per quantity, the product keeps what TaylorForm.product keeps (c_x c_y, the linear
+    terms c_x g_y + c_y g_x, and c_x a_y + c_y a_x plus the outer product of the box
+    coordinates' linear parts) and encloses the same rest; the sums over the quantities
+    are matrix products, with no [B, K, n] product tensor. A quantity whose interval
+    product is narrower than a bound of its form's width enters as that interval.
+    Rounding: the products and the n-term sums are within (ELEMENTWISE_MARGIN + 4 gamma_n)
+    times the sum of the factors' magnitudes' products."""
+    same = x is y
+    x, y = _aligned(x, y)
+    if same:
+        y = x
+    b, d = x._b, x._d
+    cx, cy, gx, gy, ax, ay = x.c, y.c, x.g, y.g, x.a, y.a
+    Gxb, Gxe, Ax = x._abs_sums()
+    Gyb, Gye, Ay = y._abs_sums()
+    Px, Py = cx.abs() + Gxb + Gxe + Ax, cy.abs() + Gyb + Gye + Ay
+    rest = ((Gxb + Gxe) * Ay + Ax * (Gyb + Gye) + Ax * Ay + Gxb * Gye + Gxe * Gyb + Gxe * Gye
+            + x.r * Py + y.r * Px + x.r * y.r)
+    # The product form's width, bounded from its factors, against the interval product.
+    width = cx.abs() * (Gyb + Gye + Ay) + cy.abs() * (Gxb + Gxe + Ax) + Gxb * Gyb + rest
+    xl, xh = x.bounds()
+    yl, yh = y.bounds()
+    corners = torch.stack([xl * yl, xl * yh, xh * yl, xh * yh])  # as TaylorForm.product narrows
+    p_lo, p_hi = corners.amin(0), corners.amax(0)
+    pad = ELEMENTWISE_MARGIN * torch.maximum(p_lo.abs(), p_hi.abs())
+    p_lo, p_hi = p_lo - pad, p_hi + pad
+    interval = (p_hi - p_lo) < width
+    keep = (~interval).to(DTYPE)
+    mx, my = keep * cx, keep * cy  # [B, n]
+    c = (mx * cy).sum(-1) + torch.where(interval, 0.5 * (p_lo + p_hi), torch.zeros_like(cx)).sum(-1)
+    g = (gy @ mx[..., None] + gx @ my[..., None])[..., 0]  # [B, d]
+    a = (ay @ mx[..., None] + ax @ my[..., None])[..., 0]  # [B, b(b+1)/2]
+    gxb = gx[:, :b] * keep[:, None]
+    M = gxb @ gy[:, :b].transpose(1, 2)  # sum_i keep_i g_x,i g_y,i^T [B, b, b]
+    I, J, _ = _packed_indices(b)
+    B = cx.shape[0]
+    H = torch.zeros(B, d, d, dtype=DTYPE)
+    H[:, :b, :b] = 0.5 * (M + M.transpose(1, 2))
+    off = I != J
+    H[:, I[off], J[off]] += 0.5 * a[:, off]
+    H[:, J[off], I[off]] += 0.5 * a[:, off]
+    H[:, I[~off], I[~off]] += a[:, ~off]
+    r = torch.where(interval, 0.5 * (p_hi - p_lo) * (1 + 1e-15), rest).sum(-1)
+    mags = ((Px + x.r) * (Py + y.r)).sum(-1) + (p_lo.abs() + p_hi.abs()).sum(-1)
+    r = r + (ELEMENTWISE_MARGIN + 4.0 * _gamma(x.n)) * (mags + r)
+    q = QuadraticForm(c, g, H, r)
+    q.known = _interval_sum_of_products(x, y)
+    return q
 
 
 def _interval_sum_of_products(x: AffineForm, y: AffineForm) -> tuple[torch.Tensor, torch.Tensor]:

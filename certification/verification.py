@@ -164,8 +164,8 @@ class CandidateGraph:
             return sum_of_products(w, w), sum_of_products(w, f.matmul(self.Lt)).scale(2.0)
         h, dh = x.scale(self.scale), f.scale(self.scale)
         for W in self.weights:
-            h = h.matmul(W).tanh()
-            dh = (1.0 - h.square()) * dh.matmul(W)
+            h, slope = h.matmul(W).tanh_and_slope()  # slope = 1 - tanh^2
+            dh = slope * dh.matmul(W)
         return sum_of_products(h, h), sum_of_products(h, dh).scale(2.0)
 
 

@@ -62,13 +62,25 @@ def test_each_operation_encloses_sampled_values(seed, form):
             (1.0 - x.matmul(W, b).tanh().square()) * y.matmul(W),
             (1 - torch.tanh(X @ W.T + b) ** 2) * (Y @ W.T)),
     }
+    h, slope = x.matmul(W, b).tanh_and_slope()
+    H = torch.tanh(X @ W.T + b)
+    cases["tanh_and_slope: tanh"] = (h, H)
+    cases["tanh_and_slope: 1 - tanh^2"] = (slope, 1 - H * H)
+    cases["tanh_and_slope: slope times a layer"] = (slope * y.matmul(W), (1 - H * H) * (Y @ W.T))
+    # The same after the remainders became symbols of their own (as after the policy).
+    xs = x.matmul(W, b).with_fresh_symbols()
+    hs, slopes = xs.tanh_and_slope()
+    cases["symbols: tanh_and_slope: tanh"] = (hs, H)
+    cases["symbols: tanh_and_slope: 1 - tanh^2"] = (slopes, 1 - H * H)
+    cases["symbols: product with a form without them"] = (slopes * y.matmul(W), (1 - H * H) * (Y @ W.T))
     for name, (form, true) in cases.items():
         assert _encloses(form, true) == 0, name
     # Quadratic forms at the outputs: both the interval and the dual bounds.
-    h = x.matmul(W, b).tanh()
-    H = torch.tanh(X @ W.T + b)
     for name, q, true in (("sum of squares", sum_of_products(h, h), (H * H).sum(-1)),
-                          ("sum of products", sum_of_products(h, y.matmul(W)), (H * (Y @ W.T)).sum(-1))):
+                          ("sum of products", sum_of_products(h, y.matmul(W)), (H * (Y @ W.T)).sum(-1)),
+                          ("symbols: sum of squares", sum_of_products(hs, hs), (H * H).sum(-1)),
+                          ("symbols: sum of products", sum_of_products(hs, slopes * y.matmul(W)),
+                           (H * (1 - H * H) * (Y @ W.T)).sum(-1))):
         for lo, hi in (q.interval_bounds(), q.bounds()):
             assert int(((true < lo[None]) | (true > hi[None])).sum()) == 0, name
 
@@ -291,3 +303,26 @@ def test_closed_loop_bounds_hold_on_sampled_states(name):
     assert np.all(v >= out["V_lo"].numpy()[None] - tol(v)) and np.all(v <= out["V_hi"].numpy()[None] + tol(v))
     assert np.all(vd <= out["Vd_hi"].numpy()[None] + tol(vd))
     assert all(np.isfinite(out[k].numpy()).all() for k in ("V_lo", "V_hi", "Vd_hi"))  # not vacuous
+
+
+def test_fused_second_order_operations_are_as_tight_as_their_compositions():
+    """tanh_and_slope's own expansion of 1 - tanh^2 and the fused sum of products are
+    faster forms of 1 - h^2 and (h * y).sum(): where the inputs are narrow (the search's
+    boxes near the target) they must not be looser than those compositions (the slope,
+    whose remainder is its own, by at most 1 % on 1 % of them)."""
+    x, X, y, Y = _random_inputs(4, form=TaylorForm)
+    W = torch.randn(4, N, dtype=F64, generator=torch.Generator().manual_seed(4))
+    z = x.matmul(W)
+    lo, hi = z.bounds()
+    narrow = ((hi - lo) < TaylorForm.WIDE).all(-1)
+    assert 1000 < int(narrow.sum()) < BOXES  # both kinds of boxes are met
+    h, slope = z.tanh_and_slope()
+    composed = 1.0 - h.square()
+    width = lambda f: (f.bounds()[1] - f.bounds()[0])[narrow]
+    ratio = width(slope) / width(composed)  # its own remainder: at most 1 % wider in the 99th percentile
+    assert float(ratio.median()) <= 1.0 + 1e-9 and float(torch.quantile(ratio, 0.99)) <= 1.01
+    dy = y.matmul(W)
+    for fused, plain in ((sum_of_products(h, h), h.square().sum().to_quadratic()),
+                         (sum_of_products(h, slope * dy), h.product(slope * dy).sum().to_quadratic())):
+        (flo, fhi), (plo, phi) = fused.bounds(), plain.bounds()
+        assert float(torch.quantile(((fhi - flo) / (phi - plo))[narrow], 0.99)) <= 1.0 + 1e-6
