@@ -56,9 +56,8 @@ def main():
     print(f"{'bounds':<34} {'boxes/s':>10} {'V_dot upper - sampled max (median)':>36} {'proved V_dot < 0':>17}")
     chunk = VerificationSettings().bound_chunk
 
-    def in_chunks(b, size):
-        parts = [b.evaluate(zc[i:i + size], zr[i:i + size], True, 0.0, 0.0) for i in range(0, B, size)]
-        return {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+    def in_chunks(b, size):  # every bound tightened in full (delta None), as the search does where undecided
+        return b.evaluate(zc, zr, True, 0.0, None, chunk=size)
 
     rows = []
     for name, b, size in ((f"enclosures, chunks of {chunk} (search)", enclosures, chunk),

@@ -434,17 +434,17 @@ class TaylorForm(AffineForm):
         a_jj s_j^2 by its exact range, the cross terms by +-|a_ij|, the symbols by +-|g|."""
         if self._range is None:
             _, _, diag = _packed_indices(self._b)
-            g, a = self.g[:, :self._b], self.a
-            ad = a[:, diag]
-            e1, e2 = g + ad, -g + ad
-            lo, hi = torch.minimum(e1, e2), torch.maximum(e1, e2)
-            safe = torch.where(ad != 0, ad, torch.ones_like(ad))
-            inside = (ad != 0) & ((g / (2 * safe)).abs() <= 1)
-            vertex = -g * g / (4 * safe)
-            lo = torch.where(inside, torch.minimum(lo, vertex), lo).sum(1)
-            hi = torch.where(inside, torch.maximum(hi, vertex), hi).sum(1)
+            g, ad = self.g[:, :self._b], self.a[:, diag]
+            ga, aa = g.abs(), ad.abs()
+            # g s + a s^2 spans [a - |g|, a + |g|] from s = +-1, and the vertex -g^2 / (4 a)
+            # (at |s| = |g| / (2 |a|) < 1) lowers the minimum for a > 0, raises the maximum for a < 0.
+            # (-g^2 / (4 a) - (a - |g|) = -(2 a - |g|)^2 / (4 a): the vertex is the extreme there.)
+            inside = ga < 2.0 * aa
+            vertex = -(g * g) / (4.0 * torch.where(inside, ad, torch.ones_like(ad)))
+            lo = torch.where(inside & (ad > 0), vertex, ad - ga).sum(1)
+            hi = torch.where(inside & (ad < 0), vertex, ad + ga).sum(1)
             Gb, Ge, A = self._abs_sums()
-            off = A - ad.abs().sum(1) + Ge
+            off = A - aa.sum(1) + Ge
             err = ELEMENTWISE_MARGIN * (Gb + Ge + A)
             self._range = (lo - off - err, hi + off + err)
         return self._range
@@ -741,13 +741,18 @@ class QuadraticForm:
         lo, hi = self.interval_bounds()
         return self.tightened_lower(lo), self.tightened_upper(hi)
 
-    def tightened_upper(self, hi: torch.Tensor, where: torch.Tensor | None = None) -> torch.Tensor:
-        """``hi`` lowered by the dual bound on the boxes ``where`` (all when None)."""
+    def tightened_upper(self, hi: torch.Tensor, where: torch.Tensor | None = None,
+                        goal: float | None = None) -> torch.Tensor:
+        """``hi`` lowered by the dual bound on the boxes ``where`` (all when None). With a
+        ``goal``, the multipliers' search may stop once each box's bound is below it or
+        provably cannot get there (a decision's threshold: the bound stays sound, only
+        less tight where it was already decided)."""
         idx = torch.arange(len(hi)) if where is None else torch.nonzero(where)[:, 0]
         if len(idx) == 0 or self.g.shape[-1] == 0:  # nothing to tighten, or plain intervals
             return hi
         err = ELEMENTWISE_MARGIN * (self.c[idx].abs() + self.r[idx])
-        up = self.c[idx] + box_qp_upper(self.g[idx], self.H[idx]) + self.r[idx] + err
+        qp_goal = None if goal is None else goal - self.c[idx] - self.r[idx] - err
+        up = self.c[idx] + box_qp_upper(self.g[idx], self.H[idx], goal=qp_goal) + self.r[idx] + err
         out = hi.clone()
         out[idx] = torch.minimum(hi[idx], up)
         return out
@@ -757,9 +762,58 @@ class QuadraticForm:
         neg = QuadraticForm(-self.c, -self.g, -self.H, self.r)
         return -neg.tightened_upper(-lo, where)
 
+    @staticmethod
+    def cat(forms: list) -> "QuadraticForm":
+        """The forms of several batches (over the same coordinates) as one batch."""
+        known = None
+        if all(f.known is not None for f in forms):
+            known = (torch.cat([f.known[0] for f in forms]), torch.cat([f.known[1] for f in forms]))
+        return QuadraticForm(*(torch.cat([getattr(f, k) for f in forms]) for k in ("c", "g", "H", "r")), known)
+
+
     def sensitivity(self) -> torch.Tensor:
         """How much each normalised coordinate moves the form [B, d] (for splitting)."""
         return self.g.abs() + self.H.abs().sum(-1) + torch.diagonal(self.H, dim1=1, dim2=2).abs()
+
+
+def tighten_many(requests: list) -> list:
+    """Several dual tightenings in one search over the multipliers (its cost is mostly
+    per iteration, not per row). Each request is (form, bound, where, goal, side):
+    ``bound`` an upper (side "upper") or lower ("lower") bound [B] of ``form``, lowered
+    (raised) by the dual bound on the rows ``where`` (all when None), the search for a
+    row stopping early as in QuadraticForm.tightened_upper once it is decided against
+    ``goal`` (None: never). Returns the new bounds, in order."""
+    gs, Hs, cs, rs, goals, rows = [], [], [], [], [], []
+    for q, bound, where, goal, side in requests:
+        idx = torch.arange(len(bound)) if where is None else torch.nonzero(where)[:, 0]
+        rows.append(idx)
+        if len(idx) == 0 or q.g.shape[-1] == 0:
+            continue
+        sign = 1.0 if side == "upper" else -1.0
+        c, r = sign * q.c[idx], q.r[idx]
+        err = ELEMENTWISE_MARGIN * (c.abs() + r)
+        gs.append(sign * q.g[idx])
+        Hs.append(sign * q.H[idx])
+        cs.append(c + r + err)
+        goals.append(torch.full_like(c, math.nan) if goal is None else sign * goal - c - r - err)
+    if not gs:
+        return [bound for _, bound, *_ in requests]
+    d = max(g.shape[-1] for g in gs)  # V has no symbols where V_dot has the policy's: zeros
+    gs = [torch.nn.functional.pad(g, (0, d - g.shape[-1])) for g in gs]
+    Hs = [torch.nn.functional.pad(H, (0, d - H.shape[-1], 0, d - H.shape[-1])) for H in Hs]
+    qp = box_qp_upper(torch.cat(gs), torch.cat(Hs), goal=torch.cat(goals))
+    ups = torch.cat(cs) + qp  # the tightened upper bound of sign * form
+    out, start = [], 0
+    for (q, bound, where, goal, side), idx in zip(requests, rows):
+        if len(idx) == 0 or q.g.shape[-1] == 0:
+            out.append(bound)
+            continue
+        up = ups[start:start + len(idx)]
+        start += len(idx)
+        new = bound.clone()
+        new[idx] = torch.minimum(bound[idx], up) if side == "upper" else torch.maximum(bound[idx], -up)
+        out.append(new)
+    return out
 
 
 def _aligned(*forms: AffineForm) -> list:
@@ -860,7 +914,8 @@ def _interval_sum_of_products(x: AffineForm, y: AffineForm) -> tuple[torch.Tenso
     return p_lo.sum(-1) - pad, p_hi.sum(-1) + pad
 
 
-def box_qp_upper(g: torch.Tensor, H: torch.Tensor, iterations: int = 30) -> torch.Tensor:
+def box_qp_upper(g: torch.Tensor, H: torch.Tensor, iterations: int = 30,
+                 goal: torch.Tensor | None = None) -> torch.Tensor:
     """A sound upper bound of g^T s + s^T H s over s in [-1, 1]^d, for a batch.
 
     Weak duality with diagonal multipliers lambda >= 0: for every s in the box,
@@ -870,14 +925,20 @@ def box_qp_upper(g: torch.Tensor, H: torch.Tensor, iterations: int = 30) -> torc
     in floating point, the value is taken at the computed s0 = M^-1 g / 2 and corrected
     by |g - 2 M s0|^2 / (4 mu), mu > 0 a lower bound of M's eigenvalues.
 
-    Args: g [B, d], H [B, d, d] symmetric. Returns [B]; +inf where no multiplier made M
-    safely definite (the interval bound then stands alone).
+    Args: g [B, d], H [B, d, d] symmetric; ``goal`` [B] (optional): the search stops early
+    once every bound is below its goal or a feasible point's value shows it cannot get
+    there. Returns [B]; +inf where no multiplier made M safely definite (the interval
+    bound then stands alone).
     """
-    return _sound_dual_value(g, H, _dual_search(g, H, iterations))
+    return _sound_dual_value(g, H, _dual_search(g, H, iterations, goal))
 
 
-def _dual_search(g: torch.Tensor, H: torch.Tensor, iterations: int) -> torch.Tensor:
-    """The multipliers lambda [B, d] with the lowest dual value seen (inf rows: none)."""
+def _dual_search(g: torch.Tensor, H: torch.Tensor, iterations: int, goal: torch.Tensor | None = None) -> torch.Tensor:
+    """The multipliers lambda [B, d] with the lowest dual value seen (inf rows: none).
+    With ``goal``, every 5 iterations the rows that are decided leave the search: those
+    whose dual value is below their goal (with room for the sound value's correction)
+    and those whose primal value, the objective at the clipped stationary point, is
+    above it (no multiplier can bring them there)."""
     B, d = g.shape
     eye = torch.eye(d, dtype=DTYPE)
     top = torch.linalg.eigvalsh(H)[:, -1:]
@@ -885,19 +946,49 @@ def _dual_search(g: torch.Tensor, H: torch.Tensor, iterations: int) -> torch.Ten
     lam = (top.clamp_min(0) + 0.5 * g.abs().sum(-1, keepdim=True) / math.sqrt(d) + 1e-9 * scale).expand(B, d).clone()
     best_val = torch.full((B,), math.inf, dtype=DTYPE)
     best_lam = lam.clone()
-    for _ in range(iterations):
-        L, info = torch.linalg.cholesky_ex(torch.diag_embed(lam) - H)
+    rows = None  # the rows still searched (None: all)
+    gs, Hs, scales, val_best = g, H, scale, best_val.clone()
+    lower = torch.full((B,), -math.inf, dtype=DTYPE)
+    for it in range(iterations):
+        L, info = torch.linalg.cholesky_ex(torch.diag_embed(lam) - Hs)
         ok = info == 0
-        y = torch.cholesky_solve(g[..., None], torch.where(ok[:, None, None], L, eye))[..., 0]
-        val = lam.sum(-1) + 0.25 * (g * y).sum(-1)
-        improve = ok & (val < best_val)
-        best_val = torch.where(improve, val, best_val)
-        best_lam = torch.where(improve[:, None], lam, best_lam)
+        y = torch.cholesky_solve(gs[..., None], torch.where(ok[:, None, None], L, eye))[..., 0]
+        val = lam.sum(-1) + 0.25 * (gs * y).sum(-1)
+        improve = ok & (val < val_best)
+        val_best = torch.where(improve, val, val_best)
+        if rows is None:
+            best_lam = torch.where(improve[:, None], lam, best_lam)
+        else:
+            best_lam[rows] = torch.where(improve[:, None], lam, best_lam[rows])
+        if goal is not None and it % 5 == 4 and it + 1 < iterations:
+            s = (0.5 * y).clamp(-1, 1)  # a point of the box: q(s) <= max q
+            primal = torch.where(ok, (gs * s).sum(-1) + (s * (Hs @ s[..., None])[..., 0]).sum(-1), -math.inf)
+            lower = torch.maximum(lower, primal)
+            room = 1e-6 * (val_best.abs() + goal.abs())
+            going = ~((val_best + room <= goal) | (lower > goal))
+            _store(best_val, rows, val_best)
+            if not bool(going.any()):
+                rows = torch.zeros(0, dtype=torch.long)
+                break
+            if not bool(going.all()):
+                keep = torch.nonzero(going)[:, 0]
+                rows = keep if rows is None else rows[keep]
+                gs, Hs, scales, val_best, lower, goal = gs[keep], Hs[keep], scales[keep], val_best[keep], lower[keep], goal[keep]
+                lam, y, ok = lam[keep], y[keep], ok[keep]
         # d(value)/d lambda_j = 1 - (y_j / 2)^2; an indefinite M doubles lambda.
         grad = 1 - 0.25 * y * y
         step = torch.where(ok[:, None], torch.exp((-0.5 * grad).clamp(-1, 1)), torch.full_like(lam, 2.0))
-        lam = torch.maximum(lam * step, 1e-12 * scale)
+        lam = torch.maximum(lam * step, 1e-12 * scales)
+    _store(best_val, rows, val_best)
     return torch.where(torch.isfinite(best_val)[:, None], best_lam, torch.full_like(best_lam, math.inf))
+
+
+def _store(full: torch.Tensor, rows, part: torch.Tensor) -> None:
+    """full[rows] = part (rows None: all rows)."""
+    if rows is None:
+        full.copy_(part)
+    elif len(rows):
+        full[rows] = part
 
 
 def _sound_dual_value(g: torch.Tensor, H: torch.Tensor, lam: torch.Tensor) -> torch.Tensor:

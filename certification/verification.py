@@ -42,7 +42,8 @@ import numpy as np
 import torch
 
 from certification.lyapunov import NeuralLyapunov, QuadraticLyapunov, closed_loop_jacobian, growth_rates
-from certification.enclosures import DTYPE, AffineForm, EnclosureMath, QuadraticForm, TaylorForm, sum_of_products
+from certification.enclosures import (DTYPE, AffineForm, EnclosureMath, QuadraticForm, TaylorForm, sum_of_products,
+                                      tighten_many)
 from controllers.files import atomic_torch_save, safe_torch_load
 from controllers.policy import PolicyNetwork, in_dtype
 from controllers.training_loop import compute_device, progress_bar
@@ -255,37 +256,59 @@ class ClosedLoopBounds:
         # carry them with their signs (a layer would otherwise multiply them by |W|).
         return h.matmul(W, b).clip(self.u_lo, self.u_hi).with_fresh_symbols()
 
-    def evaluate(self, zc: torch.Tensor, zr: torch.Tensor, with_vdot: bool = True, rho: float = 0.0,
-                 delta: float = 0.0, in_state_coordinates: bool = False) -> dict:
+    def evaluate(self, zc: torch.Tensor, zr: torch.Tensor, with_vdot=True, rho: float = 0.0,
+                 delta: Optional[float] = 0.0, in_state_coordinates: bool = False, chunk: Optional[int] = None) -> dict:
         """Bounds for boxes zc +- zr [B, d]: x_lo, x_hi [B, n_x]; V_lo, V_hi [B]; and with
-        ``with_vdot`` Vd_hi [B] and a per-dimension split score [B, d].
+        ``with_vdot`` Vd_hi [B] and a per-dimension split score [B, d]. ``with_vdot``
+        "V_lo" or "V_hi" asks for V alone with only that bound dual-tightened (the other
+        is its interval bound: sound, and all a search on that side reads).
 
-        The dual bounds, the costly part, tighten only what can change a decision: V_dot's
-        upper bound where the interval bound misses -delta, V's upper bound where it might
-        fall below rho, and V's lower bound of the boxes left open. With
+        The enclosures are computed ``chunk`` boxes at a time (all at once when None: see
+        VerificationSettings.bound_chunk); their quadratic outputs are then tightened
+        together. The dual bounds, the costly part, tighten only what can change a
+        decision: V_dot's upper bound where the interval bound misses -delta (its search
+        stopping once -delta is met or out of reach), V's upper bound where it might fall
+        below rho, and V's lower bound of the boxes left open; ``delta`` None tightens
+        V_dot's and V's bounds in full on every box (to measure them). With
         ``in_state_coordinates`` the boxes are in x itself (T = I)."""
         T = torch.eye(self.T.shape[0], dtype=DTYPE) if in_state_coordinates else self.T
-        # V alone has no tangent chain for second-order terms to help: affine forms suffice.
-        x, x_lo, x_hi = self._state(zc, zr, T, self.order if with_vdot else 1)
-        out = {"x_lo": x_lo, "x_hi": x_hi}
-        if not with_vdot:
-            out["V_lo"], out["V_hi"] = self.graph.value(x).bounds()
-            self.boxes_bounded += len(zc)
+        step = int(chunk) if chunk else max(len(zc), 1)
+        parts = [self._forms(zc[i:i + step], zr[i:i + step], T, with_vdot) for i in range(0, max(len(zc), 1), step)]
+        out = {k: torch.cat([p[0][k] for p in parts]) for k in ("x_lo", "x_hi")}
+        V = QuadraticForm.cat([p[1] for p in parts])
+        v_lo, v_hi = V.interval_bounds()
+        self.boxes_bounded += len(zc)
+        if with_vdot is not True:
+            if with_vdot is False:
+                out["V_lo"], out["V_hi"] = V.bounds()
+            elif with_vdot == "V_lo":
+                out["V_lo"], out["V_hi"] = V.tightened_lower(v_lo), v_hi
+            else:
+                out["V_lo"], out["V_hi"] = v_lo, V.tightened_upper(v_hi)
             return out
+        Vd = QuadraticForm.cat([p[2] for p in parts])
+        _, vd_hi = Vd.interval_bounds()
+        every = delta is None  # no decision to take: V_dot's and V's bounds tightened in full, on every box
+        vd_hi, v_hi = tighten_many([(Vd, vd_hi, None if every else vd_hi > -delta, None if every else -delta, "upper"),
+                                    (V, v_hi, (v_hi >= rho) & (v_lo < rho), rho, "upper")])  # V_hi: read against rho
+        v_lo, = tighten_many([(V, v_lo, None if every else vd_hi > -delta, None, "lower")])
+        out["V_lo"], out["V_hi"], out["Vd_hi"] = v_lo, v_hi, vd_hi
+        out["score"] = Vd.sensitivity()[:, :zc.shape[1]]  # split where V_dot's enclosure varies most
+        return out
+
+    def _forms(self, zc: torch.Tensor, zr: torch.Tensor, T: torch.Tensor, with_vdot):
+        """({x_lo, x_hi}, V's quadratic form, V_dot's or None) for one chunk of boxes."""
+        # V alone has no tangent chain for second-order terms to help: affine forms suffice.
+        x, x_lo, x_hi = self._state(zc, zr, T, self.order if with_vdot is True else 1)
+        box = {"x_lo": x_lo, "x_hi": x_hi}
+        if with_vdot is not True:
+            return box, self.graph.value(x), None
         u = self.thrust(x)
         xs = [x.column(i) for i in range(self.spec.num_states)]
         us = [u.column(j) for j in range(self.spec.num_controls)]
         f = type(x).stack(self.spec.derivatives(xs, us, self.spec.parameters, EnclosureMath))
         V, Vd = self.graph.value_and_derivative(x, f)
-        v_lo, v_hi = V.interval_bounds()
-        _, vd_hi = Vd.interval_bounds()
-        vd_hi = Vd.tightened_upper(vd_hi, vd_hi > -delta)
-        v_hi = V.tightened_upper(v_hi, (v_hi >= rho) & (v_lo < rho))
-        v_lo = V.tightened_lower(v_lo, vd_hi > -delta)
-        out["V_lo"], out["V_hi"], out["Vd_hi"] = v_lo, v_hi, vd_hi
-        out["score"] = Vd.sensitivity()[:, :zc.shape[1]]  # split where V_dot's enclosure varies most
-        self.boxes_bounded += len(zc)
-        return out
+        return box, V, Vd
 
     SAMPLE_ROWS = 8192
     """States per torch call of true_value(s): larger batches of the NNLF's 300-wide float64
@@ -349,13 +372,10 @@ def _evaluate_np(bounds: ClosedLoopBounds, zc: np.ndarray, zr: np.ndarray, with_
 
 
 def _evaluate_here(bounds, zc, zr, with_vdot, chunk, rho, delta, in_state_coordinates) -> dict:
-    parts = []
-    for i in range(0, len(zc), chunk):
-        with torch.no_grad():
-            out = bounds.evaluate(torch.as_tensor(zc[i:i + chunk]), torch.as_tensor(zr[i:i + chunk]), with_vdot,
-                                  rho, delta, in_state_coordinates)
-        parts.append({k: v.numpy() for k, v in out.items()})
-    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    with torch.no_grad():
+        out = bounds.evaluate(torch.as_tensor(zc), torch.as_tensor(zr), with_vdot, rho, delta, in_state_coordinates,
+                              chunk=chunk)
+    return {k: v.numpy() for k, v in out.items()}
 
 
 class _LocalWorkers:
@@ -442,7 +462,7 @@ def minimum_of_v(bounds: ClosedLoopBounds, lower: np.ndarray, upper: np.ndarray,
     "upper_sample": the least V seen at a box centre, "boxes", "seconds", "converged"}."""
     scale = np.abs(torch.linalg.inv(bounds.T).numpy()).sum(0)  # whitened length per state unit
     c_q, r_q = 0.5 * (lower + upper), 0.5 * (upper - lower)
-    lo_q = _evaluate_np(bounds, c_q, r_q, False, chunk, in_state_coordinates=True)["V_lo"]
+    lo_q = _evaluate_np(bounds, c_q, r_q, "V_lo", chunk, in_state_coordinates=True)["V_lo"]
     best = float(bounds.true_value(c_q).min())
     start, boxes = time.perf_counter(), len(c_q)
     while (len(lo_q) and time.perf_counter() - start < seconds and best - lo_q.min() > relative_gap * abs(best)
@@ -452,7 +472,7 @@ def minimum_of_v(bounds: ClosedLoopBounds, lower: np.ndarray, upper: np.ndarray,
         keep = np.ones(len(lo_q), bool)
         keep[sel] = False
         cc, cr = _split(c_q[sel], r_q[sel], np.argmax(r_q[sel] * scale, axis=1))
-        lo_c = _evaluate_np(bounds, cc, cr, False, chunk, in_state_coordinates=True)["V_lo"]
+        lo_c = _evaluate_np(bounds, cc, cr, "V_lo", chunk, in_state_coordinates=True)["V_lo"]
         boxes += len(cc)
         best = min(best, float(bounds.true_value(cc).min()))
         lo_q, c_q, r_q = np.concatenate([lo_q[keep], lo_c]), np.concatenate([c_q[keep], cc]), np.concatenate([r_q[keep], cr])
@@ -477,7 +497,7 @@ def v_at_most(bounds: ClosedLoopBounds, lower: np.ndarray, upper: np.ndarray, le
         cc, cr, c_q, r_q = c_q[:take], r_q[:take], c_q[take:], r_q[take:]
         if bounds.true_value(cc).max() > level:
             return False
-        open_ = _evaluate_np(bounds, cc, cr, False, chunk, in_state_coordinates=True)["V_hi"] > level
+        open_ = _evaluate_np(bounds, cc, cr, "V_hi", chunk, in_state_coordinates=True)["V_hi"] > level
         if open_.any():
             sc, sr = _split(cc[open_], cr[open_], np.argmax(cr[open_] * scale, axis=1))
             c_q, r_q = np.concatenate([c_q, sc]), np.concatenate([r_q, sr])

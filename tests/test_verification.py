@@ -95,6 +95,14 @@ def test_box_qp_bound_holds_and_is_exact_in_one_dimension():
                    torch.tensor(list(itertools.product([-1.0, 1.0], repeat=D)), dtype=F64)[:, None].expand(-1, BOXES, -1)])
     vals = torch.einsum("sbd,bd->sb", s, gv) + torch.einsum("sbd,bde,sbe->sb", s, Hm, s)
     assert bool((vals <= ub[None]).all())
+    # With a goal per row (a decision's threshold) the search stops early: still sound, and
+    # every row the full search puts clearly below its goal is still put below it.
+    goal = ub * (1 + 0.2 * (torch.rand(BOXES, generator=g, dtype=F64) - 0.5))
+    ub_goal = box_qp_upper(gv, Hm, goal=goal)
+    assert bool((vals <= ub_goal[None]).all())
+    clear = ub <= goal - 1e-5 * goal.abs()
+    assert 1000 < int(clear.sum()) < BOXES
+    assert bool((ub_goal[clear] <= goal[clear] + 1e-9 * goal[clear].abs()).all())
     # One coordinate, a concave quadratic: the bound reaches the exact maximum, 0.09 at s = 0.3,
     # to within the multipliers' search (the interval bound of the same form gives 0.6).
     g1, h1 = torch.tensor([[0.6]], dtype=F64), torch.tensor([[[-1.0]]], dtype=F64)
@@ -295,14 +303,19 @@ def test_closed_loop_bounds_hold_on_sampled_states(name):
                         np.broadcast_to(np.array(list(itertools.product([-1.0, 1.0], repeat=6)))[:, None], (64, B, 6))])
     X = ((zc.numpy()[None] + zr.numpy()[None] * s) @ T.numpy().T)  # [128, B, 6]
     v, vd = (a.reshape(len(s), B) for a in bounds.true_values(X.reshape(-1, 6)))
-    # rho at V's median makes V's upper bound tightened where it straddles rho; a huge
-    # delta makes V_dot's upper bound and V's lower bound tightened on every box.
-    out = bounds.evaluate(zc, zr, True, float(np.median(v)), 1e9)
+    # rho at V's median makes V's upper bound tightened where it straddles rho; delta None
+    # makes V_dot's upper bound and V's lower bound tightened on every box, and a delta
+    # the search's early stops for V_dot.
+    out = bounds.evaluate(zc, zr, True, float(np.median(v)), None, chunk=100)
     tol = lambda a: 1e-12 * (1.0 + np.abs(a))  # the float64 samples' own rounding
     assert np.all(X >= out["x_lo"].numpy()[None] - tol(X)) and np.all(X <= out["x_hi"].numpy()[None] + tol(X))
     assert np.all(v >= out["V_lo"].numpy()[None] - tol(v)) and np.all(v <= out["V_hi"].numpy()[None] + tol(v))
     assert np.all(vd <= out["Vd_hi"].numpy()[None] + tol(vd))
     assert all(np.isfinite(out[k].numpy()).all() for k in ("V_lo", "V_hi", "Vd_hi"))  # not vacuous
+    decided = bounds.evaluate(zc, zr, True, float(np.median(v)), 1e-3)  # with early stops against -delta
+    assert np.all(vd <= decided["Vd_hi"].numpy()[None] + tol(vd))
+    assert np.array_equal(decided["Vd_hi"].numpy() <= -1e-3, out["Vd_hi"].numpy() <= -1e-3)
+    assert 0 < int((out["Vd_hi"].numpy() <= -1e-3).sum()) < B  # both kinds of boxes are met
 
 
 def test_fused_second_order_operations_are_as_tight_as_their_compositions():
