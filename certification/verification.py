@@ -772,8 +772,12 @@ def _domain_scale(bounds: ClosedLoopBounds, D_lo: np.ndarray, D_hi: np.ndarray, 
     values at the box centres it visits, and t grows (V scales as t^2 near the target)
     until none is found below ``level``. Neither is a proof; (a) is proved after the
     search."""
-    def sampled(t):
-        return _least_sampled_on_faces(bounds, *_faces(D_lo * t, D_hi * t), seed, per_face=1024)
+    seen = {}
+
+    def sampled(t):  # the same draw for the same t: computed once
+        if t not in seen:
+            seen[t] = _least_sampled_on_faces(bounds, *_faces(D_lo * t, D_hi * t), seed, per_face=1024)
+        return seen[t]
 
     if sampled(1.0) < level:
         return 1.0, sampled(1.0)

@@ -166,10 +166,14 @@ def preset(name: str) -> StudySettings:
         # Its local decay keeps its best validated weights, and in the runs measured those
         # came early, with nothing later scoring better: 300 steps give the same NNLF as
         # 1,200 (README, "Where the quick preset's minutes go").
+        # Its NNLF decays slowly near the target (gamma ~ -0.3 1/s), and at 1/16 of the
+        # tolerance bound the verifier did not close the first shell in its minute; at
+        # 1/256 it closes it in about 40 s (README, "What the verifier proved").
         s.by_lander = {"rigid-body": {"local_decay": {"learning_rate": 1e-4, "rollout_share": 0.2,
                                                       "near_target_share": 0.15, "steps": 300},
                                       "refinement": {"time_step": 0.04},
-                                      "constrained": {"max_episodes": 200}}}
+                                      "constrained": {"max_episodes": 200},
+                                      "verification": {"inner_level_fraction": 1.0 / 256.0}}}
         s.certificates.xmc_test_samples = 100000
         s.monte_carlo.landings = 200
         # Two minutes of branch and bound per lander, shared by the candidates (the
