@@ -186,6 +186,7 @@ def verified_sets_figure(path: Path, spec, records: dict, nnlf, rows=None, grid:
                                                ls="--", color=color, lw=1, label=f"D_c of {name}"))
             ax.set_xlim(w_lo[i], w_hi[i])
             ax.set_ylim(w_lo[j], w_hi[j])
+            ax.locator_params(axis="x", nbins=5)  # millimetre zooms: long tick labels must not collide
             ax.set_xlabel(f"{spec.state_names[i]} [{spec.state_units[i]}]")
             ax.set_ylabel(f"{spec.state_names[j]} [{spec.state_units[j]}]")
             ax.set_title(f"slice {spec.state_names[i]}–{spec.state_names[j]} (other states 0), {what}", fontsize=10)
