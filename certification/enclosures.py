@@ -741,26 +741,13 @@ class QuadraticForm:
         lo, hi = self.interval_bounds()
         return self.tightened_lower(lo), self.tightened_upper(hi)
 
-    def tightened_upper(self, hi: torch.Tensor, where: torch.Tensor | None = None,
-                        goal: float | None = None) -> torch.Tensor:
-        """``hi`` lowered by the dual bound on the boxes ``where`` (all when None). With a
-        ``goal``, the multipliers' search may stop once each box's bound is below it or
-        provably cannot get there (a decision's threshold: the bound stays sound, only
-        less tight where it was already decided)."""
-        idx = torch.arange(len(hi)) if where is None else torch.nonzero(where)[:, 0]
-        if len(idx) == 0 or self.g.shape[-1] == 0:  # nothing to tighten, or plain intervals
-            return hi
-        err = ELEMENTWISE_MARGIN * (self.c[idx].abs() + self.r[idx])
-        qp_goal = None if goal is None else goal - self.c[idx] - self.r[idx] - err
-        up = self.c[idx] + box_qp_upper(self.g[idx], self.H[idx], goal=qp_goal) + self.r[idx] + err
-        out = hi.clone()
-        out[idx] = torch.minimum(hi[idx], up)
-        return out
+    def tightened_upper(self, hi: torch.Tensor, where: torch.Tensor | None = None) -> torch.Tensor:
+        """``hi`` lowered by the dual bound on the boxes ``where`` (all when None)."""
+        return tighten_many([(self, hi, where, None, "upper")])[0]
 
     def tightened_lower(self, lo: torch.Tensor, where: torch.Tensor | None = None) -> torch.Tensor:
         """``lo`` raised by the dual bound on the boxes ``where`` (all when None)."""
-        neg = QuadraticForm(-self.c, -self.g, -self.H, self.r)
-        return -neg.tightened_upper(-lo, where)
+        return tighten_many([(self, lo, where, None, "lower")])[0]
 
     @staticmethod
     def cat(forms: list) -> "QuadraticForm":
@@ -781,8 +768,9 @@ def tighten_many(requests: list) -> list:
     per iteration, not per row). Each request is (form, bound, where, goal, side):
     ``bound`` an upper (side "upper") or lower ("lower") bound [B] of ``form``, lowered
     (raised) by the dual bound on the rows ``where`` (all when None), the search for a
-    row stopping early as in QuadraticForm.tightened_upper once it is decided against
-    ``goal`` (None: never). Returns the new bounds, in order."""
+    row stopping early once its bound is below ``goal`` or provably cannot get there (a
+    decision's threshold: the bound stays sound, only less tight where it was already
+    decided; None: never). Returns the new bounds, in order."""
     gs, Hs, cs, rs, goals, rows = [], [], [], [], [], []
     for q, bound, where, goal, side in requests:
         idx = torch.arange(len(bound)) if where is None else torch.nonzero(where)[:, 0]
