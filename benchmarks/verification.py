@@ -6,17 +6,22 @@ bound, all measured in one run.
     python benchmarks/verification.py [RUN]     (default RUN: runs/quick; needs
                                                  RUN/point-mass/policy.pt and nnlf.pt)
 
+The search keeps freed memory in its heap (controllers.training_loop.retain_freed_memory);
+one more search, in a child process, runs with glibc's default malloc to compare.
+
 Without a run folder, an untrained policy and NNLF of the paper's sizes stand in.
 """
 
 import os
 import platform
+import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from certification import verification
 from certification.lyapunov import NeuralLyapunov, default_input_scale
 from certification.verification import (CandidateGraph, CandidateProblem, ClosedLoopBounds, VerificationSettings,
                                         _branching_map, verify_candidate)
@@ -25,8 +30,13 @@ from landers import LandingTolerances, get_spec
 from throughput import timeit  # benchmarks/throughput.py: median of reps after a warm-up
 
 
+MALLOC_DEFAULT = "--malloc-default"
+"""The child's flag: only the one-process search, without retain_freed_memory."""
+
+
 def main():
-    run = Path(sys.argv[1] if len(sys.argv) > 1 else "runs/quick") / "point-mass"
+    args = [a for a in sys.argv[1:] if a != MALLOC_DEFAULT]
+    run = Path(args[0] if args else "runs/quick") / "point-mass"
     spec = get_spec("point-mass")
     if (run / "policy.pt").exists() and (run / "nnlf.pt").exists():
         policy, V, source = PolicyNetwork.load(run / "policy.pt"), NeuralLyapunov.load(run / "nnlf.pt"), str(run)
@@ -34,6 +44,11 @@ def main():
         torch.manual_seed(0)
         policy = PolicyNetwork("point-mass", u_mean=spec.hover_thrust, u_std=np.full(3, 4.0))
         V, source = NeuralLyapunov(input_scale=default_input_scale(spec)), "untrained stand-ins"
+    problem = CandidateProblem("nnlf", V, policy, spec, spec.domain_lower, spec.domain_upper, LandingTolerances())
+    if MALLOC_DEFAULT in sys.argv:
+        verification.retain_freed_memory = lambda: False
+        search_line(problem, 1, "glibc's default malloc")
+        return
     graph = CandidateGraph(V)
     T, gamma = _branching_map(graph, policy, spec)
     enclosures = ClosedLoopBounds(graph, policy, spec, T)
@@ -74,18 +89,24 @@ def main():
           f"{rows[2][1] / rows[0][1]:.1f}x as many boxes per second, the enclosures' V_dot bound is "
           f"{rows[2][2] / max(rows[0][2], 1e-300):.3g}x tighter")
     # Inside the branch and bound (the whole search: splitting, pruning, refutation).
-    # The whole search (60 s each) on one process and on one process per core.
-    problem = CandidateProblem("nnlf", V, policy, spec, spec.domain_lower, spec.domain_upper, LandingTolerances())
+    # The whole search (60 s each): with glibc's default malloc (a child process, so that
+    # nothing this one allocated shapes its heap), then as it runs, on one process and on
+    # one process per core.
+    sys.stdout.flush()
+    subprocess.run([sys.executable, __file__, *args, MALLOC_DEFAULT], check=True)
+    for processes in sorted({1, torch.get_num_threads()}):
+        search_line(problem, processes, "freed memory kept")
+
+
+def search_line(problem: CandidateProblem, processes: int, memory: str) -> None:
+    """Runs one 60 s search and prints its boxes per second."""
     threads = torch.get_num_threads()
-    for processes in sorted({1, threads}):
-        torch.set_num_threads(threads)
-        rec = verify_candidate(problem, VerificationSettings(check_samples=0, processes=processes), 60.0,
-                               progress=False)
-        how = f"{processes} process{'es' if processes > 1 else ''}" + (f", {threads} threads" if processes == 1 else
-                                                                        ", 1 thread each")
-        print(f"branch and bound, 60 s budget, {how}: {rec.get('boxes', 0)} boxes in {rec.get('seconds', 0):.1f} s = "
-              f"{rec.get('boxes', 0) / max(rec.get('seconds', 1e-9), 1e-9):.0f} boxes/s (target >= 1000); "
-              f"sound {rec['sound']}, level {rec.get('level', 0):.4g}")
+    rec = verify_candidate(problem, VerificationSettings(check_samples=0, processes=processes), 60.0, progress=False)
+    how = f"{processes} process{'es' if processes > 1 else ''}" + (f", {threads} threads" if processes == 1 else
+                                                                    ", 1 thread each")
+    print(f"branch and bound, 60 s budget, {how}, {memory}: {rec.get('boxes', 0)} boxes in "
+          f"{rec.get('seconds', 0):.1f} s = {rec.get('boxes', 0) / max(rec.get('seconds', 1e-9), 1e-9):.0f} boxes/s "
+          f"(target >= 1000); sound {rec['sound']}, level {rec.get('level', 0):.4g}", flush=True)
 
 
 if __name__ == "__main__":

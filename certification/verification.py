@@ -46,7 +46,7 @@ from certification.enclosures import (DTYPE, AffineForm, EnclosureMath, Quadrati
                                       tighten_many)
 from controllers.files import atomic_torch_save, safe_torch_load
 from controllers.policy import PolicyNetwork, in_dtype
-from controllers.training_loop import compute_device, progress_bar
+from controllers.training_loop import compute_device, progress_bar, retain_freed_memory
 from landers.errors import InputError, raise_first_bad
 from landers.spec import LanderSpec, LandingTolerances
 from landers.torch_twin import torch_dynamics
@@ -433,6 +433,7 @@ def _worker_start(payload: bytes, parent: int) -> None:
 
     die_with_parent(parent)
     torch.set_num_threads(1)
+    retain_freed_memory()
     _WORKER_BOUNDS["local"] = pickle.loads(payload)
 
 
@@ -447,6 +448,7 @@ def _dask_evaluate(payload: bytes, key: str, zc, zr, with_vdot, chunk, rho, delt
 
     if key not in _WORKER_BOUNDS:
         _WORKER_BOUNDS.clear()
+        retain_freed_memory()
         _WORKER_BOUNDS[key] = pickle.loads(payload)
     torch.set_num_threads(1)
     return _evaluate_here(_WORKER_BOUNDS[key], zc, zr, with_vdot, chunk, rho, delta, in_state_coordinates)
@@ -634,9 +636,11 @@ def verify_candidate(problem: CandidateProblem, settings: VerificationSettings, 
     docstring and the README for each field). Boxes are bounded on ``settings.processes``
     local processes, or with ``scheduler`` (a Dask scheduler's address) on this process
     and the cluster's worker threads; ``device`` is where its sampled values are computed
-    (ClosedLoopBounds' ``sample_device``)."""
+    (ClosedLoopBounds' ``sample_device``). Freed memory is kept in this process's heap
+    from here on (controllers.training_loop.retain_freed_memory)."""
     spec, pol = problem.spec, problem.policy
     start = time.perf_counter()
+    retain_freed_memory()
     graph = CandidateGraph(problem.candidate)
     T, gamma = _branching_map(graph, pol, spec)
     bounds = ClosedLoopBounds(graph, pol, spec, T, sample_device=device)

@@ -34,6 +34,37 @@ def torch_threads(count: int):
         torch.set_num_threads(old)
 
 
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameters (malloc.h)
+HEAP_MMAP_THRESHOLD = 32 * 2 ** 20
+"""Blocks up to this size [bytes] come from the heap, not from mmap (glibc's largest setting)."""
+HEAP_TRIM_THRESHOLD = 2 ** 30
+"""Free memory kept at the heap's top before it is given back to the system [bytes]."""
+
+
+def retain_freed_memory() -> bool:
+    """Lets glibc's malloc keep freed tensor memory for the next allocation, process-wide.
+
+    torch's CPU allocator has no cache: every tensor of more than a few MB is a fresh
+    malloc, and glibc serves and frees such blocks with mmap and munmap, so each new
+    tensor page-faults its memory in again (the kernel zeroes every page). The verifier's
+    enclosures are many [chunk, 31, 300] float64 temporaries (about 10 MB each); with the
+    blocks kept in the heap they reuse warm pages (benchmarks/verification.py measures
+    both). The cost is that a process's resident size stays at its peak. Returns whether
+    the settings took (False where the C library is not glibc: nothing changes there)."""
+    import ctypes
+    import ctypes.util
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    # Both, in this order: a fixed trim threshold alone turns off glibc's dynamic mmap
+    # threshold and sends every block over 128 kB to mmap.
+    return bool(mallopt(_M_MMAP_THRESHOLD, HEAP_MMAP_THRESHOLD)) and bool(mallopt(_M_TRIM_THRESHOLD,
+                                                                                  HEAP_TRIM_THRESHOLD))
+
+
 DEVICES = ("cpu", "cuda")
 """The values of ``--device`` and of the ``device`` setting."""
 

@@ -339,3 +339,36 @@ def test_fused_second_order_operations_are_as_tight_as_their_compositions():
                          (sum_of_products(h, slope * dy), h.product(slope * dy).sum().to_quadratic())):
         (flo, fhi), (plo, phi) = fused.bounds(), plain.bounds()
         assert float(torch.quantile(((fhi - flo) / (phi - plo))[narrow], 0.99)) <= 1.0 + 1e-6
+
+
+def test_retained_memory_serves_new_tensors_without_page_faults():
+    """retain_freed_memory (called by the verifier) lets a new 10 MB tensor reuse freed
+    heap pages: a second pass of the same allocations faults in almost nothing. Checked
+    in a child process, with glibc's default malloc beside it, since the setting is
+    process-wide."""
+    import subprocess
+    import sys
+
+    script = """
+import resource, sys, torch
+from controllers.training_loop import retain_freed_memory
+if sys.argv[1] == "kept":
+    assert retain_freed_memory()
+def faults():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+def churn():  # the verifier's pattern: large temporaries made and freed while others live
+    live = [torch.ones(1_310_720, dtype=torch.float64) for _ in range(3)]
+    for _ in range(20):
+        live.append(torch.ones(1_310_720, dtype=torch.float64) * 2.0)
+        live.pop(0)
+churn()
+before = faults()
+churn()
+print(faults() - before)
+"""
+    if not sys.platform.startswith("linux"):
+        pytest.skip("glibc's malloc settings apply on Linux only")
+    runs = {m: int(subprocess.run([sys.executable, "-c", script, m], capture_output=True, text=True,
+                                  check=True).stdout.split()[-1]) for m in ("kept", "default")}
+    pages = 1_310_720 * 8 // 4096  # one tensor's pages
+    assert runs["kept"] < pages // 4 and runs["default"] > 2 * pages, runs
