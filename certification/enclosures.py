@@ -40,6 +40,8 @@ import torch
 
 U_ROUND = 2.0 ** -53
 ELEMENTWISE_MARGIN = 1e-13
+TINY = 1e-300
+"""A floor for divisors that may be zero (their quotient is then bounded otherwise)."""
 DTYPE = torch.float64
 
 
@@ -431,22 +433,27 @@ class TaylorForm(AffineForm):
 
     def _poly_range(self) -> tuple[torch.Tensor, torch.Tensor]:
         """(lo, hi) of the polynomial part without c: each box coordinate's g_j s_j +
-        a_jj s_j^2 by its exact range, the cross terms by +-|a_ij|, the symbols by +-|g|."""
+        a_jj s_j^2 by its exact range, the cross terms by +-|a_ij|, the symbols by +-|g|.
+
+        g s + a s^2 spans [a - |g|, a + |g|] from s = +-1, unless its vertex -g^2 / (4 a)
+        lies inside (|g| < 2 |a|). There it lowers the minimum by e = (2 |a| - |g|)^2 /
+        (4 |a|) for a > 0 (-g^2 / (4 a) = a - |g| - e) and raises the maximum by e for
+        a < 0. Written with clamps and signs, not torch.where: on boolean masks torch's
+        CPU kernels run several times slower than its arithmetic (benchmarks/verification.py)."""
         if self._range is None:
-            _, _, diag = _packed_indices(self._b)
-            g, ad = self.g[:, :self._b], self.a[:, diag]
-            ga, aa = g.abs(), ad.abs()
-            # g s + a s^2 spans [a - |g|, a + |g|] from s = +-1, and the vertex -g^2 / (4 a)
-            # (at |s| = |g| / (2 |a|) < 1) lowers the minimum for a > 0, raises the maximum for a < 0.
-            # (-g^2 / (4 a) - (a - |g|) = -(2 a - |g|)^2 / (4 a): the vertex is the extreme there.)
-            inside = ga < 2.0 * aa
-            vertex = -(g * g) / (4.0 * torch.where(inside, ad, torch.ones_like(ad)))
-            lo = torch.where(inside & (ad > 0), vertex, ad - ga).sum(1)
-            hi = torch.where(inside & (ad < 0), vertex, ad + ga).sum(1)
+            ad = torch.stack([self.a[:, k] for k in _packed_diagonal(self._b)], 1)
+            ga, aa = self.g[:, :self._b].abs(), ad.abs()
+            # e where |g| < 2 |a|, else 0 (there 2 |a| - |g| <= 0). |a| is floored at TINY,
+            # which can only shrink e, by less than e <= |a| < TINY: err adds that.
+            e = (2.0 * aa - ga).clamp_min_(0.0).square_().div_(aa.clamp_min(TINY).mul_(4.0))
+            e_sum, e_signed = e.sum(1), (e * ad.sign()).sum(1)  # e_signed: sum over a > 0 minus a < 0
             Gb, Ge, A = self._abs_sums()
+            a_sum = ad.sum(1)
             off = A - aa.sum(1) + Ge
-            err = ELEMENTWISE_MARGIN * (Gb + Ge + A)
-            self._range = (lo - off - err, hi + off + err)
+            # Rounding: e <= |a|, so a few u of sum e lie far inside the margin on A.
+            err = ELEMENTWISE_MARGIN * (Gb + Ge + A) + self._b * TINY
+            self._range = (a_sum - Gb - 0.5 * (e_sum + e_signed) - off - err,
+                           a_sum + Gb + 0.5 * (e_sum - e_signed) + off + err)
         return self._range
 
     def spread(self) -> torch.Tensor:
@@ -649,6 +656,11 @@ class TaylorForm(AffineForm):
 
 
 _PACKED = {}
+
+
+def _packed_diagonal(d: int) -> list:
+    """The positions of the diagonal in the packed upper triangle (each row's first)."""
+    return [i * d - i * (i - 1) // 2 for i in range(d)]
 
 
 def _packed_indices(d: int):
