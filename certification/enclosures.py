@@ -120,6 +120,14 @@ class AffineForm:
     def column(self, i: int) -> "AffineForm":
         return self._new(self.coef[:, :, i:i + 1], self.r[:, i:i + 1])
 
+    def columns(self, index: torch.Tensor) -> "AffineForm":
+        """The quantities ``index`` (a 1-D index tensor), copied."""
+        return self._new(self.coef.index_select(2, index), self.r.index_select(1, index))
+
+    def with_columns(self, index: torch.Tensor, part: "AffineForm") -> "AffineForm":
+        """This form with the quantities ``index`` replaced by those of ``part``."""
+        return self._new(self.coef.index_copy(2, index, part.coef), self.r.index_copy(1, index, part.r))
+
     @staticmethod
     def stack(forms: list) -> "AffineForm":
         """Concatenates forms along the quantity axis."""
@@ -612,9 +620,12 @@ class TaylorForm(AffineForm):
             return h, None
         slope = forms[1]
         if not bool(narrow.all()):  # where h may be the relaxation: 1 - h^2, per quantity
-            fallback = 1.0 - h.square()
-            slope = self._new(torch.where(narrow[:, None], slope.coef, fallback.coef),
-                              torch.where(narrow, slope.r, fallback.r))
+            cols = _wide_columns(narrow)
+            part, h_part, keep = ((slope, h, narrow) if cols is None else
+                                  (slope.columns(cols), h.columns(cols), narrow[:, cols]))
+            fallback = 1.0 - h_part.square()
+            part = self._new(torch.where(keep[:, None], part.coef, fallback.coef), torch.where(keep, part.r, fallback.r))
+            slope = part if cols is None else slope.with_columns(cols, part)
         return h, slope
 
     def sin(self) -> "TaylorForm":
@@ -635,12 +646,17 @@ class TaylorForm(AffineForm):
 
     def _pick_wide(self, lo, hi, taylor: "TaylorForm", relaxation, narrow=None) -> "TaylorForm":
         # Decided per box and quantity, so a box's bounds do not depend on the others in
-        # its batch; the relaxation is computed only when some input is wide.
+        # its batch; the relaxation is computed only for the quantities with a wide input
+        # in some box (each quantity's enclosure is its own: the same numbers as over all).
         if narrow is None:
             narrow = (hi - lo) < self.WIDE
         if bool(narrow.all()):
             return taylor
-        return self._pick(taylor, relaxation(self), keep_first=narrow)
+        cols = _wide_columns(narrow)
+        if cols is None:
+            return self._pick(taylor, relaxation(self), keep_first=narrow)
+        part = self.columns(cols)
+        return taylor.with_columns(cols, part._pick(taylor.columns(cols), relaxation(part), keep_first=narrow[:, cols]))
 
     def to_quadratic(self) -> "QuadraticForm":
         """The scalar form (n = 1) as a QuadraticForm over all d coordinates."""
@@ -656,6 +672,13 @@ class TaylorForm(AffineForm):
 
 
 _PACKED = {}
+
+
+def _wide_columns(narrow: torch.Tensor):
+    """The quantities (columns of ``narrow`` [B, n]) with some box not narrow, as an
+    index tensor; None when that is most of them (then all are computed)."""
+    cols = (~narrow).any(0).nonzero()[:, 0]
+    return None if len(cols) > narrow.shape[1] // 2 else cols
 
 
 def _packed_diagonal(d: int) -> list:

@@ -73,6 +73,14 @@ def test_each_operation_encloses_sampled_values(seed, form):
     cases["symbols: tanh_and_slope: tanh"] = (hs, H)
     cases["symbols: tanh_and_slope: 1 - tanh^2"] = (slopes, 1 - H * H)
     cases["symbols: product with a form without them"] = (slopes * y.matmul(W), (1 - H * H) * (Y @ W.T))
+    # A layer with one quantity that may be wide and three that never are: the
+    # relaxations (second-order forms) are then computed for that quantity alone.
+    W_one = W * torch.tensor([[1.0], [1e-4], [1e-4], [1e-4]], dtype=F64)
+    z1, Z1 = x.matmul(W_one, b), X @ W_one.T + b
+    h1, slope1 = z1.tanh_and_slope()
+    cases.update({"one wide: tanh": (z1.tanh(), torch.tanh(Z1)), "one wide: sin": (z1.sin(), torch.sin(Z1)),
+                  "one wide: cos": (z1.cos(), torch.cos(Z1)), "one wide: tanh_and_slope: tanh": (h1, torch.tanh(Z1)),
+                  "one wide: tanh_and_slope: 1 - tanh^2": (slope1, 1 - torch.tanh(Z1) ** 2)})
     for name, (form, true) in cases.items():
         assert _encloses(form, true) == 0, name
     # Quadratic forms at the outputs: both the interval and the dual bounds.
@@ -339,6 +347,26 @@ def test_fused_second_order_operations_are_as_tight_as_their_compositions():
                          (sum_of_products(h, slope * dy), h.product(slope * dy).sum().to_quadratic())):
         (flo, fhi), (plo, phi) = fused.bounds(), plain.bounds()
         assert float(torch.quantile(((fhi - flo) / (phi - plo))[narrow], 0.99)) <= 1.0 + 1e-6
+
+
+def test_relaxing_only_the_wide_quantities_gives_the_bounds_of_relaxing_all(monkeypatch):
+    """tanh, sin, cos and tanh's slope relax only the quantities with a wide input in some
+    box; each quantity's enclosure is its own, so the bounds are those of relaxing them
+    all (to the last bits of the library's tanh, whose vector and scalar paths differ)."""
+    from certification import enclosures
+
+    x, *_ = _random_inputs(5, count=1, form=TaylorForm)
+    W = torch.randn(6, N, dtype=F64, generator=torch.Generator().manual_seed(5))
+    z = x.matmul(W * torch.tensor([[1.0], [1.0], [1e-4], [1e-4], [1e-4], [1e-4]], dtype=F64))
+    lo, hi = z.bounds()
+    wide = ~((hi - lo) < TaylorForm.WIDE)
+    assert wide[:, :2].any(0).all() and not wide[:, 2:].any()  # the case meant: two of six wide
+    outputs = lambda: [*z.tanh_and_slope(), z.tanh(), z.sin(), z.cos()]
+    part = outputs()
+    monkeypatch.setattr(enclosures, "_wide_columns", lambda narrow: None)
+    for name, p, a in zip(("tanh of tanh_and_slope", "slope", "tanh", "sin", "cos"), part, outputs()):
+        for bp, ba in zip(p.bounds(), a.bounds()):
+            torch.testing.assert_close(bp, ba, rtol=1e-12, atol=1e-14, msg=name)
 
 
 def test_retained_memory_serves_new_tensors_without_page_faults():
