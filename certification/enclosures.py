@@ -252,10 +252,11 @@ class AffineForm:
         rad = 0.5 * (beta_hi - beta_lo) + ELEMENTWISE_MARGIN * (beta_lo.abs() + beta_hi.abs())
         return self._new(out.coef, out.r + rad)
 
-    def _relax(self, f, lo, hi, alpha, critical) -> tuple[torch.Tensor, torch.Tensor]:
+    def _relax(self, f, lo, hi, alpha, critical, ends=None) -> tuple[torch.Tensor, torch.Tensor]:
         """Exact extremes of f(y) - alpha y over [lo, hi], padded for rounding; the
-        candidates are the ends and ``critical(alpha)`` (points with f' = alpha, or NaN)."""
-        flo, fhi = f(lo), f(hi)
+        candidates are the ends and ``critical(alpha)`` (points with f' = alpha, or NaN).
+        ``ends``: f(lo), f(hi) if known."""
+        flo, fhi = (f(lo), f(hi)) if ends is None else ends
         e1, e2 = flo - alpha * lo, fhi - alpha * hi
         b_lo, b_hi = torch.minimum(e1, e2), torch.maximum(e1, e2)
         for p in critical(alpha):
@@ -267,22 +268,35 @@ class AffineForm:
         pad = 4 * U_ROUND * (b_lo.abs() + b_hi.abs() + (alpha * lo).abs() + (alpha * hi).abs() + 1.0)
         return b_lo - pad, b_hi + pad
 
-    def _unary(self, f, df, critical) -> "AffineForm":
-        """The narrower of the chord-slope and middle-slope enclosures of f(y)."""
+    def _unary(self, f, df, critical, ends=None) -> "AffineForm":
+        """The narrower of the chord-slope and middle-slope enclosures of f(y), per
+        quantity: alpha y + [beta_lo, beta_hi] (as _enclose builds it). The two are
+        compared by their widths, |alpha| (spread + r) + (beta_hi - beta_lo) / 2 and its
+        rounding margins, before one of them is built. ``ends``: f(lo), f(hi) if known."""
         lo, hi = self.bounds()
+        ends = (f(lo), f(hi)) if ends is None else ends
         width = hi - lo
         point = width <= 1e-300
-        chord = torch.where(point, df(lo), (f(hi) - f(lo)) / torch.where(point, torch.ones_like(width), width))
+        chord = torch.where(point, df(lo), (ends[1] - ends[0]) / torch.where(point, torch.ones_like(width), width))
+        base = self.r + ELEMENTWISE_MARGIN * self.magnitude()  # scale()'s radius before |alpha|
+        c, spread = self.c, self.spread()
         best = None
         for alpha in (chord, df(0.5 * (lo + hi))):
-            b_lo, b_hi = self._relax(f, lo, hi, alpha, critical)
-            out = self._enclose(alpha, b_lo, b_hi)
+            b_lo, b_hi = self._relax(f, lo, hi, alpha, critical, ends)
+            mid = 0.5 * (b_lo + b_hi)
+            a_abs = alpha.abs()
+            r = (base * a_abs + ELEMENTWISE_MARGIN * ((c * alpha).abs() + mid.abs())
+                 + 0.5 * (b_hi - b_lo) + ELEMENTWISE_MARGIN * (b_lo.abs() + b_hi.abs()))
+            half_width = r + a_abs * spread
             if best is None:
-                best = out
+                best = [alpha, mid, r, half_width]
             else:
-                keep = (out.r + alpha.abs() * self.spread()) < (best.r + best.spread())
-                best = self._new(torch.where(keep[:, None], out.coef, best.coef), torch.where(keep, out.r, best.r))
-        return best
+                keep = half_width < best[3]
+                best = [torch.where(keep, new, old) for new, old in zip((alpha, mid, r, half_width), best)]
+        alpha, mid, r, _ = best
+        coef = self.coef * alpha[:, None, :]
+        coef[:, 0] += mid
+        return self._new(coef, r)
 
     def tanh(self) -> "AffineForm":
         def critical(alpha):  # sech^2(y) = alpha, alpha in (0, 1]
@@ -292,8 +306,9 @@ class AffineForm:
 
         lo, hi = self.bounds()
         pad = 4 * U_ROUND
-        out = self._unary(torch.tanh, lambda y: 1 - torch.tanh(y) ** 2, critical)
-        return out.narrowed(torch.tanh(lo) - pad, torch.tanh(hi) + pad)
+        tl, th = torch.tanh(lo), torch.tanh(hi)
+        out = self._unary(torch.tanh, lambda y: 1 - torch.tanh(y) ** 2, critical, (tl, th))
+        return out.narrowed(tl - pad, th + pad)
 
     def tanh_and_slope(self) -> tuple["AffineForm", "AffineForm"]:
         """(tanh y, 1 - tanh(y)^2): the slope from the enclosure of tanh."""
