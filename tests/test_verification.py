@@ -369,34 +369,56 @@ def test_relaxing_only_the_wide_quantities_gives_the_bounds_of_relaxing_all(monk
             torch.testing.assert_close(bp, ba, rtol=1e-12, atol=1e-14, msg=name)
 
 
-def test_retained_memory_serves_new_tensors_without_page_faults():
-    """retain_freed_memory (called by the verifier) lets a new 10 MB tensor reuse freed
-    heap pages: a second pass of the same allocations faults in almost nothing. Checked
-    in a child process, with glibc's default malloc beside it, since the setting is
-    process-wide."""
+def test_retained_memory_keeps_a_freed_tensor_in_the_heap_for_the_next_one():
+    """retain_freed_memory (called by the verifier) makes glibc serve a 10 MB tensor from
+    its heap and keep the block there once freed, so the next tensor of that size reuses
+    those warm pages instead of mapping (and page-faulting) fresh ones (one a little smaller
+    here: the freed block of exactly the same size fits only when its address happens to
+    suit torch's 64-byte alignment); glibc's default
+    maps such a block and unmaps it at once. Read from glibc's own counters (mallinfo2)
+    in a child process per setting, since the setting is process-wide. (Counting page
+    faults instead proved machine-dependent: the default's adaptive threshold sometimes
+    keeps blocks too.)"""
     import subprocess
     import sys
 
     script = """
-import resource, sys, torch
+import ctypes, sys, torch
 from controllers.training_loop import retain_freed_memory
+class Info(ctypes.Structure):
+    _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks",
+                                                "fsmblks", "uordblks", "fordblks", "keepcost")]
+libc = ctypes.CDLL("libc.so.6")
+libc.mallinfo2.restype = Info
 if sys.argv[1] == "kept":
     assert retain_freed_memory()
-def faults():
-    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-def churn():  # the verifier's pattern: large temporaries made and freed while others live
-    live = [torch.ones(1_310_720, dtype=torch.float64) for _ in range(3)]
-    for _ in range(20):
-        live.append(torch.ones(1_310_720, dtype=torch.float64) * 2.0)
-        live.pop(0)
-churn()
-before = faults()
-churn()
-print(faults() - before)
+def counters():  # bytes in mapped blocks, bytes free in the heap, the heap's size
+    m = libc.mallinfo2()
+    return [m.hblkhd, m.fordblks, m.arena]
+rows = [counters()]
+t = torch.ones(1_310_720, dtype=torch.float64)
+rows.append(counters())
+del t
+rows.append(counters())
+t = torch.full((1_300_000,), 2.0, dtype=torch.float64)  # a little smaller: room for torch's alignment
+rows.append(counters())
+print(rows)
 """
     if not sys.platform.startswith("linux"):
         pytest.skip("glibc's malloc settings apply on Linux only")
-    runs = {m: int(subprocess.run([sys.executable, "-c", script, m], capture_output=True, text=True,
-                                  check=True).stdout.split()[-1]) for m in ("kept", "default")}
-    pages = 1_310_720 * 8 // 4096  # one tensor's pages
-    assert runs["kept"] < pages // 4 and runs["default"] > 2 * pages, runs
+    try:
+        import ctypes
+        ctypes.CDLL("libc.so.6").mallinfo2
+    except (OSError, AttributeError):
+        pytest.skip("needs glibc >= 2.33 (mallinfo2)")
+    import ast
+    runs = {m: ast.literal_eval(subprocess.run([sys.executable, "-c", script, m], capture_output=True, text=True,
+                                               check=True).stdout.strip().splitlines()[-1])
+            for m in ("kept", "default")}
+    MB = 1 << 20
+    (m0, _, _), (m1, f1, a1), (m2, f2, a2), (m3, f3, a3) = runs["kept"]
+    assert m1 - m0 < MB, "kept: the tensor must come from the heap, not a mapping"
+    assert f2 - f1 >= 10 * MB, "kept: the freed block must stay in the heap"
+    assert f2 - f3 >= 9 * MB and a3 == a2 and m3 == m2, "kept: the next tensor must reuse it"
+    (m0, _, _), (m1, f1, _), (m2, f2, _), _ = runs["default"]
+    assert m1 - m0 >= 10 * MB and m2 - m0 < MB and f2 - f1 < MB, "the default maps the block and unmaps it"
