@@ -22,10 +22,12 @@ enclosures, sin and cos included) and the candidate's forward-mode derivative.
 
 Branching happens in whitened coordinates z = L^T x, Q = L L^T the candidate's local
 quadratic form (V = x^T Q x + O(|x|^4)), where V's level sets near the target are
-spheres. Boxes are taken in increasing order of their lower bound on V, so the level
-proved so far only grows: at any moment, every state of D with rho <= V < (the least
-lower bound left in the queue) lies in a box already proved. That makes the search an
-anytime one, resumable from a checkpoint of its queue.
+spheres. Boxes are taken in increasing order of their floor, the least V that a state
+in them not yet covered by a proof may have (V's lower bound, or the level an earlier
+round proved below, for a box inside that round's box), so the level proved so far only
+grows: at any moment, every state of D with rho <= V < (the least floor left in the
+queue) lies in a box already proved. That makes the search an anytime one, even in a
+round it does not finish, resumable from a checkpoint of its queue.
 """
 
 from __future__ import annotations
@@ -52,7 +54,7 @@ from landers.spec import LanderSpec, LandingTolerances
 from landers.torch_twin import torch_dynamics
 
 CANDIDATES = ("nnlf", "quadratic_lyapunov", "quadratic_sdp", "quadratic_half")
-CHECKPOINT_FORMAT = "pinpoint-verification-checkpoint-v1"
+CHECKPOINT_FORMAT = "pinpoint-verification-checkpoint-v2"  # v2: floors and the boxes set aside
 
 
 @dataclasses.dataclass
@@ -531,8 +533,10 @@ class _Search:
 
     zc: np.ndarray
     zr: np.ndarray
-    v_lo: np.ndarray
+    floor: np.ndarray  # per box, the least V an unproved state in it may have (see _floors)
     dims: np.ndarray
+    aside_zc: np.ndarray  # boxes set aside: neither proved nor needed at this round's level
+    aside_zr: np.ndarray  # (above its level cap, or outside its box); the next round starts from them
     level_cap: float
     counterexample: Optional[dict]
     boxes: int
@@ -540,6 +544,46 @@ class _Search:
     seconds: float
     bins: np.ndarray  # worst proved V_dot per level bin (-inf: none yet)
     vd_max_verified: float
+
+
+def _floors(ev: dict, prior: Optional[dict]) -> np.ndarray:
+    """Per box of ``ev`` (bounds with x_lo, x_hi, V_lo), the least V that a state in it
+    not covered by a proof may have: V's lower bound, raised to the earlier round's level
+    for a box inside that round's box (``prior``), since that round proved every state
+    there with rho <= V < its level. Sound for the same reason as the search's rule that
+    drops a box inside the prior box with V <= that level; it lets a round the budget
+    cuts short still prove a level above the earlier round's."""
+    floor = ev["V_lo"]
+    if prior is None:
+        return floor
+    inside = np.all((ev["x_lo"] >= np.asarray(prior["domain_lower"]))
+                    & (ev["x_hi"] <= np.asarray(prior["domain_upper"])), 1)
+    return np.where(inside, np.maximum(floor, prior["level"]), floor)
+
+
+def _beyond(zc: np.ndarray, zr: np.ndarray, half: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The parts of the boxes zc +- zr that lie outside the box [-half, half], as boxes
+    (centres, half-widths): a box inside it is dropped, one outside it kept, and one
+    across its faces cut, one dimension at a time, into the slabs beyond each face
+    (at most two per dimension), which together with its part inside cover it."""
+    lo, hi = zc - zr, zc + zr
+    pieces_lo, pieces_hi = [], []
+    for i in range(zc.shape[1]):
+        for below in (True, False):
+            part = lo[:, i] < -half[i] if below else hi[:, i] > half[i]
+            p_lo, p_hi = lo[part].copy(), hi[part].copy()
+            if below:
+                p_hi[:, i] = np.minimum(p_hi[:, i], -half[i])
+            else:
+                p_lo[:, i] = np.maximum(p_lo[:, i], half[i])
+            pieces_lo.append(p_lo)
+            pieces_hi.append(p_hi)
+        # What is left of each box lies within the cut box along dimensions 0..i.
+        lo[:, i], hi[:, i] = np.maximum(lo[:, i], -half[i]), np.minimum(hi[:, i], half[i])
+        live = lo[:, i] < hi[:, i]
+        lo, hi = lo[live], hi[live]
+    p_lo, p_hi = np.concatenate(pieces_lo), np.concatenate(pieces_hi)
+    return 0.5 * (p_lo + p_hi), 0.5 * (p_hi - p_lo)
 
 
 def _time_bins(rho: float, aim: float, count: int = 64) -> np.ndarray:
@@ -626,9 +670,12 @@ def verify_candidate(problem: CandidateProblem, settings: VerificationSettings, 
     ``settings.inner_level_fraction`` of the largest inner level (c) allows for the NNLF
     (``quadratic_inner_level_fraction`` for a quadratic). A round that
     covers its shell hands on to the next what it proved (every state of D_k with
-    rho <= V < target_k, and the worst V_dot per level), so round k + 1 bounds only boxes
-    that reach beyond D_k or above target_k. The result is the largest level proved,
-    with the box it was proved in. A
+    rho <= V < target_k, and the worst V_dot per level) and the boxes it set aside (those
+    above its level cap, or outside D_k), so round k + 1 starts from those and from the
+    parts of its own tiles beyond D_k's image (_beyond), and does not tile and split
+    again what round k covered. A round the budget cuts short still proves the least floor left
+    in its queue (see _floors). The result is the largest level proved, with the box it
+    was proved in. A
     checkpoint of the current round's queue is written every ``settings.checkpoint_seconds``
     and at the end; a rerun with the same problem and a larger budget continues from it.
 
@@ -691,24 +738,33 @@ def verify_candidate(problem: CandidateProblem, settings: VerificationSettings, 
                 sub = _scaled(problem, scale)
                 z_half = np.abs(torch.linalg.inv(T).numpy()) @ np.maximum(np.abs(sub.domain_lower), sub.domain_upper)
                 zc, zr = _shell_partition(bounds, sub, rho, z_half)
-                edges = _time_bins(rho, min(target, c_sample))
                 prior = state["prior"]
+                if prior is not None:
+                    # What the last round tiled, its image box, is known: proved, or in a box
+                    # it set aside. This round bounds those boxes and the parts of its own
+                    # tiles that lie beyond that box.
+                    zc, zr = _beyond(zc, zr, np.asarray(prior["z_half"]))
+                    aside_zc, aside_zr = state.pop("aside")
+                    zc, zr = np.concatenate([aside_zc, zc]), np.concatenate([aside_zr, zr])
+                edges = _time_bins(rho, min(target, c_sample))
                 bins = (np.full(64, -np.inf) if prior is None else
                         _rebin(np.array(prior["edges"]), np.array(prior["bins"]), edges))
-                search = _Search(zc, zr, np.zeros(len(zc)), np.zeros(len(zc), int), min(target, c_sample), None, 0,
+                search = _Search(zc, zr, np.zeros(len(zc)), np.zeros(len(zc), int), np.zeros((0, len(z_half))),
+                                 np.zeros((0, len(z_half))), min(target, c_sample), None, 0,
                                  0 if prior is None else prior["verified"], 0.0, bins,
                                  -np.inf if prior is None else prior["vd_max_verified"])
                 ev = _evaluate_np(bounds, zc, zr, True, settings.bound_chunk, rho, delta)
-                search.v_lo, search.dims = ev["V_lo"], np.argmax(ev["score"], 1)
+                search.floor, search.dims = _floors(ev, prior), np.argmax(ev["score"], 1)
                 search.boxes = len(zc)
-                state.update({"search": search, "scale": scale, "target": min(target, c_sample), "c_sample": c_sample})
+                state.update({"search": search, "scale": scale, "target": min(target, c_sample), "c_sample": c_sample,
+                              "z_half": z_half.tolist()})
             sub = _scaled(problem, state["scale"])
             search = state["search"]
             edges = _time_bins(rho, state["target"])
             _branch_and_bound(bounds, search, sub, settings, rho, delta, edges, left() - reserve, checkpoint, key,
                               state, progress)
-            c_cert = min(search.level_cap, float(search.v_lo.min()) if len(search.v_lo) else search.level_cap)
-            done = bool(len(search.v_lo) == 0 or search.v_lo.min() >= search.level_cap)
+            c_cert = min(search.level_cap, float(search.floor.min()) if len(search.floor) else search.level_cap)
+            done = bool(len(search.floor) == 0 or search.floor.min() >= search.level_cap)
             # (a) for the level reached: V > c on every face of this round's box.
             boundary = minimum_of_v(bounds, *_faces(sub.domain_lower, sub.domain_upper), max(reserve, 0.5 * left()),
                                     stop_above=c_cert)
@@ -735,9 +791,11 @@ def verify_candidate(problem: CandidateProblem, settings: VerificationSettings, 
             # this round may be lower (capped by (a) on this box's faces); the next round's
             # box is chosen for its own level, so (a) may hold there.
             state["prior"] = {"level": float(c_cert * (1 - 1e-9)), "domain_lower": sub.domain_lower.tolist(),
-                              "domain_upper": sub.domain_upper.tolist(), "edges": edges.tolist(),
+                              "domain_upper": sub.domain_upper.tolist(), "z_half": state["z_half"], "edges": edges.tolist(),
                               "bins": search.bins.tolist(), "verified": int(search.verified),
                               "vd_max_verified": float(search.vd_max_verified)}
+            # The boxes left in the queue all lie at or above the round's level cap.
+            state["aside"] = (np.concatenate([search.aside_zc, search.zc]), np.concatenate([search.aside_zr, search.zr]))
             state["round"] += 1
             state["search"] = None
         state["seconds"] = base + (time.perf_counter() - clock)
@@ -863,12 +921,12 @@ def _branch_and_bound(bounds: ClosedLoopBounds, s: _Search, problem: CandidatePr
     if prior is not None:
         P_lo, P_hi, c_prev = np.array(prior["domain_lower"]), np.array(prior["domain_upper"]), prior["level"]
     with progress_bar(max(int(seconds), 1), f"verify {problem.name}", progress, unit="s") as bar:
-        while len(s.v_lo) and time.perf_counter() - start < seconds:
-            if s.v_lo.min() >= s.level_cap:
+        while len(s.floor) and time.perf_counter() - start < seconds:
+            if s.floor.min() >= s.level_cap:
                 break
-            k = min(K, len(s.v_lo))
-            sel = np.argpartition(s.v_lo, k - 1)[:k] if k < len(s.v_lo) else np.arange(len(s.v_lo))
-            keep = np.ones(len(s.v_lo), bool)
+            k = min(K, len(s.floor))
+            sel = np.argpartition(s.floor, k - 1)[:k] if k < len(s.floor) else np.arange(len(s.floor))
+            keep = np.ones(len(s.floor), bool)
             keep[sel] = False
             cc, cr = _split(s.zc[sel], s.zr[sel], s.dims[sel])
             ev = _evaluate_np(bounds, cc, cr, True, settings.bound_chunk, rho, delta)
@@ -878,9 +936,11 @@ def _branch_and_bound(bounds: ClosedLoopBounds, s: _Search, problem: CandidatePr
             above = ev["V_lo"] > s.level_cap
             inner = (ev["V_hi"] < rho) & np.all((ev["x_lo"] > T_lo) & (ev["x_hi"] < T_hi), 1)
             proved = ev["Vd_hi"] <= -delta
-            done = outside_d | above | inner | proved
+            known = inner | proved
             if prior is not None:  # proved by an earlier round: in its box, below its level
-                done |= np.all((ev["x_lo"] >= P_lo) & (ev["x_hi"] <= P_hi), 1) & (ev["V_hi"] <= c_prev)
+                known |= np.all((ev["x_lo"] >= P_lo) & (ev["x_hi"] <= P_hi), 1) & (ev["V_hi"] <= c_prev)
+            aside = (outside_d | above) & ~known  # a later round, in a larger box or at a higher level, needs them
+            done = known | aside
             # Level bins: the worst proved V_dot over each level the proved boxes touch.
             pv = proved & ~outside_d & ~inner & ~above
             if pv.any():
@@ -906,16 +966,18 @@ def _branch_and_bound(bounds: ClosedLoopBounds, s: _Search, problem: CandidatePr
                     s.counterexample = {"state": xc[i].tolist(), "V": float(v[i]), "V_dot": float(vd[i])}
             s.zc = np.concatenate([s.zc[keep], cc[open_]])
             s.zr = np.concatenate([s.zr[keep], cr[open_]])
-            s.v_lo = np.concatenate([s.v_lo[keep], ev["V_lo"][open_]])
+            s.floor = np.concatenate([s.floor[keep], _floors(ev, prior)[open_]])
             s.dims = np.concatenate([s.dims[keep], np.argmax(ev["score"][open_], 1)])
-            below = s.v_lo < s.level_cap
-            s.zc, s.zr, s.v_lo, s.dims = s.zc[below], s.zr[below], s.v_lo[below], s.dims[below]
+            below = s.floor < s.level_cap
+            s.aside_zc = np.concatenate([s.aside_zc, cc[aside], s.zc[~below]])
+            s.aside_zr = np.concatenate([s.aside_zr, cr[aside], s.zr[~below]])
+            s.zc, s.zr, s.floor, s.dims = s.zc[below], s.zr[below], s.floor[below], s.dims[below]
             now = time.perf_counter()
             s.seconds = base_seconds + (now - start)
-            level = min(s.level_cap, float(s.v_lo.min()) if len(s.v_lo) else s.level_cap)
+            level = min(s.level_cap, float(s.floor.min()) if len(s.floor) else s.level_cap)
             if int(now - start) > bar.n:  # one refresh a second
                 bar.update(min(int(now - start), bar.total) - bar.n)
-                bar.set_postfix(level=f"{level:.4g}", queue=len(s.v_lo), boxes=s.boxes)
+                bar.set_postfix(level=f"{level:.4g}", queue=len(s.floor), boxes=s.boxes)
             if checkpoint is not None and now - last_save > settings.checkpoint_seconds:
                 _save_checkpoint(checkpoint, key, s, fixed)
                 last_save = now
@@ -928,11 +990,12 @@ def _save_checkpoint(path: Path, key: str, s: _Search, state: dict) -> None:
     """The current round's queue and the verification's state, atomically."""
     import json
 
-    plain = {k: v for k, v in state.items() if k != "search"}
+    plain = {k: v for k, v in state.items() if k not in ("search", "aside")}
     atomic_torch_save({
         "format": CHECKPOINT_FORMAT, "key": key,
-        "zc": torch.as_tensor(s.zc), "zr": torch.as_tensor(s.zr), "v_lo": torch.as_tensor(s.v_lo),
+        "zc": torch.as_tensor(s.zc), "zr": torch.as_tensor(s.zr), "floor": torch.as_tensor(s.floor),
         "dims": torch.as_tensor(s.dims), "bins": torch.as_tensor(s.bins),
+        "aside_zc": torch.as_tensor(s.aside_zc), "aside_zr": torch.as_tensor(s.aside_zr),
         "search": json.dumps({"level_cap": s.level_cap, "counterexample": s.counterexample, "boxes": s.boxes,
                               "verified": s.verified, "seconds": s.seconds, "vd_max_verified": s.vd_max_verified}),
         "state": json.dumps(plain),
@@ -954,7 +1017,8 @@ def _load_checkpoint(path: Optional[Path], key: str) -> Optional[dict]:
         return None
     st = json.loads(ck["search"])
     state = json.loads(ck["state"])
-    state["search"] = _Search(ck["zc"].numpy(), ck["zr"].numpy(), ck["v_lo"].numpy(), ck["dims"].numpy(),
+    state["search"] = _Search(ck["zc"].numpy(), ck["zr"].numpy(), ck["floor"].numpy(), ck["dims"].numpy(),
+                              ck["aside_zc"].numpy(), ck["aside_zr"].numpy(),
                               st["level_cap"], st["counterexample"], st["boxes"], st["verified"], st["seconds"],
                               ck["bins"].numpy(), st["vd_max_verified"])
     return state

@@ -13,6 +13,7 @@ from certification.verification import (CandidateProblem, VerificationSettings, 
                                         verify_candidate, verify_lander)
 from controllers.policy import PolicyNetwork
 from landers import LandingTolerances, get_spec
+from landers.torch_twin import torch_dynamics
 
 BOXES = 10_000
 D, N = 6, 3
@@ -157,22 +158,11 @@ def test_planted_violation_is_never_verified(planted):
     policy, rec = planted
     spec = policy.spec
     P = lyapunov_equation_P(policy)
-    # The violations: states in the slab where V_dot > 0 on the true loop.
-    rng = np.random.default_rng(0)
-    X = rng.uniform(spec.domain_lower, spec.domain_upper, (400_000, 6))
-    X[:, 2] = rng.uniform(2.0, 3.0, len(X))
-    X[:, 3:] *= 0.2
-    with torch.no_grad():
-        xt = torch.as_tensor(X)
-        from landers.torch_twin import torch_dynamics
-
-        f = torch_dynamics(spec, xt, policy.clipped(xt)).numpy()
-    v = np.einsum("ij,jk,ik->i", X, P, X)
-    vd = 2 * np.einsum("ij,jk,ik->i", X, P, f)
-    assert (vd > 0).sum() > 1000, "the planted bump must break the decrease"
+    violations = _planted_violation_levels(policy, 0.0)  # states in the slab where V_dot > 0 on the true loop
+    assert len(violations) > 1000, "the planted bump must break the decrease"
     assert rec["sound"], rec.get("reason")
     assert rec["rounds"] >= 3, "later rounds (which take the earlier rounds' sets as proved) must be exercised"
-    assert rec["level"] < v[vd > -rec["delta"]].min(), "a proved set contains a planted violation"
+    assert rec["level"] < _planted_violation_levels(policy, rec["delta"]).min(), "a proved set contains a planted violation"
     if rec["counterexample"] is not None:  # a refuting state, when the search met one, is a real one
         x = np.array(rec["counterexample"]["state"])[None]
         with torch.no_grad():
@@ -210,6 +200,75 @@ def test_without_the_bump_the_level_is_higher_and_a_growing_candidate_fails(plan
     A = closed_loop_jacobian(clean, clean.spec).numpy()
     if np.linalg.eigvalsh(A + A.T).max() > 0:  # 1/2 x^T x grows along some direction near the target
         assert not half["sound"] and half["growth_rate"] > 0
+
+
+def _planted_violation_levels(policy, delta):
+    """V (the Lyapunov-equation quadratic) at sampled states of the planted slab where
+    V_dot > -delta on the true loop: no proved level may reach their minimum."""
+    spec = policy.spec
+    P = lyapunov_equation_P(policy)
+    rng = np.random.default_rng(0)
+    X = rng.uniform(spec.domain_lower, spec.domain_upper, (400_000, 6))
+    X[:, 2] = rng.uniform(2.0, 3.0, len(X))
+    X[:, 3:] *= 0.2
+    with torch.no_grad():
+        f = torch_dynamics(spec, torch.as_tensor(X), policy.clipped(torch.as_tensor(X))).numpy()
+    vd = 2 * np.einsum("ij,jk,ik->i", X, P, f)
+    return np.einsum("ij,jk,ik->i", X, P, X)[vd > -delta]
+
+
+def test_a_search_resumed_from_its_checkpoint_stays_sound(planted, tmp_path):
+    """A search cut short and resumed from its checkpoint (the queue, the boxes set aside
+    for later rounds, the earlier rounds' proof) proves no level beyond the planted
+    violation, and gets at least as far as the first part alone."""
+    policy, _ = planted
+    ck, said = tmp_path / "verify.ckpt", []
+    first = verify_candidate(_problem(policy), VerificationSettings(check_samples=0), 4.0, ck, progress=False)
+    assert ck.exists()
+    resumed = verify_candidate(_problem(policy), VerificationSettings(check_samples=0), 12.0, ck, progress=False,
+                               log=said.append)
+    assert any("resuming" in m for m in said), said
+    assert resumed["sound"] and resumed["level"] >= first["level"]
+    assert resumed["level"] < _planted_violation_levels(policy, resumed["delta"]).min()
+
+
+def test_the_parts_beyond_a_box_cover_what_lies_outside_it_and_nothing_inside():
+    """A later round bounds only the parts of its tiles beyond the last round's box
+    (_beyond): every point of a tile outside that box must lie in a part, no part may
+    reach inside, and the parts with the tile's inside make up its volume exactly."""
+    from certification.verification import _beyond
+
+    rng = np.random.default_rng(4)
+    half = np.array([1.0, 2.0, 0.5])
+    zc = rng.uniform(-3, 3, (300, 3))
+    zr = rng.uniform(0.05, 2.0, (300, 3))
+    zc[:20], zr[:20] = 0.0, 0.5 * half  # inside: nothing is left of them
+    pc, pr = _beyond(zc, zr, half)
+    assert np.all(np.any((pc - pr >= half - 1e-12) | (pc + pr <= -half + 1e-12), 1)), "a part reaches inside"
+    count = 0
+    for c, r in zip(zc, zr):
+        mc, mr = _beyond(c[None], r[None], half)  # this tile's parts
+        count += len(mc)
+        assert np.all((mc - mr >= c - r - 1e-12) & (mc + mr <= c + r + 1e-12)), "a part leaves its tile"
+        x = c + r * rng.uniform(-1, 1, (2000, 3))
+        outside = np.any(np.abs(x) > half, 1)
+        held = np.any(np.all(np.abs(x[:, None, :] - mc[None]) <= mr[None] + 1e-12, 2), 1)
+        assert held[outside].all()
+        inside_vol = np.prod(np.clip(np.minimum(c + r, half) - np.maximum(c - r, -half), 0, None))
+        assert np.prod(2 * mr, 1).sum() + inside_vol == pytest.approx(np.prod(2 * r), rel=1e-9)
+    assert count == len(pc)
+
+
+def test_floors_rise_only_for_boxes_inside_the_earlier_rounds_box():
+    from certification.verification import _floors
+
+    prior = {"level": 0.5, "domain_lower": [-1.0] * 6, "domain_upper": [1.0] * 6}
+    lo = np.array([[-0.5] * 6, [-0.5] * 6, [-1.5] + [-0.5] * 5, [2.0] * 6])
+    ev = {"x_lo": lo, "x_hi": lo + 0.9, "V_lo": np.array([0.1, 0.7, 0.1, 0.2])}
+    # inside and below the level: raised to it; inside and above: kept; across the
+    # earlier box's face, or outside it: V's lower bound, since no proof covers them.
+    assert _floors(ev, prior).tolist() == [0.5, 0.7, 0.1, 0.2]
+    assert _floors(ev, None).tolist() == ev["V_lo"].tolist()
 
 
 def test_level_bins_carried_to_a_new_round_never_get_better():
