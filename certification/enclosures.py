@@ -246,11 +246,23 @@ class AffineForm:
         return self.product(self)
 
     # ------------------------------------------------------------------ unary functions
+    def _enclosure(self, alpha, beta_lo, beta_hi, base=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(mid, r) of alpha y + [beta_lo, beta_hi] [B, n]: the form alpha y + mid with
+        radius r, which adds scale()'s and add_constant()'s rounding margins and the
+        interval's half-width. ``base``: self.r + ELEMENTWISE_MARGIN * |y|, when known."""
+        mid = 0.5 * (beta_lo + beta_hi)
+        if base is None:
+            base = self.r + ELEMENTWISE_MARGIN * self.magnitude()
+        r = (base * alpha.abs() + ELEMENTWISE_MARGIN * ((self.c * alpha).abs() + mid.abs())
+             + 0.5 * (beta_hi - beta_lo) + ELEMENTWISE_MARGIN * (beta_lo.abs() + beta_hi.abs()))
+        return mid, r
+
     def _enclose(self, alpha, beta_lo, beta_hi) -> "AffineForm":
         """alpha y + [beta_lo, beta_hi] (valid over y's range)."""
-        out = self.scale(alpha).add_constant(0.5 * (beta_lo + beta_hi))
-        rad = 0.5 * (beta_hi - beta_lo) + ELEMENTWISE_MARGIN * (beta_lo.abs() + beta_hi.abs())
-        return self._new(out.coef, out.r + rad)
+        mid, r = self._enclosure(alpha, beta_lo, beta_hi)
+        coef = self.coef * alpha[:, None, :]
+        coef[:, 0] += mid
+        return self._new(coef, r)
 
     def _relax(self, f, lo, hi, alpha, critical, ends=None) -> tuple[torch.Tensor, torch.Tensor]:
         """Exact extremes of f(y) - alpha y over [lo, hi], padded for rounding; the
@@ -271,23 +283,20 @@ class AffineForm:
     def _unary(self, f, df, critical, ends=None) -> "AffineForm":
         """The narrower of the chord-slope and middle-slope enclosures of f(y), per
         quantity: alpha y + [beta_lo, beta_hi] (as _enclose builds it). The two are
-        compared by their widths, |alpha| (spread + r) + (beta_hi - beta_lo) / 2 and its
-        rounding margins, before one of them is built. ``ends``: f(lo), f(hi) if known."""
+        compared by their widths (_enclosure's radius plus |alpha| spread) before one of
+        them is built. ``ends``: f(lo), f(hi) if known."""
         lo, hi = self.bounds()
         ends = (f(lo), f(hi)) if ends is None else ends
         width = hi - lo
         point = width <= 1e-300
         chord = torch.where(point, df(lo), (ends[1] - ends[0]) / torch.where(point, torch.ones_like(width), width))
-        base = self.r + ELEMENTWISE_MARGIN * self.magnitude()  # scale()'s radius before |alpha|
-        c, spread = self.c, self.spread()
+        base = self.r + ELEMENTWISE_MARGIN * self.magnitude()  # shared by both slopes
+        spread = self.spread()
         best = None
         for alpha in (chord, df(0.5 * (lo + hi))):
             b_lo, b_hi = self._relax(f, lo, hi, alpha, critical, ends)
-            mid = 0.5 * (b_lo + b_hi)
-            a_abs = alpha.abs()
-            r = (base * a_abs + ELEMENTWISE_MARGIN * ((c * alpha).abs() + mid.abs())
-                 + 0.5 * (b_hi - b_lo) + ELEMENTWISE_MARGIN * (b_lo.abs() + b_hi.abs()))
-            half_width = r + a_abs * spread
+            mid, r = self._enclosure(alpha, b_lo, b_hi, base)
+            half_width = r + alpha.abs() * spread
             if best is None:
                 best = [alpha, mid, r, half_width]
             else:
@@ -675,7 +684,7 @@ class TaylorForm(AffineForm):
 
     def to_quadratic(self) -> "QuadraticForm":
         """The scalar form (n = 1) as a QuadraticForm over all d coordinates."""
-        I, J, _ = _packed_indices(self._b)
+        I, J = _packed_indices(self._b)
         B = self.coef.shape[0]
         a = self.a[..., 0]
         H = torch.zeros(B, self._d, self._d, dtype=DTYPE)
@@ -702,10 +711,9 @@ def _packed_diagonal(d: int) -> list:
 
 
 def _packed_indices(d: int):
-    """(I, J, diagonal positions) of the packed upper triangle of a d x d matrix."""
+    """(I, J): the rows and columns of the packed upper triangle of a d x d matrix."""
     if d not in _PACKED:
-        I, J = torch.triu_indices(d, d)
-        _PACKED[d] = (I, J, torch.nonzero(I == J)[:, 0])
+        _PACKED[d] = tuple(torch.triu_indices(d, d))
     return _PACKED[d]
 
 
@@ -920,7 +928,7 @@ def _taylor_sum_of_products(x: "TaylorForm", y: "TaylorForm") -> QuadraticForm:
     a = (ay @ mx[..., None] + ax @ my[..., None])[..., 0]  # [B, b(b+1)/2]
     gxb = gx[:, :b] * keep[:, None]
     M = gxb @ gy[:, :b].transpose(1, 2)  # sum_i keep_i g_x,i g_y,i^T [B, b, b]
-    I, J, _ = _packed_indices(b)
+    I, J = _packed_indices(b)
     B = cx.shape[0]
     H = torch.zeros(B, d, d, dtype=DTYPE)
     H[:, :b, :b] = 0.5 * (M + M.transpose(1, 2))

@@ -546,19 +546,28 @@ class _Search:
     vd_max_verified: float
 
 
-def _floors(ev: dict, prior: Optional[dict]) -> np.ndarray:
-    """Per box of ``ev`` (bounds with x_lo, x_hi, V_lo), the least V that a state in it
-    not covered by a proof may have: V's lower bound, raised to the earlier round's level
-    for a box inside that round's box (``prior``), since that round proved every state
-    there with rho <= V < its level. Sound for the same reason as the search's rule that
-    drops a box inside the prior box with V <= that level; it lets a round the budget
-    cuts short still prove a level above the earlier round's."""
-    floor = ev["V_lo"]
+def _image_half_widths(T, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """Half-widths of the box [-h, h] of branching coordinates z (x = T z) that holds the
+    image of the state box [lower, upper]."""
+    return np.abs(torch.linalg.inv(torch.as_tensor(T)).numpy()) @ np.maximum(np.abs(lower), np.abs(upper))
+
+
+def _in_prior(ev: dict, prior: Optional[dict]) -> np.ndarray:
+    """Which boxes of ``ev`` (with x_lo, x_hi) lie inside the earlier round's box."""
     if prior is None:
-        return floor
-    inside = np.all((ev["x_lo"] >= np.asarray(prior["domain_lower"]))
-                    & (ev["x_hi"] <= np.asarray(prior["domain_upper"])), 1)
-    return np.where(inside, np.maximum(floor, prior["level"]), floor)
+        return np.zeros(len(ev["x_lo"]), bool)
+    return np.all((ev["x_lo"] >= np.asarray(prior["domain_lower"]))
+                  & (ev["x_hi"] <= np.asarray(prior["domain_upper"])), 1)
+
+
+def _floors(v_lo: np.ndarray, inside: np.ndarray, prior: Optional[dict]) -> np.ndarray:
+    """Per box, the least V that a state in it not covered by a proof may have: V's lower
+    bound ``v_lo``, raised to the earlier round's level for a box ``inside`` that round's
+    box (``prior``; see _in_prior), since that round proved every state there with
+    rho <= V < its level. Sound for the same reason as the search's rule that drops a box
+    inside the prior box with V <= that level; it lets a round the budget cuts short
+    still prove a level above the earlier round's."""
+    return v_lo if prior is None else np.where(inside, np.maximum(v_lo, prior["level"]), v_lo)
 
 
 def _beyond(zc: np.ndarray, zr: np.ndarray, half: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -736,14 +745,15 @@ def verify_candidate(problem: CandidateProblem, settings: VerificationSettings, 
                 if state["scale"] is not None and scale <= state["scale"] and c_sample <= state["target"]:
                     break  # nothing larger to aim at: D itself caps the level
                 sub = _scaled(problem, scale)
-                z_half = np.abs(torch.linalg.inv(T).numpy()) @ np.maximum(np.abs(sub.domain_lower), sub.domain_upper)
+                z_half = _image_half_widths(T, sub.domain_lower, sub.domain_upper)
                 zc, zr = _shell_partition(bounds, sub, rho, z_half)
                 prior = state["prior"]
                 if prior is not None:
                     # What the last round tiled, its image box, is known: proved, or in a box
                     # it set aside. This round bounds those boxes and the parts of its own
                     # tiles that lie beyond that box.
-                    zc, zr = _beyond(zc, zr, np.asarray(prior["z_half"]))
+                    zc, zr = _beyond(zc, zr, _image_half_widths(T, np.array(prior["domain_lower"]),
+                                                                np.array(prior["domain_upper"])))
                     aside_zc, aside_zr = state.pop("aside")
                     zc, zr = np.concatenate([aside_zc, zc]), np.concatenate([aside_zr, zr])
                 edges = _time_bins(rho, min(target, c_sample))
@@ -754,10 +764,10 @@ def verify_candidate(problem: CandidateProblem, settings: VerificationSettings, 
                                  0 if prior is None else prior["verified"], 0.0, bins,
                                  -np.inf if prior is None else prior["vd_max_verified"])
                 ev = _evaluate_np(bounds, zc, zr, True, settings.bound_chunk, rho, delta)
-                search.floor, search.dims = _floors(ev, prior), np.argmax(ev["score"], 1)
+                search.floor = _floors(ev["V_lo"], _in_prior(ev, prior), prior)
+                search.dims = np.argmax(ev["score"], 1)
                 search.boxes = len(zc)
-                state.update({"search": search, "scale": scale, "target": min(target, c_sample), "c_sample": c_sample,
-                              "z_half": z_half.tolist()})
+                state.update({"search": search, "scale": scale, "target": min(target, c_sample), "c_sample": c_sample})
             sub = _scaled(problem, state["scale"])
             search = state["search"]
             edges = _time_bins(rho, state["target"])
@@ -791,7 +801,7 @@ def verify_candidate(problem: CandidateProblem, settings: VerificationSettings, 
             # this round may be lower (capped by (a) on this box's faces); the next round's
             # box is chosen for its own level, so (a) may hold there.
             state["prior"] = {"level": float(c_cert * (1 - 1e-9)), "domain_lower": sub.domain_lower.tolist(),
-                              "domain_upper": sub.domain_upper.tolist(), "z_half": state["z_half"], "edges": edges.tolist(),
+                              "domain_upper": sub.domain_upper.tolist(), "edges": edges.tolist(),
                               "bins": search.bins.tolist(), "verified": int(search.verified),
                               "vd_max_verified": float(search.vd_max_verified)}
             # The boxes left in the queue all lie at or above the round's level cap.
@@ -912,14 +922,12 @@ def _branch_and_bound(bounds: ClosedLoopBounds, s: _Search, problem: CandidatePr
     T_lo, T_hi = _tolerance_box(problem)
     # D's image in the branching coordinates lies in this box: a box beyond it misses D,
     # which the state-space interval of a rotated box cannot always tell.
-    z_reach = np.abs(torch.linalg.inv(bounds.T).numpy()) @ np.maximum(np.abs(D_lo), np.abs(D_hi))
+    z_reach = _image_half_widths(bounds.T, D_lo, D_hi)
     start = time.perf_counter()
     base_seconds = s.seconds
     last_save = start
     K = settings.batch_boxes
     prior = fixed.get("prior")
-    if prior is not None:
-        P_lo, P_hi, c_prev = np.array(prior["domain_lower"]), np.array(prior["domain_upper"]), prior["level"]
     with progress_bar(max(int(seconds), 1), f"verify {problem.name}", progress, unit="s") as bar:
         while len(s.floor) and time.perf_counter() - start < seconds:
             if s.floor.min() >= s.level_cap:
@@ -936,9 +944,10 @@ def _branch_and_bound(bounds: ClosedLoopBounds, s: _Search, problem: CandidatePr
             above = ev["V_lo"] > s.level_cap
             inner = (ev["V_hi"] < rho) & np.all((ev["x_lo"] > T_lo) & (ev["x_hi"] < T_hi), 1)
             proved = ev["Vd_hi"] <= -delta
+            in_prior = _in_prior(ev, prior)
             known = inner | proved
             if prior is not None:  # proved by an earlier round: in its box, below its level
-                known |= np.all((ev["x_lo"] >= P_lo) & (ev["x_hi"] <= P_hi), 1) & (ev["V_hi"] <= c_prev)
+                known |= in_prior & (ev["V_hi"] <= prior["level"])
             aside = (outside_d | above) & ~known  # a later round, in a larger box or at a higher level, needs them
             done = known | aside
             # Level bins: the worst proved V_dot over each level the proved boxes touch.
@@ -966,7 +975,7 @@ def _branch_and_bound(bounds: ClosedLoopBounds, s: _Search, problem: CandidatePr
                     s.counterexample = {"state": xc[i].tolist(), "V": float(v[i]), "V_dot": float(vd[i])}
             s.zc = np.concatenate([s.zc[keep], cc[open_]])
             s.zr = np.concatenate([s.zr[keep], cr[open_]])
-            s.floor = np.concatenate([s.floor[keep], _floors(ev, prior)[open_]])
+            s.floor = np.concatenate([s.floor[keep], _floors(ev["V_lo"], in_prior, prior)[open_]])
             s.dims = np.concatenate([s.dims[keep], np.argmax(ev["score"][open_], 1)])
             below = s.floor < s.level_cap
             s.aside_zc = np.concatenate([s.aside_zc, cc[aside], s.zc[~below]])

@@ -260,15 +260,17 @@ def test_the_parts_beyond_a_box_cover_what_lies_outside_it_and_nothing_inside():
 
 
 def test_floors_rise_only_for_boxes_inside_the_earlier_rounds_box():
-    from certification.verification import _floors
+    from certification.verification import _floors, _in_prior
 
     prior = {"level": 0.5, "domain_lower": [-1.0] * 6, "domain_upper": [1.0] * 6}
     lo = np.array([[-0.5] * 6, [-0.5] * 6, [-1.5] + [-0.5] * 5, [2.0] * 6])
     ev = {"x_lo": lo, "x_hi": lo + 0.9, "V_lo": np.array([0.1, 0.7, 0.1, 0.2])}
     # inside and below the level: raised to it; inside and above: kept; across the
     # earlier box's face, or outside it: V's lower bound, since no proof covers them.
-    assert _floors(ev, prior).tolist() == [0.5, 0.7, 0.1, 0.2]
-    assert _floors(ev, None).tolist() == ev["V_lo"].tolist()
+    assert _in_prior(ev, prior).tolist() == [True, True, False, False]
+    assert _floors(ev["V_lo"], _in_prior(ev, prior), prior).tolist() == [0.5, 0.7, 0.1, 0.2]
+    assert not _in_prior(ev, None).any()
+    assert _floors(ev["V_lo"], _in_prior(ev, None), None).tolist() == ev["V_lo"].tolist()
 
 
 def test_level_bins_carried_to_a_new_round_never_get_better():
