@@ -271,9 +271,52 @@ def load_settings(preset_name: str, config: str | None = None) -> StudySettings:
         if "trajectories" in section and "trajectories_by_lander" not in section:
             # "trajectories: N" in a config means N for every lander.
             settings.data.trajectories_by_lander = {}
+        config_by_lander = data.pop("by_lander", None)
+        _drop_preset_lander_values(settings, data)
         apply_overrides(settings, data)
+        if config_by_lander is not None:
+            _merge_by_lander(settings, config_by_lander)
     settings.validate()
     return settings
+
+
+def _drop_preset_lander_values(settings: StudySettings, data: dict) -> None:
+    """A config's ``section.field`` is meant for every lander: the preset's per-lander
+    value of that field (``by_lander``) gives way to it. A config's own ``by_lander``
+    applies after this, so it can still set one lander apart."""
+    for lander, overrides in list(settings.by_lander.items()):
+        kept = {}
+        for name, fields in overrides.items():
+            given = data.get(name)
+            if isinstance(given, dict) and isinstance(fields, dict):
+                fields = {k: v for k, v in fields.items() if k not in given}
+            elif name in data:
+                fields = {}
+            if fields:
+                kept[name] = fields
+        if kept:
+            settings.by_lander[lander] = kept
+        else:
+            del settings.by_lander[lander]
+
+
+def _merge_by_lander(settings: StudySettings, given) -> None:
+    """A config's ``by_lander`` merged field by field into the preset's, so that setting
+    one field for a lander keeps the preset's other values for it."""
+    if not isinstance(given, dict):
+        raise InputError(f"config: setting 'by_lander' must be a mapping of landers, got {given!r}")
+    merged = {canonical_lander_name(k): copy.deepcopy(v) for k, v in settings.by_lander.items()}
+    for lander, overrides in given.items():
+        name = canonical_lander_name(lander)
+        if not isinstance(overrides, dict):
+            raise InputError(f"setting by_lander.{lander} must be a mapping of settings sections")
+        target = merged.setdefault(name, {})
+        for section, fields in overrides.items():
+            if isinstance(fields, dict) and isinstance(target.get(section), dict):
+                target[section] = {**target[section], **fields}
+            else:
+                target[section] = copy.deepcopy(fields)
+    settings.by_lander = merged
 
 
 def settings_from_record(record: dict) -> StudySettings:

@@ -33,9 +33,12 @@ def test_open_loop_replay_in_drake_simulator_lands(solutions, name, tolerance):
 
 @pytest.mark.parametrize("name", list(X0))
 def test_cost_matches_high_resolution_solution(solutions, name):
-    fine = FuelOptimalExpert(name, ExpertSettings(nodes=400)).solve(X0[name])
+    """Twice the nodes: the trapezoid rule's O(h^2) error shrinks fourfold, so the default
+    grid's cost lies within 3/4 of its own error of the finer one's (measured: 1e-4 point
+    mass, 4e-4 rigid body; 400 nodes moved neither by more than 1.3e-4 more)."""
+    fine = FuelOptimalExpert(name, ExpertSettings(nodes=200)).solve(X0[name])
     assert fine.success, fine.reason
-    assert abs(fine.cost - solutions[name].cost) / fine.cost < 0.01
+    assert abs(fine.cost - solutions[name].cost) / fine.cost < 2e-3
 
 
 def test_point_mass_matches_global_socp_optimum(solutions):

@@ -221,6 +221,19 @@ def test_per_lander_overrides(tmp_path):
     rb, pm = s.for_lander("rigid-body"), s.for_lander("point-mass")
     assert (rb.local_decay.steps, rb.monte_carlo.landings) == (7, 3)
     assert (pm.local_decay.steps, pm.monte_carlo.landings) == (s.local_decay.steps, s.monte_carlo.landings)
+    # Merged into the preset's per-lander values: the rigid body keeps its other ones.
+    quick_rb = load_settings("quick").for_lander("rigid-body")
+    assert rb.local_decay.learning_rate == quick_rb.local_decay.learning_rate != pm.local_decay.learning_rate
+    assert rb.refinement.time_step == quick_rb.refinement.time_step != pm.refinement.time_step
+    # A section's field set in a config is for every lander: the preset's per-lander value
+    # of that field gives way (its other per-lander values stay), unless by_lander sets it.
+    cfg.write_text("constrained: {max_episodes: 5}\nlocal_decay: {steps: 9}\n"
+                   "by_lander: {rigid-body: {local_decay: {steps: 11}}}\n")
+    s = load_settings("quick", str(cfg))
+    rb, pm = s.for_lander("rigid-body"), s.for_lander("point-mass")
+    assert quick_rb.constrained.max_episodes != 5 and rb.constrained.max_episodes == pm.constrained.max_episodes == 5
+    assert (rb.local_decay.steps, pm.local_decay.steps) == (11, 9)
+    assert rb.local_decay.learning_rate == quick_rb.local_decay.learning_rate
     for bad, needle in (("by_lander: {moon: {}}", "unknown lander"),
                         ("by_lander: {rigid-body: {local_decay: {stepz: 1}}}", "by_lander.rigid-body.local_decay.stepz"),
                         ("by_lander: {rigid-body: {local_decay: {steps: -1}}}", "local_decay.steps")):
