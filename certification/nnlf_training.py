@@ -195,6 +195,11 @@ class LocalDecaySettings:
     are left out: there a float32 V_dot is rounding noise, and the growth-rate term and the
     near-target states train V [-]."""
     validation_every: int = 50
+    hard_share: float = 0.0
+    """Share of each batch: rollout-pool states where the penalty is active (r > -margin),
+    found anew on the whole pool every ``validation_every`` steps (0: off) [-]. The pool's
+    rare violations sit among 10^5 states that already decay; drawn uniformly, a batch
+    holds about one of them."""
     seed: int = 0
 
     def validate(self) -> None:
@@ -215,6 +220,8 @@ class LocalDecaySettings:
             ("rollout_horizon", self.rollout_horizon > 0, "must be > 0 s"),
             ("rollout_floor", 0 <= self.rollout_floor < 1, "must be in [0, 1)"),
             ("validation_every", self.validation_every >= 1, "must be >= 1"),
+            ("hard_share", 0 <= self.hard_share < 1 - self.near_target_share - self.rollout_share - self.domain_share,
+             "must be >= 0, with near_target_share + rollout_share + domain_share + hard_share below 1"),
         ])
 
 
@@ -230,17 +237,32 @@ def closed_loop_pool(policy: PolicyNetwork, spec: LanderSpec, count: int, horizo
     return states[(np.abs(states) / scale).max(1) >= floor]
 
 
-def _decay_batch(spec, s: LocalDecaySettings, rng, pool: np.ndarray) -> np.ndarray:
+def _decay_batch(spec, s: LocalDecaySettings, rng, pool: np.ndarray, hard: Optional[np.ndarray] = None) -> np.ndarray:
     n_near = int(round(s.near_target_share * s.batch_size))
     n_roll = int(round(s.rollout_share * s.batch_size))
     n_dom = int(round(s.domain_share * s.batch_size))
-    x = spec.sample_xmc(rng, s.batch_size - n_roll - n_dom)
+    n_hard = int(round(s.hard_share * s.batch_size))
+    x = spec.sample_xmc(rng, s.batch_size - n_roll - n_dom - n_hard)
     x[:n_near] *= 10.0 ** (-rng.uniform(0.0, s.near_target_decades, (n_near, 1)))
     parts = [x, pool[rng.integers(len(pool), size=n_roll)]]
     if n_dom:  # drawn only when asked for, so the batches without it stay as they were
         d = rng.uniform(spec.domain_lower, spec.domain_upper, (n_dom, spec.num_states))
         parts.append(d * 10.0 ** (-rng.uniform(1.0, 1.0 + s.near_target_decades, (n_dom, 1))))
+    if n_hard:  # none active: the pool stands in
+        source = hard if hard is not None and len(hard) else pool
+        parts.append(source[rng.integers(len(source), size=n_hard)])
     return np.concatenate(parts)
+
+
+def _active_states(V, policy, spec, pool: torch.Tensor, margin: float, chunk: int = 32768) -> np.ndarray:
+    """The pool's states where the V_dot penalty is active (r > -margin), float32 as trained."""
+    keep = []
+    with torch.no_grad():
+        for i in range(0, len(pool), chunk):
+            x = pool[i:i + chunk]
+            r, _ = normalised_vdot(V, spec, x, policy.clipped(x))
+            keep.append(x[r > -margin])
+    return torch.cat(keep).cpu().numpy().astype(np.float64)
 
 
 def train_local_decay(V: NeuralLyapunov, policy: PolicyNetwork, spec: LanderSpec, s: LocalDecaySettings,
@@ -282,10 +304,15 @@ def _train_local_decay(V, policy, spec, s: LocalDecaySettings, progress: bool, d
 
     log = [evaluate(0)]
     best = BestWeights(V, score(log[0]), 0)
+    pool_t = torch.as_tensor(pool, dtype=torch.float32, device=dev) if s.hard_share > 0 else None
+    hard = None
     try:
         with progress_bar(s.steps, "NNLF local decay (policy frozen)", progress, unit="step") as bar:
             for step in range(1, s.steps + 1):
-                x = torch.as_tensor(_decay_batch(spec, s, rng, pool), dtype=torch.float32, device=dev)
+                if pool_t is not None and (step - 1) % s.validation_every == 0:
+                    hard = _active_states(V, policy, spec, pool_t, s.margin)
+                    log[-1]["hard_states"] = int(len(hard))
+                x = torch.as_tensor(_decay_batch(spec, s, rng, pool, hard), dtype=torch.float32, device=dev)
                 with torch.no_grad():
                     u = policy.clipped(x)
                 r, _ = normalised_vdot(V, spec, x, u)

@@ -158,6 +158,10 @@ def preset(name: str) -> StudySettings:
         s.local_decay.rollouts = 1024
         s.local_decay.rollout_share = 0.45
         s.local_decay.near_target_share = 0.25
+        # A fifth of each local-decay batch from the rollout states where the penalty is
+        # active: far fewer closed-loop violations on the same landings (README, "The NNLF
+        # near the target").
+        s.local_decay.hard_share = 0.2
         # The rigid body's NNLF gives up X_MC margin to local decay fast: gentler steps
         # and more X_MC in its batches (README, "The NNLF near the target"). Its rollouts
         # keep RK4 at 0.04 s and its co-training 200 episodes: at 0.08 s and 150 episodes

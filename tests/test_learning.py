@@ -249,3 +249,30 @@ def test_local_decay_batch_shares_and_the_domain_states_scale():
     assert np.all(b[-550:-250] == 1.0)  # the rollout states come before them
     with pytest.raises(Exception, match="local_decay.domain_share"):
         LocalDecaySettings(near_target_share=0.5, rollout_share=0.3, domain_share=0.3).validate()
+
+
+def test_local_decay_hard_states_are_the_pools_active_ones_and_fill_their_share():
+    """hard_share: the pool's states with an active penalty (r > -margin, found on the whole
+    pool) fill that share of the batch; with none active the pool stands in."""
+    from certification.nnlf_training import LocalDecaySettings, _active_states, _decay_batch, normalised_vdot
+
+    spec = get_spec("point-mass")
+    policy = _policy()
+    V = NeuralLyapunov(6, (8, 12), input_scale=default_input_scale(spec), seed=3)
+    pool = spec.sample_xmc(np.random.default_rng(5), 3000)
+    pool_t = torch.as_tensor(pool, dtype=torch.float32)
+    with torch.no_grad():
+        r, _ = normalised_vdot(V, spec, pool_t, policy.clipped(pool_t))
+    for margin in (0.0, 0.2):
+        want = pool_t[r > -margin].double().numpy()
+        got = _active_states(V, policy, spec, pool_t, margin, chunk=700)  # chunked as on a long pool
+        assert 0 < len(got) < len(pool) and np.array_equal(got, want)
+    s = LocalDecaySettings(batch_size=1000, near_target_share=0.2, rollout_share=0.3, hard_share=0.15)
+    hard = np.full((7, 6), 2.0)
+    b = _decay_batch(spec, s, np.random.default_rng(4), np.ones((50, 6)), hard)
+    assert b.shape == (1000, 6) and np.all(b[-150:] == 2.0) and np.all(b[-450:-150] == 1.0)
+    assert not np.any(np.all(b[:-450] == 2.0, axis=1))
+    b = _decay_batch(spec, s, np.random.default_rng(4), np.ones((50, 6)), hard[:0])
+    assert np.all(b[-450:] == 1.0)
+    with pytest.raises(Exception, match="local_decay.hard_share"):
+        LocalDecaySettings(near_target_share=0.3, rollout_share=0.45, hard_share=0.3).validate()
