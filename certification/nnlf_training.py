@@ -158,9 +158,10 @@ class LocalDecaySettings:
     ``local_decay``): V alone is trained until it decays near the target too, where every
     landing ends and where X_MC has almost no states.
 
-    Loss: the V_dot penalty on batches mixing X_MC, X_MC scaled towards the target, and
+    Loss: the V_dot penalty on batches mixing X_MC, X_MC scaled towards the target,
     states of the final closed loop (torch RK4 rollouts from the initial-condition box,
-    seeded apart from the Monte Carlo), plus growth_rate_weight * log(1 + relu((gamma -
+    seeded apart from the Monte Carlo) and those of its states where the penalty is still
+    active (``hard_share``), plus growth_rate_weight * log(1 + relu((gamma -
     target) / |gamma_best|)), gamma the NNLF's local growth rate at hover (Lyapunov's indirect
     method: gamma < 0 proves V_dot < 0 on a neighbourhood of the target). Every term moves
     the NNLF only. The weights kept are those with the fewest violations on fresh
