@@ -199,8 +199,8 @@ class LocalDecaySettings:
     hard_share: float = 0.0
     """Share of each batch: rollout-pool states where the penalty is active (r > -margin),
     found anew on the whole pool every ``validation_every`` steps (0: off) [-]. The pool's
-    rare violations sit among 10^5 states that already decay; drawn uniformly, a batch
-    holds about one of them."""
+    violations are rare among states that already decay, so a uniformly drawn batch
+    hardly holds any of them."""
     seed: int = 0
 
     def validate(self) -> None:
