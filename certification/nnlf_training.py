@@ -256,14 +256,15 @@ def _decay_batch(spec, s: LocalDecaySettings, rng, pool: np.ndarray, hard: Optio
 
 
 def _active_states(V, policy, spec, pool: torch.Tensor, margin: float, chunk: int = 32768) -> np.ndarray:
-    """The pool's states where the V_dot penalty is active (r > -margin), float32 as trained."""
-    keep = []
+    """Indices of the pool's states (float32, as trained) where the V_dot penalty is
+    active (r > -margin)."""
+    active = []
     with torch.no_grad():
         for i in range(0, len(pool), chunk):
             x = pool[i:i + chunk]
             r, _ = normalised_vdot(V, spec, x, policy.clipped(x))
-            keep.append(x[r > -margin])
-    return torch.cat(keep).cpu().numpy().astype(np.float64)
+            active.append(r > -margin)
+    return torch.cat(active).nonzero()[:, 0].cpu().numpy()
 
 
 def train_local_decay(V: NeuralLyapunov, policy: PolicyNetwork, spec: LanderSpec, s: LocalDecaySettings,
@@ -311,7 +312,7 @@ def _train_local_decay(V, policy, spec, s: LocalDecaySettings, progress: bool, d
         with progress_bar(s.steps, "NNLF local decay (policy frozen)", progress, unit="step") as bar:
             for step in range(1, s.steps + 1):
                 if pool_t is not None and (step - 1) % s.validation_every == 0:
-                    hard = _active_states(V, policy, spec, pool_t, s.margin)
+                    hard = pool[_active_states(V, policy, spec, pool_t, s.margin)]
                     log[-1]["hard_states"] = int(len(hard))
                 x = torch.as_tensor(_decay_batch(spec, s, rng, pool, hard), dtype=torch.float32, device=dev)
                 with torch.no_grad():

@@ -264,7 +264,7 @@ def test_local_decay_hard_states_are_the_pools_active_ones_and_fill_their_share(
     with torch.no_grad():
         r, _ = normalised_vdot(V, spec, pool_t, policy.clipped(pool_t))
     for margin in (0.0, 0.2):
-        want = pool_t[r > -margin].double().numpy()
+        want = np.flatnonzero((r > -margin).numpy())
         got = _active_states(V, policy, spec, pool_t, margin, chunk=700)  # chunked as on a long pool
         assert 0 < len(got) < len(pool) and np.array_equal(got, want)
     s = LocalDecaySettings(batch_size=1000, near_target_share=0.2, rollout_share=0.3, hard_share=0.15)
