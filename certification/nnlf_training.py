@@ -55,6 +55,15 @@ class NnlfSettings:
     """Step 2: Adam steps on fresh X_MC batches under pi (eq. 17)."""
     batch_size: int = 10000
     """States per Adam step [-]."""
+    input_scale: str = "box"
+    """What each state is divided by before v(x): "box", the initial-condition box's
+    half-widths (the default); "domain", the half-widths of the lander's verification
+    domain D, which holds the fast states of a landing's first seconds (the rigid body's
+    D spans 8-16 times the box's translational velocities); "domain_velocities", D's
+    half-widths for the translational velocities and the box's for the rest. Under "box"
+    a landing's fast states saturate the first tanh layer, and V_dot's sign there is what
+    the rigid body's closed-loop violations were made of; "domain" also coarsens the tilt
+    (README, "The NNLF near the target")."""
     seed: int = 0
 
     def validate(self) -> None:
@@ -69,7 +78,11 @@ class NnlfSettings:
             ("expert_steps", self.expert_steps >= 0, "must be >= 0"),
             ("policy_steps", self.policy_steps >= 0, "must be >= 0"),
             ("batch_size", self.batch_size >= 1, "must be >= 1"),
+            ("input_scale", self.input_scale in INPUT_SCALES, f"must be one of {', '.join(INPUT_SCALES)}"),
         ])
+
+
+INPUT_SCALES = ("box", "domain", "domain_velocities")
 
 
 @dataclasses.dataclass
@@ -201,6 +214,9 @@ class LocalDecaySettings:
     found anew on the whole pool every ``validation_every`` steps (0: off) [-]. The pool's
     violations are rare among states that already decay, so a uniformly drawn batch
     hardly holds any of them."""
+    hard_xmc_states: int = 0
+    """X_MC states (a fixed draw, seeded apart from the batches and the validation) added
+    to what the hard states are found in, beside the rollout pool (0: the pool alone) [-]."""
     seed: int = 0
 
     def validate(self) -> None:
@@ -221,6 +237,7 @@ class LocalDecaySettings:
             ("rollout_horizon", self.rollout_horizon > 0, "must be > 0 s"),
             ("rollout_floor", 0 <= self.rollout_floor < 1, "must be in [0, 1)"),
             ("validation_every", self.validation_every >= 1, "must be >= 1"),
+            ("hard_xmc_states", self.hard_xmc_states >= 0, "must be >= 0 (0: the rollout pool alone)"),
             ("hard_share", 0 <= self.hard_share < 1 - self.near_target_share - self.rollout_share - self.domain_share,
              "must be >= 0, with near_target_share + rollout_share + domain_share + hard_share below 1"),
         ])
@@ -306,13 +323,16 @@ def _train_local_decay(V, policy, spec, s: LocalDecaySettings, progress: bool, d
 
     log = [evaluate(0)]
     best = BestWeights(V, score(log[0]), 0)
-    pool_t = torch.as_tensor(pool, dtype=torch.float32, device=dev) if s.hard_share > 0 else None
+    hard_pool = pool
+    if s.hard_share > 0 and s.hard_xmc_states:
+        hard_pool = np.concatenate([pool, spec.sample_xmc(np.random.default_rng([s.seed, 35]), s.hard_xmc_states)])
+    pool_t = torch.as_tensor(hard_pool, dtype=torch.float32, device=dev) if s.hard_share > 0 else None
     hard = None
     try:
         with progress_bar(s.steps, "NNLF local decay (policy frozen)", progress, unit="step") as bar:
             for step in range(1, s.steps + 1):
                 if pool_t is not None and (step - 1) % s.validation_every == 0:
-                    hard = pool[_active_states(V, policy, spec, pool_t, s.margin)]
+                    hard = hard_pool[_active_states(V, policy, spec, pool_t, s.margin)]
                     log[-1]["hard_states"] = int(len(hard))
                 x = torch.as_tensor(_decay_batch(spec, s, rng, pool, hard), dtype=torch.float32, device=dev)
                 with torch.no_grad():
@@ -338,7 +358,16 @@ def _train_local_decay(V, policy, spec, s: LocalDecaySettings, progress: bool, d
 
 
 def make_nnlf(spec: LanderSpec, s: NnlfSettings) -> NeuralLyapunov:
-    return NeuralLyapunov(spec.num_states, s.layers, s.eps, default_input_scale(spec), seed=s.seed)
+    """A fresh NNLF of s.layers, its inputs scaled as s.input_scale says."""
+    s.validate()
+    scale = default_input_scale(spec)
+    domain = 2.0 / (spec.domain_upper - spec.domain_lower)
+    if s.input_scale == "domain":
+        scale = domain
+    elif s.input_scale == "domain_velocities":
+        v = list(spec.velocity_indices)
+        scale[v] = domain[v]
+    return NeuralLyapunov(spec.num_states, s.layers, s.eps, scale, seed=s.seed)
 
 
 def pretrain_on_expert(V: NeuralLyapunov, spec: LanderSpec, X: np.ndarray, U: np.ndarray,

@@ -218,7 +218,10 @@ def stage_nnlf(run: Run, lander: str, s: StudySettings, pairs: TrainingPairs, po
         write_json_atomic(d / "nnlf_log.json", {"step1": log1, "step2": log2})
         return {"device": s.device}
 
-    key = {"bc": upstream["key"], "nnlf": dataclasses.asdict(s.nnlf)}
+    nnlf = dataclasses.asdict(s.nnlf)
+    if nnlf["input_scale"] == "box":  # absent at its default, so earlier runs stay cached
+        del nnlf["input_scale"]
+    key = {"bc": upstream["key"], "nnlf": nnlf}
     return run.stage(lander, "train.nnlf", key, ["nnlf_step1.pt", "nnlf_step2.pt"], fn, log)
 
 
@@ -267,7 +270,10 @@ def stage_local_decay(run: Run, lander: str, s: StudySettings, upstream: dict, l
         write_json_atomic(d / "local_decay_log.json", out)
         return {"best_step": out["best_step"], "device": s.device}
 
-    key = {"constrained": upstream["key"], "local_decay": dataclasses.asdict(s.local_decay)}
+    local_decay = dataclasses.asdict(s.local_decay)
+    if not local_decay["hard_xmc_states"]:  # absent when unused, so earlier runs stay cached
+        del local_decay["hard_xmc_states"]
+    key = {"constrained": upstream["key"], "local_decay": local_decay}
     return run.stage(lander, "train.local_decay", key, ["nnlf.pt"], fn, log)
 
 

@@ -276,3 +276,48 @@ def test_local_decay_hard_states_are_the_pools_active_ones_and_fill_their_share(
     assert np.all(b[-450:] == 1.0)
     with pytest.raises(Exception, match="local_decay.hard_share"):
         LocalDecaySettings(near_target_share=0.3, rollout_share=0.45, hard_share=0.3).validate()
+
+
+def test_nnlf_input_scale_domain_divides_by_the_domain_and_stays_positive_definite():
+    """nnlf.input_scale: "box" (default) divides by the initial box's half-widths, "domain"
+    by the verification domain's; V stays positive definite either way, and a bad value
+    gets the one-line settings error."""
+    spec = get_spec("rigid-body")
+    box = make_nnlf(spec, NnlfSettings(layers=(8, 8)))
+    dom = make_nnlf(spec, NnlfSettings(layers=(8, 8), input_scale="domain"))
+    np.testing.assert_allclose(box.input_scale.numpy(), (2.0 / (spec.box_upper - spec.box_lower)).astype(np.float32))
+    np.testing.assert_allclose(dom.input_scale.numpy(),
+                               (2.0 / (spec.domain_upper - spec.domain_lower)).astype(np.float32))
+    assert np.all(dom.input_scale.numpy()[3:] < box.input_scale.numpy()[3:])  # D's velocities are wider
+    X = torch.as_tensor(spec.sample_xmc(np.random.default_rng(1), 500))
+    V = dom.double()
+    assert V(torch.zeros(1, 6, dtype=torch.float64)).item() == 0.0 and torch.all(V(X) > 0)
+    with pytest.raises(Exception, match="nnlf.input_scale"):
+        make_nnlf(spec, NnlfSettings(input_scale="sigma"))
+
+
+def test_local_decay_finds_hard_states_in_the_xmc_draw_too():
+    """hard_xmc_states: the hard states are found in the rollout pool and a fixed X_MC draw
+    together (counted at the first step, before any update)."""
+    import copy
+
+    from certification.nnlf_training import LocalDecaySettings, _active_states, closed_loop_pool, train_local_decay
+
+    spec = get_spec("point-mass")
+    policy = _policy()
+    V = NeuralLyapunov(6, (8, 12), input_scale=default_input_scale(spec), seed=3)
+    counts = {}
+    for extra in (0, 3000):
+        s = LocalDecaySettings(steps=1, batch_size=200, rollouts=8, rollout_horizon=2.0, hard_share=0.2,
+                               hard_xmc_states=extra, validation_every=1)
+        pool = closed_loop_pool(policy, spec, s.rollouts, s.rollout_horizon, np.random.default_rng([s.seed, 32]),
+                                s.rollout_floor)
+        if extra:
+            pool = np.concatenate([pool, spec.sample_xmc(np.random.default_rng([s.seed, 35]), extra)])
+        want = len(_active_states(V, policy, spec, torch.as_tensor(pool, dtype=torch.float32), s.margin))
+        out = train_local_decay(copy.deepcopy(V), policy, spec, s, progress=False)
+        counts[extra] = out["log"][0]["hard_states"]
+        assert counts[extra] == want
+    assert counts[3000] > counts[0]
+    with pytest.raises(Exception, match="local_decay.hard_xmc_states"):
+        LocalDecaySettings(hard_xmc_states=-1).validate()
