@@ -58,12 +58,10 @@ class NnlfSettings:
     input_scale: str = "box"
     """What each state is divided by before v(x): "box", the initial-condition box's
     half-widths (the default); "domain", the half-widths of the lander's verification
-    domain D, which holds the fast states of a landing's first seconds (the rigid body's
-    D spans 8-16 times the box's translational velocities); "domain_velocities", D's
-    half-widths for the translational velocities and the box's for the rest. Under "box"
-    a landing's fast states saturate the first tanh layer, and V_dot's sign there is what
-    the rigid body's closed-loop violations were made of; "domain" also coarsens the tilt
-    (README, "The NNLF near the target")."""
+    domain D, which also holds the fast states of a landing's first seconds;
+    "domain_velocities", D's half-widths for the translational velocities and the box's
+    for the rest. Under "box" a landing's fast states can saturate the first tanh layer;
+    "domain" also coarsens the tilt (README, "The NNLF near the target")."""
     seed: int = 0
 
     def validate(self) -> None:
@@ -216,7 +214,8 @@ class LocalDecaySettings:
     hardly holds any of them."""
     hard_xmc_states: int = 0
     """X_MC states (a fixed draw, seeded apart from the batches and the validation) added
-    to what the hard states are found in, beside the rollout pool (0: the pool alone) [-]."""
+    to the rollout pool that the hard states are found in (0: the pool alone; needs
+    hard_share > 0) [-]."""
     seed: int = 0
 
     def validate(self) -> None:
@@ -238,6 +237,8 @@ class LocalDecaySettings:
             ("rollout_floor", 0 <= self.rollout_floor < 1, "must be in [0, 1)"),
             ("validation_every", self.validation_every >= 1, "must be >= 1"),
             ("hard_xmc_states", self.hard_xmc_states >= 0, "must be >= 0 (0: the rollout pool alone)"),
+            ("hard_xmc_states", self.hard_xmc_states == 0 or self.hard_share > 0,
+             "needs hard_share > 0 (the X_MC states are searched for hard states only then)"),
             ("hard_share", 0 <= self.hard_share < 1 - self.near_target_share - self.rollout_share - self.domain_share,
              "must be >= 0, with near_target_share + rollout_share + domain_share + hard_share below 1"),
         ])

@@ -319,5 +319,6 @@ def test_local_decay_finds_hard_states_in_the_xmc_draw_too():
         counts[extra] = out["log"][0]["hard_states"]
         assert counts[extra] == want
     assert counts[3000] > counts[0]
-    with pytest.raises(Exception, match="local_decay.hard_xmc_states"):
-        LocalDecaySettings(hard_xmc_states=-1).validate()
+    for bad in (dict(hard_xmc_states=-1, hard_share=0.1), dict(hard_xmc_states=100)):
+        with pytest.raises(Exception, match="local_decay.hard_xmc_states"):
+            LocalDecaySettings(**bad).validate()
