@@ -204,6 +204,17 @@ def stage_refinement(run: Run, lander: str, s: StudySettings, pairs: TrainingPai
     return run.stage(lander, "train.refinement", key, ["policy_refined.pt"], fn, log)
 
 
+def _key_settings(settings, later_fields: tuple) -> dict:
+    """asdict(settings) for a stage's cache key, without those of ``later_fields`` (fields
+    added after runs were cached) that hold their defaults, so those runs stay cached."""
+    out = dataclasses.asdict(settings)
+    default = type(settings)()
+    for name in later_fields:
+        if out[name] == getattr(default, name):
+            del out[name]
+    return out
+
+
 def stage_nnlf(run: Run, lander: str, s: StudySettings, pairs: TrainingPairs, policy_file: str, upstream: dict,
                log: Log = print) -> dict:
     """NNLF steps 1 (expert pairs) and 2 (X_MC under the policy) -> nnlf_step1.pt, nnlf_step2.pt."""
@@ -218,10 +229,7 @@ def stage_nnlf(run: Run, lander: str, s: StudySettings, pairs: TrainingPairs, po
         write_json_atomic(d / "nnlf_log.json", {"step1": log1, "step2": log2})
         return {"device": s.device}
 
-    nnlf = dataclasses.asdict(s.nnlf)
-    if nnlf["input_scale"] == "box":  # absent at its default, so earlier runs stay cached
-        del nnlf["input_scale"]
-    key = {"bc": upstream["key"], "nnlf": nnlf}
+    key = {"bc": upstream["key"], "nnlf": _key_settings(s.nnlf, ("input_scale",))}
     return run.stage(lander, "train.nnlf", key, ["nnlf_step1.pt", "nnlf_step2.pt"], fn, log)
 
 
@@ -270,10 +278,7 @@ def stage_local_decay(run: Run, lander: str, s: StudySettings, upstream: dict, l
         write_json_atomic(d / "local_decay_log.json", out)
         return {"best_step": out["best_step"], "device": s.device}
 
-    local_decay = dataclasses.asdict(s.local_decay)
-    if not local_decay["hard_xmc_states"]:  # absent when unused, so earlier runs stay cached
-        del local_decay["hard_xmc_states"]
-    key = {"constrained": upstream["key"], "local_decay": local_decay}
+    key = {"constrained": upstream["key"], "local_decay": _key_settings(s.local_decay, ("hard_xmc_states",))}
     return run.stage(lander, "train.local_decay", key, ["nnlf.pt"], fn, log)
 
 

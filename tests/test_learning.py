@@ -289,6 +289,11 @@ def test_nnlf_input_scale_domain_divides_by_the_domain_and_stays_positive_defini
     np.testing.assert_allclose(dom.input_scale.numpy(),
                                (2.0 / (spec.domain_upper - spec.domain_lower)).astype(np.float32))
     assert np.all(dom.input_scale.numpy()[3:] < box.input_scale.numpy()[3:])  # D's velocities are wider
+    vel = make_nnlf(spec, NnlfSettings(layers=(8, 8), input_scale="domain_velocities")).input_scale.numpy()
+    v = list(spec.velocity_indices)
+    rest = [i for i in range(spec.num_states) if i not in v]
+    np.testing.assert_array_equal(vel[v], dom.input_scale.numpy()[v])
+    np.testing.assert_array_equal(vel[rest], box.input_scale.numpy()[rest])
     X = torch.as_tensor(spec.sample_xmc(np.random.default_rng(1), 500))
     V = dom.double()
     assert V(torch.zeros(1, 6, dtype=torch.float64)).item() == 0.0 and torch.all(V(X) > 0)
