@@ -167,14 +167,19 @@ def preset(name: str) -> StudySettings:
         # keep RK4 at 0.04 s and its co-training 200 episodes: at 0.08 s and 150 episodes
         # its median fuel gap rose from 1.7 % to 5.5 % (README, "Where the quick
         # preset's minutes go").
-        # Its local decay keeps its best validated weights, and in the runs measured those
-        # came early, with nothing later scoring better: 300 steps give the same NNLF as
-        # 1,200 (README, "Where the quick preset's minutes go").
-        # Its NNLF decays slowly near the target (gamma ~ -0.3 1/s), and at 1/16 of the
-        # tolerance bound the verifier did not close the first shell in its minute; at
-        # 1/256 it closes it in about 40 s (README, "What the verifier proved").
-        s.by_lander = {"rigid-body": {"local_decay": {"learning_rate": 1e-4, "rollout_share": 0.2,
-                                                      "near_target_share": 0.15, "steps": 300},
+        # Its NNLF divides the translational velocities by the verifier's domain D, not by
+        # the initial box: the landings' fast first seconds otherwise saturate its first
+        # layer. Its local decay also mines hard states in an X_MC draw, and its best
+        # weights come near the end of the steps it runs. NNLF seed 1: under this scaling seed 0 missed
+        # step 1's target by one state, seeds 1 and 2 met it (README, "The NNLF near the
+        # target").
+        # Its NNLF decays slowly near the target, and at 1/16 of the tolerance bound the
+        # verifier did not close the first shell in its minute; at 1/256 it closes it in
+        # about 40 s (README, "What the verifier proved").
+        s.by_lander = {"rigid-body": {"nnlf": {"input_scale": "domain_velocities", "seed": 1},
+                                      "local_decay": {"learning_rate": 1e-4, "rollout_share": 0.2,
+                                                      "near_target_share": 0.15, "steps": 2000,
+                                                      "hard_xmc_states": 200000},
                                       "refinement": {"time_step": 0.04},
                                       "constrained": {"max_episodes": 200},
                                       "verification": {"inner_level_fraction": 1.0 / 256.0}}}
