@@ -170,7 +170,9 @@ def preset(name: str) -> StudySettings:
         # Its NNLF divides the translational velocities by the verifier's domain D, not by
         # the initial box: the landings' fast first seconds otherwise saturate its first
         # layer. Its local decay also mines hard states in an X_MC draw, and its best
-        # weights come near the end of the steps it runs. NNLF seed 1: under this scaling seed 0 missed
+        # weights come near the end of the steps it runs; validating and mining every 100
+        # steps instead of 50 left its figures within their run-to-run spread and cut the
+        # stage by about a quarter (README, "The NNLF near the target"). NNLF seed 1: under this scaling seed 0 missed
         # step 1's target by one state, seeds 1 and 2 met it (README, "The NNLF near the
         # target").
         # Its NNLF decays slowly near the target, and at 1/16 of the tolerance bound the
@@ -179,7 +181,7 @@ def preset(name: str) -> StudySettings:
         s.by_lander = {"rigid-body": {"nnlf": {"input_scale": "domain_velocities", "seed": 1},
                                       "local_decay": {"learning_rate": 1e-4, "rollout_share": 0.2,
                                                       "near_target_share": 0.15, "steps": 2000,
-                                                      "hard_xmc_states": 200000},
+                                                      "hard_xmc_states": 100000, "validation_every": 100},
                                       "refinement": {"time_step": 0.04},
                                       "constrained": {"max_episodes": 200},
                                       "verification": {"inner_level_fraction": 1.0 / 256.0}}}
