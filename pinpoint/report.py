@@ -53,6 +53,24 @@ def _value_table(title: str, rows: list) -> list:
     return [f"### {title}", "", "| | value |", "|---|---|", *(f"| {k} | {v} |" for k, v in rows), ""]
 
 
+def _proved_phrase(name: str, v: dict) -> str:
+    """'NAME (c = ..., largest box inside ±(...), X_MC mass ...)' for a sound verification record.
+
+    The sets proved in a quick budget can hold no sampled X_MC state, so a mass of 0 is
+    given as the count it is (0 of N samples), and the box's half-widths (state units: m,
+    m/s, rad, rad/s) say how large the set is."""
+    bits = [f"c = {_f(v.get('level'), '{:.3g}')}"]
+    hw = v.get("inner_box_half_widths")
+    if hw:
+        bits.append("largest box inside ±(" + ", ".join(f"{h:.2g}" for h in hw) + ")")
+    mass, n = v.get("xmc_mass"), v.get("size_samples")
+    if mass == 0 and n:
+        bits.append(f"X_MC mass 0 of {n:,} samples")
+    else:
+        bits.append(f"X_MC mass {_pct(mass)}")
+    return f"{name} ({', '.join(bits)})"
+
+
 def summary_lines(rep: dict) -> list:
     """At most ten lines: what was proved, what was only sampled, what failed or fell short."""
     certified, sampled, failed = [], [], []
@@ -60,8 +78,7 @@ def summary_lines(rep: dict) -> list:
         if not isinstance(r, dict):
             continue
         ver = r.get("verification", {})
-        proved = [f"{CANDIDATE_NAMES.get(n, n)} (X_MC mass {_pct(v.get('xmc_mass'))})" for n, v in ver.items()
-                  if v.get("sound")]
+        proved = [_proved_phrase(CANDIDATE_NAMES.get(n, n), v) for n, v in ver.items() if v.get("sound")]
         if proved:
             certified.append(f"{lander}: " + "; ".join(proved))
         not_proved = [n for n, v in ver.items() if not v.get("sound")]
@@ -70,7 +87,11 @@ def summary_lines(rep: dict) -> list:
         certs, mc = r.get("certificates", {}), r.get("monte_carlo")
         bits = []
         if "nnlf_mc_test" in certs:
-            bits.append(f"X_MC P(V̇ ≤ 0) {_pct(certs['nnlf_mc_test']['fraction'])}")
+            xc = certs["nnlf_mc_test"]
+            bits.append(f"X_MC P(V̇ ≤ 0) {_pct(xc['fraction'])}")
+            if xc.get("level") == "none" and xc.get("lower_bound_95") is not None:
+                failed.append(f"{lander}: X_MC's 95 % lower bound {_pct(xc['lower_bound_95'])} is under "
+                              f"p_satisfy {_pct(xc.get('p_satisfy'))} (no Level II)")
         if "nnlf_closed_loop" in certs:
             c = certs["nnlf_closed_loop"]
             bits.append(f"simulated states {_pct(c.get('state_fraction', c['fraction']))}")

@@ -96,6 +96,18 @@ def test_report_has_every_section(tiny_run):
     for fig in ("vdot_quadratic_expert_test.png", "training_curves.png", "monte_carlo_histories.png",
                 "sos_vs_nnlf_coverage.png", "verified_sets.png"):
         assert (tiny_run / "point-mass" / "figures" / fig).stat().st_size > 1000
+    # The summary: at most ten lines; each proved set with its level; X_MC without Level II
+    # among what fell short, and only then.
+    summary = md.split("## Summary", 1)[1].split("Command:", 1)[0]
+    lines = [line for line in summary.splitlines() if line.startswith("- ")]
+    assert 3 <= len(lines) <= 10 and lines[0].startswith("- **Proved**")
+    for lander in ("point-mass", "rigid-body"):
+        for v in rep[lander]["verification"].values():
+            if v["sound"]:
+                assert f"c = {v['level']:.3g}" in lines[0]
+        short = f"{lander}: X_MC's 95 % lower bound" in summary
+        no_level = rep[lander]["certificates"]["nnlf_mc_test"]["level"] == "none"
+        assert short == no_level or (no_level and len(lines) == 10)  # ten lines: the rest cut
 
 
 def test_rerun_is_cached_and_report_rebuilds(tiny_run, root):
