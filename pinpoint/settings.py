@@ -171,10 +171,9 @@ def preset(name: str) -> StudySettings:
         # the initial box: the landings' fast first seconds otherwise saturate its first
         # layer. Its local decay also mines hard states in an X_MC draw, and its best
         # weights come near the end of the steps it runs; validating and mining every 100
-        # steps instead of 50 left its figures within their run-to-run spread and cut the
-        # stage by about a quarter (README, "The NNLF near the target"). NNLF seed 1: under this scaling seed 0 missed
-        # step 1's target by one state, seeds 1 and 2 met it (README, "The NNLF near the
-        # target").
+        # steps instead of 50 left its figures within their spread over variants and cut
+        # the stage by about a quarter. NNLF seed 1: under this scaling seed 0 missed step
+        # 1's target by one state, seeds 1 and 2 met it (README, "The NNLF near the target").
         # Its NNLF decays slowly near the target, and at 1/16 of the tolerance bound the
         # verifier did not close the first shell in its minute; at 1/256 it closes it in
         # about 40 s (README, "What the verifier proved").
