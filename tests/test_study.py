@@ -105,6 +105,7 @@ def test_report_has_every_section(tiny_run):
         for v in rep[lander]["verification"].values():
             if v["sound"]:
                 assert f"c = {v['level']:.3g}" in lines[0]
+                assert v["xmc_mass"] > 0 or f"X_MC mass 0 of {v['size_samples']:,} samples" in lines[0]
         short = f"{lander}: X_MC's 95 % lower bound" in summary
         no_level = rep[lander]["certificates"]["nnlf_mc_test"]["level"] == "none"
         assert short == no_level or (no_level and len(lines) == 10)  # ten lines: the rest cut
