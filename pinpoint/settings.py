@@ -162,25 +162,26 @@ def preset(name: str) -> StudySettings:
         # active: far fewer closed-loop violations on the same landings (README, "The NNLF
         # near the target").
         s.local_decay.hard_share = 0.2
-        # The rigid body's NNLF gives up X_MC margin to local decay fast: gentler steps
-        # and more X_MC in its batches (README, "The NNLF near the target"). Its rollouts
-        # keep RK4 at 0.04 s and its co-training 200 episodes: at 0.08 s and 150 episodes
-        # its median fuel gap rose from 1.7 % to 5.5 % (README, "Where the quick
-        # preset's minutes go").
+        # The rigid body (README, "The NNLF near the target"): its rollouts keep RK4 at
+        # 0.04 s and its co-training 200 episodes (at 0.08 s and 150 episodes its median
+        # fuel gap rose from 1.7 % to 5.5 %: "Where the quick preset's minutes go").
         # Its NNLF divides the translational velocities by the verifier's domain D, not by
         # the initial box: the landings' fast first seconds otherwise saturate its first
-        # layer. Its local decay also mines hard states in an X_MC draw, and its best
-        # weights come near the end of the steps it runs; validating and mining every 100
-        # steps instead of 50 left its figures within their spread over variants and cut
-        # the stage by about a quarter. NNLF seed 1: under this scaling seed 0 missed step
-        # 1's target by one state, seeds 1 and 2 met it (README, "The NNLF near the target").
+        # layer. NNLF seed 1: under this scaling seed 0 missed step 1's target by one
+        # state, seeds 1 and 2 met it.
+        # Its local decay gives up X_MC margin fast, so it runs a smaller step than the
+        # point mass's and mines its hard states in an X_MC draw too; half of each batch
+        # comes from those hard states. Its best weights come near the end of the steps it
+        # runs. Validating and mining every 100 steps instead of 50 cut the stage by a
+        # quarter and left its figures within their spread over variants.
         # Its NNLF decays slowly near the target, and at 1/16 of the tolerance bound the
         # verifier did not close the first shell in its minute; at 1/256 it closes it in
         # about 40 s (README, "What the verifier proved").
         s.by_lander = {"rigid-body": {"nnlf": {"input_scale": "domain_velocities", "seed": 1},
-                                      "local_decay": {"learning_rate": 1e-4, "rollout_share": 0.2,
+                                      "local_decay": {"learning_rate": 2e-4, "rollout_share": 0.2,
                                                       "near_target_share": 0.15, "steps": 2000,
-                                                      "hard_xmc_states": 100000, "validation_every": 100},
+                                                      "hard_share": 0.5, "hard_xmc_states": 100000,
+                                                      "validation_every": 100},
                                       "refinement": {"time_step": 0.04},
                                       "constrained": {"max_episodes": 200},
                                       "verification": {"inner_level_fraction": 1.0 / 256.0}}}
