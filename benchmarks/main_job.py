@@ -2,11 +2,13 @@
 always the figures measured on a fresh clone of 35e8877 (issue 14's table, point mass,
 quick preset; its cloning time had another job on the cores, 142 s idle).
 
-    python benchmarks/main_job.py RUN [BASELINE_RUN] [--lander point-mass]
+    python benchmarks/main_job.py RUN [BASELINE_RUN] [--lander point-mass] [--workers 2]
 
 The seconds come from RUN/<lander>/stages.json, written by each stage as it ends: the time
 it took in the run that last ran it (a campaign that found its files already solved shows
-the few seconds it needed to see so).
+the few seconds it needed to see so). The estimate column is what `pinpoint run` prints
+before it starts (pinpoint/estimate.py) for RUN's recorded settings, on --workers
+campaign workers; its data row covers both campaigns.
 """
 
 import argparse
@@ -31,20 +33,38 @@ def stage_seconds(run: Path, lander: str) -> dict:
     return {k: float(v["seconds"]) for k, v in stages.items() if isinstance(v, dict) and "seconds" in v}
 
 
+def estimated_seconds(run: Path, lander: str, workers: int) -> dict:
+    """pinpoint/estimate.py's stage seconds for the settings RUN/settings.json records."""
+    from pinpoint.estimate import estimate_seconds
+    from pinpoint.settings import settings_from_record
+
+    path = run / "settings.json"
+    if not path.exists():
+        print(f"error: {path} does not exist; give a run folder made by 'pinpoint run'", file=sys.stderr)
+        raise SystemExit(2)
+    s = settings_from_record(json.loads(path.read_text()))
+    return estimate_seconds(s.for_lander(lander), lander, workers)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("run", type=Path)
     ap.add_argument("baseline", type=Path, nargs="?")
     ap.add_argument("--lander", default="point-mass")
+    ap.add_argument("--workers", type=int, default=2, help="campaign workers the estimate assumes (default 2)")
     args = ap.parse_args()
+    if args.workers < 1:
+        print("error: --workers must be >= 1", file=sys.stderr)
+        raise SystemExit(2)
     now = stage_seconds(args.run, args.lander)
+    est = estimated_seconds(args.run, args.lander, args.workers)
     base = stage_seconds(args.baseline, args.lander) if args.baseline else None
     names = [s for s in ORDER if s in now or (base and s in base)]
     names += sorted(set(now) - set(names))
     head = f"{'stage':<20} {'this run [s]':>13}"
     if base is not None:
         head += f" {'baseline run [s]':>17} {'ratio':>7}"
-    head += f" {'issue 14 [s]':>13}"
+    head += f" {'estimate [s]':>13} {'issue 14 [s]':>13}"
     print(f"stage times, {args.lander}: {args.run}" + (f" against {args.baseline}" if base else ""))
     print(head)
     print("-" * len(head))
@@ -53,13 +73,15 @@ def main():
         if base is not None:
             b = base.get(s, float("nan"))
             row += f" {b:>17.0f} {now.get(s, float('nan')) / b if b else float('nan'):>7.2f}"
-        row += f" {ISSUE_14_BASELINE[s]:>13.0f}" if s in ISSUE_14_BASELINE else f" {'':>13}"
+        row += f" {est[s]:>13.0f}" if s in est else f" {'(in data)' if s == 'data.terminal' else '':>13}"
+        issue = ISSUE_14_BASELINE.get(s) if args.lander == "point-mass" else None  # a point-mass figure
+        row += f" {issue:>13.0f}" if issue is not None else f" {'':>13}"
         print(row)
     total = sum(now.values())
     row = f"{'total':<20} {total:>13.0f}"
     if base is not None:
         row += f" {sum(base.values()):>17.0f} {total / sum(base.values()):>7.2f}"
-    print(row + f" {'':>13}")
+    print(row + f" {sum(est.values()):>13.0f} {'':>13}")
 
 
 if __name__ == "__main__":

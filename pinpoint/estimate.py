@@ -6,12 +6,20 @@ from __future__ import annotations
 from landers.spec import get_spec
 from pinpoint.settings import StudySettings
 
-# Median seconds per expert solve at IPOPT tol 1e-8 (benchmarks/expert.py); tol 1e-5 halves them.
-SECONDS_PER_SOLVE = {"point-mass": 1.5, "rigid-body": 4.5}
-SECONDS_PER_CLONING_STEP = 7e-4  # cloning: per Adam step ...
-SECONDS_PER_CLONING_PAIR = 1.4e-6  # ... plus per pair in it
-SAMPLES_PER_SECOND = 100000.0  # V_dot with gradients (NNLF steps, co-training, local decay)
-ROLLOUTS_PER_SECOND = 1150.0  # with gradients at 0.04 s RK4 steps, one torch thread
+# Rates on this machine kind (2 cores), from the fresh clone of README command 1 of 0955d60
+# (point mass, idle) and, for the rigid body's solves, the ratio of the two landers' median
+# solve times in one `--lander both` run. The machine has slow phases in which every stage
+# takes up to twice as long; `benchmarks/main_job.py RUN` prints a run's stage times
+# beside this estimate.
+SECONDS_PER_SOLVE = {"point-mass": 1.6, "rigid-body": 5.3}
+"""Wall seconds per expert solve and worker at IPOPT tol 1e-8; tol 1e-5 halves them."""
+SECONDS_PER_CLONING_STEP = 1.4e-3  # cloning: per Adam step ...
+SECONDS_PER_CLONING_PAIR = 2.8e-6  # ... plus per pair in it
+SAMPLES_PER_SECOND = 90000.0  # V_dot with gradients (NNLF steps, local decay)
+CO_TRAINING_SAMPLES_PER_SECOND = 66000.0  # V_dot, the imitation term and both networks' gradients
+EVALUATIONS_PER_SECOND = 270000.0  # V_dot without gradients (local decay's validation and mining)
+ROLLOUTS_PER_SECOND = 750.0  # with gradients at 0.04 s RK4 steps, one torch thread
+SECONDS_PER_LANDING = 0.25  # a Drake closed-loop landing and its certificate, per worker
 
 
 def estimate_seconds(s: StudySettings, lander: str, workers: int) -> dict:
@@ -25,21 +33,30 @@ def estimate_seconds(s: StudySettings, lander: str, workers: int) -> dict:
     steps_per_epoch = -(-pairs * aug // s.imitation.batch_size)
     bc = s.imitation.max_epochs * (steps_per_epoch * SECONDS_PER_CLONING_STEP + pairs * aug * SECONDS_PER_CLONING_PAIR)
     nnlf = (s.nnlf.expert_steps + s.nnlf.policy_steps) * s.nnlf.batch_size / SAMPLES_PER_SECOND
-    con = s.constrained.max_episodes * s.constrained.samples_per_episode * 2 / SAMPLES_PER_SECOND
+    con = s.constrained.max_episodes * s.constrained.samples_per_episode * 2 / CO_TRAINING_SAMPLES_PER_SECOND
     rollouts_per_second = ROLLOUTS_PER_SECOND * s.refinement.time_step / 0.04
     refine = s.refinement.steps * s.refinement.batch_size / rollouts_per_second
     if s.constrained.rollout_weight > 0:
         steps = s.constrained.max_episodes * -(-s.constrained.samples_per_episode // s.constrained.batch_size)
         con += steps * s.constrained.rollout_batch_size / rollouts_per_second
-    decay = s.local_decay.steps * s.local_decay.batch_size / SAMPLES_PER_SECOND + (10 if s.local_decay.steps else 0)
-    cert = s.certificates.xmc_test_samples / 400000.0 + 5
+    ld = s.local_decay
+    decay = 0.0
+    if ld.steps:
+        # Each validation scores the rollout pool's size again and 20,000 X_MC states; with
+        # hard states it also scores the pool and the X_MC draw to mine them (about 100
+        # states a rollout are kept).
+        pool = ld.rollouts * 100
+        scored = pool + 20000 + ((pool + ld.hard_xmc_states) if ld.hard_share > 0 else 0)
+        decay = (ld.steps * ld.batch_size / SAMPLES_PER_SECOND
+                 + -(-ld.steps // ld.validation_every) * scored / EVALUATIONS_PER_SECOND + 10)
+    cert = s.certificates.xmc_test_samples / 25000.0 + 5
     # The Monte Carlo's first fuel landings take the expert's fuel from the dataset's test
     # split; only those beyond its count are solved.
     from controllers.campaign import CampaignSettings, split_assignment
 
     test = len(split_assignment(s.data.trajectories_for(lander), s.data.seed, CampaignSettings().split)["test"])
     solves = max(0, min(s.monte_carlo.expert_fuel_landings, s.monte_carlo.landings) - test)
-    mc = s.monte_carlo.landings * 0.1 / max(workers, 1) + solves * per_solve / max(workers, 1)
+    mc = s.monte_carlo.landings * SECONDS_PER_LANDING / max(workers, 1) + solves * per_solve / max(workers, 1)
     return {"data": data, "train.imitation": min(bc, 60 * s.imitation.max_minutes),
             "train.refinement": min(refine, 60 * s.refinement.max_minutes), "train.nnlf": nnlf,
             "train.constrained": min(con, 60 * s.constrained.max_minutes), "train.local_decay": decay,

@@ -111,6 +111,30 @@ def test_report_has_every_section(tiny_run):
         assert short == no_level or (no_level and len(lines) == 10)  # ten lines: the rest cut
 
 
+def test_main_job_benchmark_prints_the_run_beside_its_estimate(tiny_run, root):
+    """benchmarks/main_job.py: the run's own stage seconds and the estimate that
+    `pinpoint run` prints for the settings the run recorded, stage by stage."""
+    from pinpoint.estimate import estimate_seconds
+    from pinpoint.settings import settings_from_record
+
+    r = subprocess.run([sys.executable, str(root / "benchmarks" / "main_job.py"), str(tiny_run), "--lander",
+                        "rigid-body"], capture_output=True, text=True, env=dict(os.environ, PYTHONPATH=str(root)))
+    assert r.returncode == 0, r.stderr[-2000:]
+    rows = {line.split()[0]: line.split()[1:] for line in r.stdout.splitlines()[3:]}
+    s = settings_from_record(json.loads((tiny_run / "settings.json").read_text())).for_lander("rigid-body")
+    est = estimate_seconds(s, "rigid-body", 2)
+    stages = json.loads((tiny_run / "rigid-body" / "stages.json").read_text())
+    for name, seconds in est.items():
+        assert float(rows[name][0]) == pytest.approx(stages[name]["seconds"], abs=0.5), name
+        assert float(rows[name][1]) == pytest.approx(seconds, abs=0.5), name
+    assert rows["data.terminal"][1:3] == ["(in", "data)"]
+    assert float(rows["total"][1]) == pytest.approx(sum(est.values()), abs=0.5)
+    # The estimate follows the settings: twice the local-decay steps, more local-decay time.
+    longer = settings_from_record(json.loads((tiny_run / "settings.json").read_text())).for_lander("rigid-body")
+    longer.local_decay.steps = 2 * max(s.local_decay.steps, 1)
+    assert estimate_seconds(longer, "rigid-body", 2)["train.local_decay"] > est["train.local_decay"]
+
+
 def test_rerun_is_cached_and_report_rebuilds(tiny_run, root):
     r = _cli(root, "run", "--lander", "point-mass", "--out", str(tiny_run), "--config", str(root / "tests" / "tiny.yaml"))
     assert r.returncode == 0, r.stderr[-2000:]
