@@ -235,7 +235,7 @@ def cmd_report(args) -> int:
 def cmd_run(args) -> int:
     from landers.spec import LANDER_NAMES, canonical_lander_name
     from pinpoint import stages
-    from pinpoint.estimate import estimate_seconds
+    from pinpoint.estimate import estimate_line, estimate_seconds
     from pinpoint.report import write_report
     from pinpoint.run_folder import Run
     from pinpoint.settings import load_settings
@@ -254,10 +254,7 @@ def cmd_run(args) -> int:
             workers = probe.workers
             probe.close()
         for lander in landers:
-            est = estimate_seconds(s, lander, workers)
-            _log(f"[{lander}] estimated time from measured rates (2-core machine; campaigns and landings on "
-                 f"{workers} worker{'s' if workers > 1 else ''}): {sum(est.values()) / 60:.1f} min "
-                 + ", ".join(f"{k} {v / 60:.1f}" for k, v in est.items()))
+            _log(f"[{lander}] {estimate_line(s, lander, workers)}")
         start = time.perf_counter()
         if len(landers) > 1 and not args.one_lander_at_a_time:
             # The landers run side by side, a process and a torch thread each: the rollouts

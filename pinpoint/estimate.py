@@ -61,3 +61,12 @@ def estimate_seconds(s: StudySettings, lander: str, workers: int) -> dict:
             "train.refinement": min(refine, 60 * s.refinement.max_minutes), "train.nnlf": nnlf,
             "train.constrained": min(con, 60 * s.constrained.max_minutes), "train.local_decay": decay,
             "certify": cert, "simulate": mc, "sos": 5, "verify": 60 * s.verification.budget_minutes}
+
+
+def estimate_line(s: StudySettings, lander: str, workers: int) -> str:
+    """The one-line estimate `pinpoint run` prints for ``lander`` (its by_lander overrides
+    applied), in minutes, the total and each stage."""
+    est = estimate_seconds(s.for_lander(lander), lander, workers)
+    return (f"estimated time from measured rates (2-core machine; campaigns and landings on {workers} "
+            f"worker{'s' if workers > 1 else ''}): {sum(est.values()) / 60:.1f} min "
+            + ", ".join(f"{k} {v / 60:.1f}" for k, v in est.items()))

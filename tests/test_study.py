@@ -135,6 +135,21 @@ def test_main_job_benchmark_prints_the_run_beside_its_estimate(tiny_run, root):
     assert estimate_seconds(longer, "rigid-body", 2)["train.local_decay"] > est["train.local_decay"]
 
 
+def test_the_printed_estimate_applies_the_landers_own_settings():
+    """The rigid body's quick preset rolls out at 0.04 s, not 0.08 s: its printed refinement
+    estimate is its own, twice the point mass's settings would give."""
+    from pinpoint.estimate import estimate_line, estimate_seconds
+    from pinpoint.settings import preset
+
+    s = preset("quick")
+    own = estimate_seconds(s.for_lander("rigid-body"), "rigid-body", 2)
+    shared = estimate_seconds(s, "rigid-body", 2)
+    assert own["train.refinement"] == pytest.approx(2 * shared["train.refinement"])
+    line = estimate_line(s, "rigid-body", 2)
+    assert f"train.refinement {own['train.refinement'] / 60:.1f}," in line
+    assert f"{sum(own.values()) / 60:.1f} min" in line and "on 2 workers" in line
+
+
 def test_rerun_is_cached_and_report_rebuilds(tiny_run, root):
     r = _cli(root, "run", "--lander", "point-mass", "--out", str(tiny_run), "--config", str(root / "tests" / "tiny.yaml"))
     assert r.returncode == 0, r.stderr[-2000:]
