@@ -24,12 +24,16 @@ ORDER = ("data", "data.terminal", "train.imitation", "train.refinement", "train.
          "train.local_decay", "certify", "simulate", "sos", "verify")
 
 
-def stage_seconds(run: Path, lander: str) -> dict:
-    path = run / lander / "stages.json"
+def _run_json(path: Path) -> dict:
+    """A run folder's JSON file, or exit 2 with one line naming it."""
     if not path.exists():
         print(f"error: {path} does not exist; give a run folder made by 'pinpoint run'", file=sys.stderr)
         raise SystemExit(2)
-    stages = json.loads(path.read_text())
+    return json.loads(path.read_text())
+
+
+def stage_seconds(run: Path, lander: str) -> dict:
+    stages = _run_json(run / lander / "stages.json")
     return {k: float(v["seconds"]) for k, v in stages.items() if isinstance(v, dict) and "seconds" in v}
 
 
@@ -38,11 +42,7 @@ def estimated_seconds(run: Path, lander: str, workers: int) -> dict:
     from pinpoint.estimate import estimate_seconds
     from pinpoint.settings import settings_from_record
 
-    path = run / "settings.json"
-    if not path.exists():
-        print(f"error: {path} does not exist; give a run folder made by 'pinpoint run'", file=sys.stderr)
-        raise SystemExit(2)
-    s = settings_from_record(json.loads(path.read_text()))
+    s = settings_from_record(_run_json(run / "settings.json"))
     return estimate_seconds(s.for_lander(lander), lander, workers)
 
 

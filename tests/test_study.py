@@ -1,5 +1,6 @@
 """End-to-end: the main command on tiny settings, caching, the report and bad input."""
 
+import copy
 import json
 import os
 import subprocess
@@ -130,7 +131,7 @@ def test_main_job_benchmark_prints_the_run_beside_its_estimate(tiny_run, root):
     assert rows["data.terminal"][1:3] == ["(in", "data)"]
     assert float(rows["total"][1]) == pytest.approx(sum(est.values()), abs=0.5)
     # The estimate follows the settings: twice the local-decay steps, more local-decay time.
-    longer = settings_from_record(json.loads((tiny_run / "settings.json").read_text())).for_lander("rigid-body")
+    longer = copy.deepcopy(s)
     longer.local_decay.steps = 2 * max(s.local_decay.steps, 1)
     assert estimate_seconds(longer, "rigid-body", 2)["train.local_decay"] > est["train.local_decay"]
 
