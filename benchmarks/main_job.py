@@ -21,7 +21,7 @@ from pathlib import Path
 ISSUE_14_BASELINE = {"data": 81, "train.imitation": 475, "train.refinement": 161, "train.constrained": 294,
                      "simulate": 44}
 ORDER = ("data", "data.terminal", "train.imitation", "train.refinement", "train.nnlf", "train.constrained",
-         "train.local_decay", "certify", "simulate", "sos", "verify")
+         "train.local_decay", "train.polish", "certify", "simulate", "sos", "verify")
 
 
 def _run_json(path: Path) -> dict:

@@ -578,3 +578,149 @@ def _constrained_episode(V, policy, spec, s: ConstrainedSettings, opt, Xt, Ut, e
             last = {"rollout_terminal": float(terminal.detach()), "rollout_fuel_excess": float(excess.detach())}
         opt.step()
     return last
+
+
+@dataclasses.dataclass
+class PolishSettings:
+    """The policy's last stage, with the final NNLF frozen (beyond the paper; YAML section
+    ``polish``): the policy alone is trained where V cannot follow its closed loop.
+
+    Loss: the V_dot penalty relu(r + margin) on batches mixing the policy's own
+    closed-loop states where the penalty is active (found anew every ``mining_every``
+    steps), X_MC states and other closed-loop states, plus anchor_weight times the mean
+    squared change of the policy's normalised output on the X_MC and closed-loop states
+    (the anchor: the policy the stage starts from, so the landings and their fuel stay
+    those of the co-trained policy). No lambda: the NNLF is fixed, so nothing trades the
+    penalty against the expert's pairs. The closed-loop states are torch RK4 rollouts from
+    the initial-condition box (0.02 s steps, a state every 0.1 s), seeded apart from the
+    Monte Carlo and drawn again from the current policy every ``redraw_every`` steps. The
+    weights kept are those with the fewest violations on fresh validation rollouts of the
+    policy being trained and on a fixed X_MC draw (the starting policy is a candidate),
+    among those with gamma < 0 when any has it."""
+
+    steps: int = 0
+    """Adam steps (0: none; the co-trained policy is the final one, the paper's pipeline)."""
+    learning_rate: float = 3e-4
+    anchor_weight: float = 10.0
+    """Weight of the mean squared change of the normalised output [-]."""
+    margin: float = 0.2
+    """Margin on the normalised derivative r [-]."""
+    hard_batch: int = 1000
+    """Closed-loop states with an active penalty per step [-]."""
+    xmc_batch: int = 2000
+    """X_MC states per step [-]."""
+    rollout_batch: int = 1000
+    """Other closed-loop states per step [-]."""
+    rollouts: int = 1024
+    """Rollouts in the pool (and half as many for each validation)."""
+    rollout_horizon: float = 30.0
+    """Rollout length [s]."""
+    rollout_floor: float = 1e-4
+    """As LocalDecaySettings.rollout_floor [-]."""
+    mining_every: int = 50
+    redraw_every: int = 200
+    """Steps between two draws of the pool from the current policy; each draw is also
+    a validation [-]."""
+    seed: int = 0
+
+    def validate(self) -> None:
+        raise_first_bad("polish", self, [
+            ("steps", self.steps >= 0, "must be >= 0 (0: off)"),
+            ("learning_rate", self.learning_rate > 0, "must be > 0"),
+            ("anchor_weight", self.anchor_weight >= 0, "must be >= 0"),
+            ("margin", self.margin >= 0, "must be >= 0"),
+            ("hard_batch", self.hard_batch >= 1, "must be >= 1"),
+            ("xmc_batch", self.xmc_batch >= 1, "must be >= 1"),
+            ("rollout_batch", self.rollout_batch >= 0, "must be >= 0"),
+            ("rollouts", self.rollouts >= 2, "must be >= 2"),
+            ("rollout_horizon", self.rollout_horizon > 0, "must be > 0 s"),
+            ("rollout_floor", 0 <= self.rollout_floor < 1, "must be in [0, 1)"),
+            ("mining_every", self.mining_every >= 1, "must be >= 1"),
+            ("redraw_every", self.redraw_every >= self.mining_every, "must be >= polish.mining_every"),
+        ])
+
+
+def polish_policy(policy: PolicyNetwork, V: NeuralLyapunov, spec: LanderSpec, s: PolishSettings,
+                  progress: bool = True, device=None) -> dict:
+    """Trains the policy alone (V frozen) as PolishSettings says, on ``device`` ("cpu", the
+    default, or "cuda"; both modules come back on the CPU); returns the log
+    {"log": [...], "best_step", "growth_rate", "growth_rate_before"}."""
+    s.validate()
+    dev = compute_device(device)
+    with on_device(dev, V, policy):
+        for p in V.parameters():
+            p.requires_grad_(False)
+        try:
+            return _polish_policy(policy, V, spec, s, progress, dev)
+        finally:
+            for p in V.parameters():
+                p.requires_grad_(True)
+
+
+def _polish_policy(policy, V, spec, s: PolishSettings, progress: bool, dev: torch.device) -> dict:
+    torch.manual_seed(s.seed)
+    rng = np.random.default_rng([s.seed, 41])
+    anchor = copy.deepcopy(policy)
+    for p in anchor.parameters():
+        p.requires_grad_(False)
+    val_starts = spec.sample_initial_states(np.random.default_rng([s.seed, 43]), max(1, s.rollouts // 2))
+    val_xmc = torch.as_tensor(spec.sample_xmc(np.random.default_rng([s.seed, 44]), 20000), dtype=torch.float32,
+                              device=dev)
+
+    def draw_pool(k):
+        return torch.as_tensor(closed_loop_pool(policy, spec, s.rollouts, s.rollout_horizon,
+                                                np.random.default_rng([s.seed, 42, k]), s.rollout_floor),
+                               dtype=torch.float32, device=dev)
+
+    def growth_rate():
+        return float(local_growth_rate(V, policy, spec).detach())
+
+    def evaluate(step):
+        from certification.monte_carlo import torch_rollout
+
+        _, states = torch_rollout(policy, val_starts, s.rollout_horizon, dt=0.02, record_every=5)
+        roll = states.reshape(-1, spec.num_states)
+        scale = np.maximum(np.abs(spec.box_lower), np.abs(spec.box_upper))
+        roll = torch.as_tensor(roll[(np.abs(roll) / scale).max(1) >= s.rollout_floor], dtype=torch.float32,
+                               device=dev)
+        with torch.no_grad():
+            bad = {k: float((normalised_vdot(V, spec, x, policy.clipped(x))[1] > 0).double().mean())
+                   for k, x in (("xmc", val_xmc), ("closed_loop", roll))}
+        return {"step": step, "growth_rate": growth_rate(), "violations_xmc": bad["xmc"],
+                "violations_closed_loop": bad["closed_loop"]}
+
+    def score(e):
+        return e["violations_xmc"] + e["violations_closed_loop"] + (1.0 if e["growth_rate"] >= 0 else 0.0)
+
+    log = [evaluate(0)]
+    best = BestWeights(policy, score(log[0]), 0)
+    opt = torch.optim.Adam(policy.parameters(), lr=s.learning_rate)
+    pool = draw_pool(0)
+    with progress_bar(s.steps, "policy polish (NNLF frozen)", progress, unit="step") as bar:
+        for step in range(1, s.steps + 1):
+            if (step - 1) % s.mining_every == 0:
+                if step > 1 and (step - 1) % s.redraw_every == 0:
+                    pool = draw_pool(step - 1)
+                hard = pool[torch.as_tensor(_active_states(V, policy, spec, pool, s.margin), device=dev)]
+                log[-1].setdefault("hard_states", int(len(hard)))
+            source = hard if len(hard) else pool  # none active: the pool stands in
+            xm = torch.as_tensor(spec.sample_xmc(rng, s.xmc_batch), dtype=torch.float32, device=dev)
+            xc = pool[torch.as_tensor(rng.integers(len(pool), size=s.rollout_batch), device=dev)]
+            xh = source[torch.as_tensor(rng.integers(len(source), size=s.hard_batch), device=dev)]
+            x = torch.cat([xh, xm, xc])
+            r, _ = normalised_vdot(V, spec, x, policy.clipped(x))
+            kept = torch.cat([xm, xc])
+            change = torch.mean((policy.normalized_output(kept) - anchor.normalized_output(kept)) ** 2)
+            loss = penalty(r, s.margin) + s.anchor_weight * change
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            if step % s.redraw_every == 0 or step == s.steps:
+                log.append(evaluate(step))
+                best.offer(score(log[-1]), step)
+                bar.set_postfix(gamma=f"{log[-1]['growth_rate']:.3g}",
+                                bad=f"{log[-1]['violations_closed_loop']:.2e}", refresh=False)
+            bar.update(1)
+    best.restore()
+    return {"log": log, "best_step": best.step, "growth_rate": growth_rate(),
+            "growth_rate_before": log[0]["growth_rate"]}

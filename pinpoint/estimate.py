@@ -20,6 +20,7 @@ CO_TRAINING_SAMPLES_PER_SECOND = 66000.0  # V_dot, the imitation term and both n
 EVALUATIONS_PER_SECOND = 270000.0  # V_dot without gradients (local decay's validation and mining)
 ROLLOUTS_PER_SECOND = 750.0  # with gradients at 0.04 s RK4 steps, one torch thread
 SECONDS_PER_LANDING = 0.25  # a Drake closed-loop landing and its certificate, per worker
+FREE_ROLLOUT_STEPS_PER_SECOND = 55000.0  # rollout x RK4 steps, float64 without gradients (polish)
 
 
 def estimate_seconds(s: StudySettings, lander: str, workers: int) -> dict:
@@ -49,6 +50,15 @@ def estimate_seconds(s: StudySettings, lander: str, workers: int) -> dict:
         scored = pool + 20000 + ((pool + ld.hard_xmc_states) if ld.hard_share > 0 else 0)
         decay = (ld.steps * ld.batch_size / SAMPLES_PER_SECOND
                  + -(-ld.steps // ld.validation_every) * scored / EVALUATIONS_PER_SECOND + 10)
+    po = s.polish
+    polish = 0.0
+    if po.steps:
+        # Pools of `rollouts` at each draw, validations of half as many at each draw and
+        # at the end, all at 0.02 s steps.
+        draws = -(-po.steps // po.redraw_every)
+        rollout_steps = (draws * po.rollouts + (draws + 1) * (po.rollouts // 2)) * po.rollout_horizon / 0.02
+        polish = (po.steps * (po.hard_batch + po.xmc_batch + po.rollout_batch) / CO_TRAINING_SAMPLES_PER_SECOND
+                  + rollout_steps / FREE_ROLLOUT_STEPS_PER_SECOND)
     cert = s.certificates.xmc_test_samples / 25000.0 + 5
     # The Monte Carlo's first fuel landings take the expert's fuel from the dataset's test
     # split; only those beyond its count are solved.
@@ -60,6 +70,7 @@ def estimate_seconds(s: StudySettings, lander: str, workers: int) -> dict:
     return {"data": data, "train.imitation": min(bc, 60 * s.imitation.max_minutes),
             "train.refinement": min(refine, 60 * s.refinement.max_minutes), "train.nnlf": nnlf,
             "train.constrained": min(con, 60 * s.constrained.max_minutes), "train.local_decay": decay,
+            "train.polish": polish,
             "certify": cert, "simulate": mc, "sos": 5, "verify": 60 * s.verification.budget_minutes}
 
 

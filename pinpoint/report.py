@@ -172,9 +172,14 @@ def write_report(run_dir: Path) -> Path:
         pol = r.get("policy")
         if pol:
             rows = [
-                ("open-loop test MSE after constrained training [N²]", _f(pol['open_loop_test_mse'])),
+                ("open-loop test MSE of the final policy [N²]", _f(pol['open_loop_test_mse'])),
                 ("open-loop test MSE after behavioral cloning [N²]", _f(pol['open_loop_test_mse_pretrained'])),
             ]
+            if pol.get("polish_steps"):
+                rows.append(("open-loop test MSE after constrained training, before the polish [N²]",
+                             _f(pol.get('open_loop_test_mse_constrained'))))
+                rows.append(("policy polish (NNLF frozen): steps run, step kept (0: the co-trained policy)",
+                             f"{pol['polish_steps']}, {pol.get('polish_best_step')}"))
             if pol.get("open_loop_test_mse_refined") is not None:
                 rows.append((f"open-loop test MSE after the refinement ({pol.get('refinement_steps')} "
                              "closed-loop rollout steps) [N²]", _f(pol['open_loop_test_mse_refined'])))

@@ -15,7 +15,7 @@ from pathlib import Path
 
 from certification.certificates import CertificateSettings
 from certification.monte_carlo import MonteCarloSettings
-from certification.nnlf_training import ConstrainedSettings, LocalDecaySettings, NnlfSettings
+from certification.nnlf_training import ConstrainedSettings, LocalDecaySettings, NnlfSettings, PolishSettings
 from certification.sos import SosSettings
 from certification.verification import VerificationSettings
 from controllers.cloning import ImitationSettings
@@ -85,6 +85,7 @@ class StudySettings:
     nnlf: NnlfSettings = dataclasses.field(default_factory=NnlfSettings)
     constrained: ConstrainedSettings = dataclasses.field(default_factory=ConstrainedSettings)
     local_decay: LocalDecaySettings = dataclasses.field(default_factory=LocalDecaySettings)
+    polish: PolishSettings = dataclasses.field(default_factory=PolishSettings)
     certificates: CertificateSettings = dataclasses.field(default_factory=CertificateSettings)
     monte_carlo: MonteCarloSettings = dataclasses.field(default_factory=MonteCarloSettings)
     sos: SosSettings = dataclasses.field(default_factory=SosSettings)
@@ -174,6 +175,9 @@ def preset(name: str) -> StudySettings:
         # comes from those hard states. Its best weights come near the end of the steps it
         # runs. Validating and mining every 100 steps instead of 50 cut the stage by a
         # quarter and left its figures within their spread over variants.
+        # Its policy then gets a polish with that NNLF frozen: 400 steps on the V_dot
+        # penalty at its own closed-loop states, anchored to the co-trained outputs, which
+        # left about a third of the closed-loop violations (README, "The policy polish").
         # Its NNLF decays slowly near the target, and at 1/16 of the tolerance bound the
         # verifier did not close the first shell in its minute; at 1/256 it closes it in
         # about 40 s (README, "What the verifier proved").
@@ -182,6 +186,7 @@ def preset(name: str) -> StudySettings:
                                                       "near_target_share": 0.15, "steps": 2000,
                                                       "hard_share": 0.5, "hard_xmc_states": 100000,
                                                       "validation_every": 100},
+                                      "polish": {"steps": 400},
                                       "refinement": {"time_step": 0.04},
                                       "constrained": {"max_episodes": 200},
                                       "verification": {"inner_level_fraction": 1.0 / 256.0}}}

@@ -19,8 +19,8 @@ import numpy as np
 from certification.certificates import adversarial_search, sampled_certificate, xmc_support_box
 from certification.lyapunov import (NeuralLyapunov, QuadraticLyapunov, batched_vdot, closed_loop_jacobian,
                                     local_growth_rate)
-from certification.nnlf_training import (constrained_training, make_nnlf, pretrain_on_expert, pretrain_on_policy,
-                                         train_local_decay)
+from certification.nnlf_training import (constrained_training, make_nnlf, polish_policy, pretrain_on_expert,
+                                         pretrain_on_policy, train_local_decay)
 from controllers.campaign import CampaignSettings, TrajectoryDataset, run_campaign
 from controllers.cloning import policy_mse, train_policy
 from controllers.files import read_json, software_versions, write_json_atomic
@@ -235,7 +235,8 @@ def stage_nnlf(run: Run, lander: str, s: StudySettings, pairs: TrainingPairs, po
 
 def stage_constrained(run: Run, lander: str, s: StudySettings, pairs: TrainingPairs, policy_file: str,
                       upstream: dict, log: Log = print) -> dict:
-    """The maximin co-training -> policy.pt, nnlf.pt, constrained_log.json (resumable)."""
+    """The maximin co-training -> policy_constrained.pt, nnlf_constrained.pt,
+    constrained_log.json (resumable)."""
     d = run.lander_dir(lander)
     key = {"nnlf": upstream["key"], "constrained": dataclasses.asdict(s.constrained)}
     if s.constrained.rollout_weight > 0:  # absent when unused, so earlier runs stay cached
@@ -251,28 +252,28 @@ def stage_constrained(run: Run, lander: str, s: StudySettings, pairs: TrainingPa
                      if s.constrained.rollout_weight > 0 else None)
         out = constrained_training(V, policy, pairs.spec, pairs.X, pairs.U, pairs.Xv, pairs.Uv, s.constrained,
                                    checkpoint=checkpoint, rollout=objective, device=s.device)
-        policy.save(d / "policy.pt", {"converged": out["converged"]})
+        policy.save(d / "policy_constrained.pt", {"converged": out["converged"]})
         V.save(d / "nnlf_constrained.pt")
         write_json_atomic(d / "constrained_log.json", out)
         return {"converged": out["converged"], "episodes": len(out["episodes"]), "checkpoint": out["checkpoint"],
                 "device": s.device}
 
-    rec = run.stage(lander, "train.constrained", key, ["policy.pt", "nnlf_constrained.pt"], fn, log)
+    rec = run.stage(lander, "train.constrained", key, ["policy_constrained.pt", "nnlf_constrained.pt"], fn, log)
     for old in d.glob("constrained_checkpoint_*.pt"):
         old.unlink()
     return rec
 
 
 def stage_local_decay(run: Run, lander: str, s: StudySettings, upstream: dict, log: Log = print) -> dict:
-    """The NNLF's last stage with the final policy frozen -> nnlf.pt, the NNLF every later
-    stage judges (local_decay.steps = 0: the constrained stage's NNLF as it is)."""
+    """The NNLF's last stage with the co-trained policy frozen -> nnlf.pt, the NNLF every
+    later stage judges (local_decay.steps = 0: the constrained stage's NNLF as it is)."""
     d = run.lander_dir(lander)
 
     def fn():
         V = NeuralLyapunov.load(d / "nnlf_constrained.pt")
         out = {"log": [], "best_step": 0}
         if s.local_decay.steps > 0:
-            policy = PolicyNetwork.load(d / "policy.pt")
+            policy = PolicyNetwork.load(d / "policy_constrained.pt")
             out = train_local_decay(V, policy, policy.spec, s.local_decay, device=s.device)
         V.save(d / "nnlf.pt")
         write_json_atomic(d / "local_decay_log.json", out)
@@ -280,6 +281,25 @@ def stage_local_decay(run: Run, lander: str, s: StudySettings, upstream: dict, l
 
     key = {"constrained": upstream["key"], "local_decay": _key_settings(s.local_decay, ("hard_xmc_states",))}
     return run.stage(lander, "train.local_decay", key, ["nnlf.pt"], fn, log)
+
+
+def stage_polish(run: Run, lander: str, s: StudySettings, upstream: dict, log: Log = print) -> dict:
+    """The policy's last stage with the final NNLF frozen -> policy.pt, the policy every
+    later stage judges (polish.steps = 0: the co-trained policy as it is)."""
+    d = run.lander_dir(lander)
+
+    def fn():
+        policy = PolicyNetwork.load(d / "policy_constrained.pt")
+        out = {"log": [], "best_step": 0}
+        if s.polish.steps > 0:
+            V = NeuralLyapunov.load(d / "nnlf.pt")
+            out = polish_policy(policy, V, policy.spec, s.polish, device=s.device)
+        policy.save(d / "policy.pt", {"polish_best_step": out["best_step"]})
+        write_json_atomic(d / "polish_log.json", out)
+        return {"best_step": out["best_step"], "device": s.device}
+
+    key = {"local_decay": upstream["key"], "polish": dataclasses.asdict(s.polish)}
+    return run.stage(lander, "train.polish", key, ["policy.pt"], fn, log)
 
 
 def stage_train(run: Run, lander: str, s: StudySettings, data: Path, log: Log = print,
@@ -299,7 +319,8 @@ def stage_train(run: Run, lander: str, s: StudySettings, data: Path, log: Log = 
         policy_file = "policy_refined.pt"
     nnlf = stage_nnlf(run, lander, s, pairs, policy_file, upstream, log)
     con = stage_constrained(run, lander, s, pairs, policy_file, nnlf, log)
-    stage_local_decay(run, lander, s, con, log)
+    decay = stage_local_decay(run, lander, s, con, log)
+    polish = stage_polish(run, lander, s, decay, log)
     post = PolicyNetwork.load(d / "policy.pt")
     run.update_report(lander, "policy", {
         "open_loop_test_mse": policy_mse(post, pairs.Xt, pairs.Ut),
@@ -313,6 +334,9 @@ def stage_train(run: Run, lander: str, s: StudySettings, data: Path, log: Log = 
         "constrained_converged": bool(con.get("converged", False)),
         "constrained_episodes": int(con.get("episodes", 0)),
         "constrained_checkpoint": con.get("checkpoint"),
+        "open_loop_test_mse_constrained": policy_mse(PolicyNetwork.load(d / "policy_constrained.pt"), pairs.Xt, pairs.Ut),
+        "polish_steps": int(s.polish.steps),
+        "polish_best_step": int(polish.get("best_step", 0)),
     })
     figures.training_figure(d, refined=refine)
     return con
@@ -321,7 +345,7 @@ def stage_train(run: Run, lander: str, s: StudySettings, data: Path, log: Log = 
 # ----------------------------------------------------------------------------- certificates
 def _final_key(run: Run, lander: str) -> Optional[str]:
     """The key of the last training stage (the final policy and NNLF)."""
-    return run.key(lander, "train.local_decay")
+    return run.key(lander, "train.polish")
 
 
 def stage_certify(run: Run, lander: str, s: StudySettings, data: Path, log: Log = print) -> None:

@@ -170,6 +170,45 @@ def test_constrained_training_resumes_identically(tmp_path):
         assert torch.equal(a, b)
 
 
+def test_policy_polish_moves_the_policy_alone_and_its_anchor_holds_it():
+    """polish: V is left as it was, the hover pin holds, the penalty on the starting
+    policy's closed-loop states falls, and a large anchor weight keeps the policy's output
+    where it was; the stage keeps a validated step (0, the start, is a candidate)."""
+    import copy
+
+    from certification.nnlf_training import PolishSettings, closed_loop_pool, normalised_vdot, penalty, polish_policy
+
+    spec = get_spec("point-mass")
+    V = NeuralLyapunov(6, (8, 12), input_scale=default_input_scale(spec), seed=3)
+    V0 = copy.deepcopy(V)
+    start = _policy()
+    states = torch.as_tensor(closed_loop_pool(start, spec, 8, 5.0, np.random.default_rng([0, 42, 0])),
+                             dtype=torch.float32)
+    xmc = torch.as_tensor(spec.sample_xmc(np.random.default_rng(9), 2000), dtype=torch.float32)
+
+    def loss(p):
+        with torch.no_grad():
+            return float(penalty(normalised_vdot(V, spec, states, p.clipped(states))[0], 0.2))
+
+    def change(p):
+        with torch.no_grad():
+            return float(torch.mean((p.normalized_output(xmc) - start.normalized_output(xmc)) ** 2))
+
+    s = PolishSettings(steps=30, learning_rate=3e-3, anchor_weight=0.0, rollouts=8, rollout_horizon=5.0,
+                       mining_every=5, redraw_every=10, hard_batch=100, xmc_batch=200, rollout_batch=100)
+    free = copy.deepcopy(start)
+    out = polish_policy(free, V, spec, s, progress=False)
+    assert all(torch.equal(a, b) for a, b in zip(V.state_dict().values(), V0.state_dict().values()))
+    assert [e["step"] for e in out["log"]] == [0, 10, 20, 30] and out["best_step"] in (0, 10, 20, 30)
+    assert free.equilibrium_error() < 1e-6
+    assert out["best_step"] > 0 and loss(free) < 0.8 * loss(start)
+    held = copy.deepcopy(start)
+    out = polish_policy(held, V, spec, PolishSettings(**{**s.__dict__, "anchor_weight": 1e4}), progress=False)
+    assert out["best_step"] > 0 and 0 < change(held) < 0.01 * change(free)
+    with pytest.raises(Exception, match="polish.redraw_every"):
+        PolishSettings(mining_every=10, redraw_every=5).validate()
+
+
 def test_local_growth_rate_matches_generalised_eigenvalues():
     """gamma = max eig of (Q A + A^T Q, Q) with Q the NNLF's quadratic part at 0 (checked
     against its Hessian) and A the closed loop's Jacobian (checked by finite differences)."""

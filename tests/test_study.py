@@ -65,6 +65,10 @@ def test_report_has_every_section(tiny_run):
             assert row["expert_fuel"] == pytest.approx(np.trapezoid(np.linalg.norm(rec["controls"], axis=1),
                                                                     rec["times"]), rel=1e-12)
         assert r["policy"]["equilibrium_error"] < 1e-9
+        # The polish ran (tiny.yaml) from the co-trained policy, which is kept beside it.
+        polish = json.loads((d / "polish_log.json").read_text())
+        assert r["policy"]["polish_steps"] == 10 and r["policy"]["polish_best_step"] == polish["best_step"]
+        assert (d / "policy_constrained.pt").exists() and [e["step"] for e in polish["log"]][-1] == 10
         assert np.isfinite(r["policy"]["open_loop_test_mse_refined"]) and r["policy"]["constrained_rollout_weight"] == 1.0
         loc = r["local_linearisation"]
         assert loc["nnlf_locally_decreasing"] == (loc["nnlf_growth_rate"] < 0)

@@ -42,3 +42,12 @@ local_decay:
   rollouts: 16
   rollout_horizon: 5.0
   validation_every: 10
+polish:
+  steps: 10
+  rollouts: 8
+  rollout_horizon: 5.0
+  mining_every: 5
+  redraw_every: 5
+  hard_batch: 50
+  xmc_batch: 100
+  rollout_batch: 50
