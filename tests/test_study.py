@@ -138,6 +138,10 @@ def test_main_job_benchmark_prints_the_run_beside_its_estimate(tiny_run, root):
     longer = copy.deepcopy(s)
     longer.local_decay.steps = 2 * max(s.local_decay.steps, 1)
     assert estimate_seconds(longer, "rigid-body", 2)["train.local_decay"] > est["train.local_decay"]
+    longer.polish.steps = 2 * max(s.polish.steps, 1)
+    assert estimate_seconds(longer, "rigid-body", 2)["train.polish"] > est["train.polish"] > 0
+    longer.polish.steps = 0
+    assert estimate_seconds(longer, "rigid-body", 2)["train.polish"] == 0
 
 
 def test_the_printed_estimate_applies_the_landers_own_settings():
