@@ -244,13 +244,29 @@ class LocalDecaySettings:
         ])
 
 
+POOL_TIME_STEP = 0.02
+"""RK4 step of the torch rollouts behind the closed-loop pools [s]."""
+
+
+def _steps_per_period(period: float) -> int:
+    """RK4 steps between two recorded pool states (0 when ``period`` is not a positive
+    multiple of POOL_TIME_STEP)."""
+    k = round(period / POOL_TIME_STEP)
+    return k if k >= 1 and abs(k * POOL_TIME_STEP - period) < 1e-9 else 0
+
+
 def closed_loop_pool(policy: PolicyNetwork, spec: LanderSpec, count: int, horizon: float,
-                     rng: np.random.Generator, floor: float = 1e-4) -> np.ndarray:
-    """States of ``count`` closed-loop rollouts from the initial-condition box, every 0.1 s,
-    farther from the target than ``floor`` (max over states, in initial-box half-widths)."""
+                     rng: np.random.Generator, floor: float = 1e-4, period: float = 0.1) -> np.ndarray:
+    """States of ``count`` closed-loop rollouts from the initial-condition box, every
+    ``period`` s (a multiple of POOL_TIME_STEP), farther from the target than ``floor``
+    (max over states, in initial-box half-widths)."""
     from certification.monte_carlo import torch_rollout
 
-    _, states = torch_rollout(policy, spec.sample_initial_states(rng, count), horizon, dt=0.02, record_every=5)
+    every = _steps_per_period(period)
+    if not every:
+        raise ValueError(f"pool period {period} s is not a positive multiple of {POOL_TIME_STEP} s")
+    _, states = torch_rollout(policy, spec.sample_initial_states(rng, count), horizon, dt=POOL_TIME_STEP,
+                              record_every=every)
     states = states.reshape(-1, spec.num_states)
     scale = np.maximum(np.abs(spec.box_lower), np.abs(spec.box_upper))
     return states[(np.abs(states) / scale).max(1) >= floor]
@@ -592,9 +608,10 @@ class PolishSettings:
     (the anchor: the policy the stage starts from, so the landings and their fuel stay
     those of the co-trained policy). No lambda: the NNLF is fixed, so nothing trades the
     penalty against the expert's pairs. The closed-loop states are torch RK4 rollouts from
-    the initial-condition box (0.02 s steps, a state every 0.1 s), seeded apart from the
-    Monte Carlo and drawn again from the current policy every ``redraw_every`` steps. The
-    weights kept are those with the fewest violations on fresh validation rollouts of the
+    the initial-condition box (0.02 s steps, a state every ``pool_period``), seeded apart
+    from the Monte Carlo and drawn again from the current policy every ``redraw_every``
+    steps. The weights kept are those with the fewest violations on fresh validation
+    rollouts (a state every 0.1 s) of the
     policy being trained and on a fixed X_MC draw (the starting policy is a candidate),
     among those with gamma < 0 when any has it."""
 
@@ -621,6 +638,10 @@ class PolishSettings:
     redraw_every: int = 200
     """Steps between two draws of the pool from the current policy; each draw is also
     a validation [-]."""
+    pool_period: float = 0.02
+    """Time between two pool states along a rollout [s], a multiple of POOL_TIME_STEP.
+    The violations left come in windows of a few 0.02 s (the Monte Carlo's log period),
+    which a state every 0.1 s mostly misses (README, "The policy polish")."""
     seed: int = 0
 
     def validate(self) -> None:
@@ -637,6 +658,8 @@ class PolishSettings:
             ("rollout_floor", 0 <= self.rollout_floor < 1, "must be in [0, 1)"),
             ("mining_every", self.mining_every >= 1, "must be >= 1"),
             ("redraw_every", self.redraw_every >= self.mining_every, "must be >= polish.mining_every"),
+            ("pool_period", _steps_per_period(self.pool_period) > 0,
+             f"must be a positive multiple of {POOL_TIME_STEP} s"),
         ])
 
 
@@ -669,7 +692,8 @@ def _polish_policy(policy, V, spec, s: PolishSettings, progress: bool, dev: torc
 
     def draw_pool(k):
         return torch.as_tensor(closed_loop_pool(policy, spec, s.rollouts, s.rollout_horizon,
-                                                np.random.default_rng([s.seed, 42, k]), s.rollout_floor),
+                                                np.random.default_rng([s.seed, 42, k]), s.rollout_floor,
+                                                s.pool_period),
                                dtype=torch.float32, device=dev)
 
     def growth_rate():

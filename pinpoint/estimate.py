@@ -57,8 +57,11 @@ def estimate_seconds(s: StudySettings, lander: str, workers: int) -> dict:
         # at the end, all at 0.02 s steps.
         draws = -(-po.steps // po.redraw_every)
         rollout_steps = (draws * po.rollouts + (draws + 1) * (po.rollouts // 2)) * po.rollout_horizon / 0.02
+        # Mining scores every pool state, a validation its rollouts' states and 20k X_MC.
+        scored = (-(-po.steps // po.mining_every) * po.rollouts * po.rollout_horizon / po.pool_period
+                  + (draws + 1) * ((po.rollouts // 2) * po.rollout_horizon / 0.1 + 20000))
         polish = (po.steps * (po.hard_batch + po.xmc_batch + po.rollout_batch) / CO_TRAINING_SAMPLES_PER_SECOND
-                  + rollout_steps / FREE_ROLLOUT_STEPS_PER_SECOND)
+                  + rollout_steps / FREE_ROLLOUT_STEPS_PER_SECOND + scored / EVALUATIONS_PER_SECOND)
     cert = s.certificates.xmc_test_samples / 25000.0 + 5
     # The Monte Carlo's first fuel landings take the expert's fuel from the dataset's test
     # split; only those beyond its count are solved.

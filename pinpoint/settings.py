@@ -176,8 +176,8 @@ def preset(name: str) -> StudySettings:
         # runs. Validating and mining every 100 steps instead of 50 cut the stage by a
         # quarter and left its figures within their spread over variants.
         # Its policy then gets a polish with that NNLF frozen: 400 steps on the V_dot
-        # penalty at its own closed-loop states, anchored to the co-trained outputs, which
-        # left about a third of the closed-loop violations (README, "The policy polish").
+        # penalty at its own closed-loop states (a state every 0.02 s), anchored to the
+        # co-trained outputs (README, "The policy polish").
         # Its NNLF decays slowly near the target, and at 1/16 of the tolerance bound the
         # verifier did not close the first shell in its minute; at 1/256 it closes it in
         # about 40 s (README, "What the verifier proved").

@@ -298,7 +298,9 @@ def stage_polish(run: Run, lander: str, s: StudySettings, upstream: dict, log: L
         write_json_atomic(d / "polish_log.json", out)
         return {"best_step": out["best_step"], "device": s.device}
 
-    key = {"local_decay": upstream["key"], "polish": dataclasses.asdict(s.polish)}
+    # Off, the stage copies the co-trained policy, whatever the other polish settings say.
+    key = {"local_decay": upstream["key"],
+           "polish": dataclasses.asdict(s.polish) if s.polish.steps > 0 else {"steps": 0}}
     return run.stage(lander, "train.polish", key, ["policy.pt"], fn, log)
 
 

@@ -209,6 +209,23 @@ def test_policy_polish_moves_the_policy_alone_and_its_anchor_holds_it():
         PolishSettings(mining_every=10, redraw_every=5).validate()
 
 
+def test_closed_loop_pool_records_the_same_rollouts_at_the_period_asked_for():
+    """A pool every 0.02 s holds the 0.1 s pool's states (same rollouts, every fifth
+    state) and about five times as many; a period off the RK4 grid is refused."""
+    from certification.nnlf_training import PolishSettings, closed_loop_pool
+
+    spec = get_spec("point-mass")
+    policy = _policy()
+    coarse = closed_loop_pool(policy, spec, 4, 2.0, np.random.default_rng(5), floor=0.0, period=0.1)
+    fine = closed_loop_pool(policy, spec, 4, 2.0, np.random.default_rng(5), floor=0.0, period=0.02)
+    assert coarse.shape == (4 * 21, 6) and fine.shape == (4 * 101, 6)
+    np.testing.assert_array_equal(fine.reshape(101, 4, 6)[::5].reshape(-1, 6), coarse)
+    with pytest.raises(ValueError, match="multiple of 0.02"):
+        closed_loop_pool(policy, spec, 4, 2.0, np.random.default_rng(5), period=0.03)
+    with pytest.raises(Exception, match="polish.pool_period"):
+        PolishSettings(pool_period=0.05).validate()
+
+
 def test_local_growth_rate_matches_generalised_eigenvalues():
     """gamma = max eig of (Q A + A^T Q, Q) with Q the NNLF's quadratic part at 0 (checked
     against its Hessian) and A the closed loop's Jacobian (checked by finite differences)."""
