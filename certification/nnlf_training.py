@@ -686,7 +686,6 @@ def _polish_policy(policy, V, spec, s: PolishSettings, progress: bool, dev: torc
     anchor = copy.deepcopy(policy)
     for p in anchor.parameters():
         p.requires_grad_(False)
-    val_starts = spec.sample_initial_states(np.random.default_rng([s.seed, 43]), max(1, s.rollouts // 2))
     val_xmc = torch.as_tensor(spec.sample_xmc(np.random.default_rng([s.seed, 44]), 20000), dtype=torch.float32,
                               device=dev)
 
@@ -700,13 +699,10 @@ def _polish_policy(policy, V, spec, s: PolishSettings, progress: bool, dev: torc
         return float(local_growth_rate(V, policy, spec).detach())
 
     def evaluate(step):
-        from certification.monte_carlo import torch_rollout
-
-        _, states = torch_rollout(policy, val_starts, s.rollout_horizon, dt=0.02, record_every=5)
-        roll = states.reshape(-1, spec.num_states)
-        scale = np.maximum(np.abs(spec.box_lower), np.abs(spec.box_upper))
-        roll = torch.as_tensor(roll[(np.abs(roll) / scale).max(1) >= s.rollout_floor], dtype=torch.float32,
-                               device=dev)
+        # the same starts at every validation (a fresh generator of the same seed)
+        roll = torch.as_tensor(closed_loop_pool(policy, spec, max(1, s.rollouts // 2), s.rollout_horizon,
+                                                np.random.default_rng([s.seed, 43]), s.rollout_floor, 0.1),
+                               dtype=torch.float32, device=dev)
         with torch.no_grad():
             bad = {k: float((normalised_vdot(V, spec, x, policy.clipped(x))[1] > 0).double().mean())
                    for k, x in (("xmc", val_xmc), ("closed_loop", roll))}
