@@ -487,9 +487,12 @@ def torch_rollout(policy: PolicyNetwork, x0s: np.ndarray, horizon: float, dt: fl
     spec = policy.spec
     p = in_dtype(policy, torch.float64)  # on the policy's device
     x = torch.as_tensor(x0s, dtype=torch.float64, device=module_device(policy))
-    f = lambda z: torch_dynamics(spec, z, p.clipped(z))
+    lo = torch.as_tensor(spec.control_lower, dtype=x.dtype, device=x.device)
+    hi = torch.as_tensor(spec.control_upper, dtype=x.dtype, device=x.device)
     record = [x.clone()] if record_every else None
     with torch.no_grad():
+        pi = p.repeated(x)  # p.clipped's values, bit for bit, with the hover pin's offset computed once
+        f = lambda z: torch_dynamics(spec, z, torch.clamp(pi(z), lo, hi))
         for k in range(int(round(horizon / dt))):
             k1 = f(x)
             k2 = f(x + 0.5 * dt * k1)

@@ -147,6 +147,22 @@ def normalised_vdot(V, spec, x, u):
     return vd / scale, vd
 
 
+EVALUATION_CHUNK = 4096
+"""States per batch when V_dot is only evaluated (validation, mining): [chunk, 300]
+float32 layers stay in cache, where one batch of 20,000 states or more streams hundreds
+of MB through memory on every operation; the values are the same, row by row."""
+
+
+def evaluated_vdot(V, spec, policy, x: torch.Tensor, chunk: int = EVALUATION_CHUNK):
+    """(r, V_dot) of normalised_vdot under u = clip(pi(x)), without gradients, in chunks."""
+    with torch.no_grad():
+        parts = [normalised_vdot(V, spec, x[i:i + chunk], policy.clipped(x[i:i + chunk]))
+                 for i in range(0, len(x), chunk)]
+    if not parts:
+        return x.new_zeros(0), x.new_zeros(0)
+    return torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
+
+
 def penalty(r: torch.Tensor, margin: float) -> torch.Tensor:
     return torch.relu(r + margin).mean()
 
@@ -289,16 +305,11 @@ def _decay_batch(spec, s: LocalDecaySettings, rng, pool: np.ndarray, hard: Optio
     return np.concatenate(parts)
 
 
-def _active_states(V, policy, spec, pool: torch.Tensor, margin: float, chunk: int = 32768) -> np.ndarray:
+def _active_states(V, policy, spec, pool: torch.Tensor, margin: float, chunk: int = EVALUATION_CHUNK) -> np.ndarray:
     """Indices of the pool's states (float32, as trained) where the V_dot penalty is
     active (r > -margin)."""
-    active = []
-    with torch.no_grad():
-        for i in range(0, len(pool), chunk):
-            x = pool[i:i + chunk]
-            r, _ = normalised_vdot(V, spec, x, policy.clipped(x))
-            active.append(r > -margin)
-    return torch.cat(active).nonzero()[:, 0].cpu().numpy()
+    r, _ = evaluated_vdot(V, spec, policy, pool, chunk)
+    return (r > -margin).nonzero()[:, 0].cpu().numpy()
 
 
 def train_local_decay(V: NeuralLyapunov, policy: PolicyNetwork, spec: LanderSpec, s: LocalDecaySettings,
@@ -330,7 +341,7 @@ def _train_local_decay(V, policy, spec, s: LocalDecaySettings, progress: bool, d
     def evaluate(step):
         with torch.no_grad():
             gamma = float(local_growth_rate(V, None, None, jacobian=A.double()))
-            bad = {k: float((normalised_vdot(V, spec, x, policy.clipped(x))[1] > 0).double().mean())
+            bad = {k: float((evaluated_vdot(V, spec, policy, x)[1] > 0).double().mean())
                    for k, x in (("xmc", val_xmc), ("closed_loop", val_roll))}
         return {"step": step, "growth_rate": gamma, "violations_xmc": bad["xmc"],
                 "violations_closed_loop": bad["closed_loop"]}
@@ -534,8 +545,8 @@ def _constrained_training(V, policy, spec, X, U, Xv, Uv, s: ConstrainedSettings,
             ep = state["episode"]
             lam = state["lam"]
             last = _constrained_episode(V, policy, spec, s, opt, Xt, Ut, ep, lam, rollout)
+            r_val, vd_val = evaluated_vdot(V, spec, policy, xval)
             with torch.no_grad():
-                r_val, vd_val = normalised_vdot(V, spec, xval, policy.clipped(xval))
                 max_vd = float(vd_val.max())
                 max_r = float(r_val.max())
                 frac = float((vd_val <= 0).double().mean())
@@ -703,9 +714,8 @@ def _polish_policy(policy, V, spec, s: PolishSettings, progress: bool, dev: torc
         roll = torch.as_tensor(closed_loop_pool(policy, spec, max(1, s.rollouts // 2), s.rollout_horizon,
                                                 np.random.default_rng([s.seed, 43]), s.rollout_floor, 0.1),
                                dtype=torch.float32, device=dev)
-        with torch.no_grad():
-            bad = {k: float((normalised_vdot(V, spec, x, policy.clipped(x))[1] > 0).double().mean())
-                   for k, x in (("xmc", val_xmc), ("closed_loop", roll))}
+        bad = {k: float((evaluated_vdot(V, spec, policy, x)[1] > 0).double().mean())
+               for k, x in (("xmc", val_xmc), ("closed_loop", roll))}
         return {"step": step, "growth_rate": growth_rate(), "violations_xmc": bad["xmc"],
                 "violations_closed_loop": bad["closed_loop"]}
 

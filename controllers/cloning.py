@@ -103,7 +103,9 @@ def train_policy(lander: str, X: np.ndarray, U: np.ndarray, Xv: np.ndarray, Uv: 
     Xvt = torch.as_tensor(Xv, dtype=torch.float32, device=dev)
     Uvt = torch.as_tensor(Uv, dtype=torch.float32, device=dev)
     with on_device(dev, policy):
-        opt = torch.optim.Adam(policy.parameters(), lr=s.learning_rate)
+        # One fused kernel per step for all the weights: a cloning step is small enough
+        # (1,000 pairs through 100-wide layers) that Adam's per-tensor updates weigh.
+        opt = torch.optim.Adam(policy.parameters(), lr=s.learning_rate, fused=True)
         best = BestWeights(policy)
         stale = 0
         train_hist, val_hist = [], []

@@ -93,15 +93,16 @@ def single_thread_process_pool(workers: int):
 
 
 class BackgroundTask:
-    """``fn(*args)`` in one spawned, single-threaded process at the lowest priority
-    (nice 19), so that it runs on the cores the foreground leaves idle and barely slows
-    the foreground otherwise. :meth:`wait` returns its result (or raises its exception);
-    :meth:`cancel` stops it. The process dies with this one."""
+    """``fn(*args)`` in one spawned, single-threaded process, by default at the lowest
+    priority (nice 19), so that it runs on the cores the foreground leaves idle and barely
+    slows the foreground otherwise; ``niceness=0`` runs it at the foreground's priority,
+    for work the foreground will wait for. :meth:`wait` returns its result (or raises its
+    exception); :meth:`cancel` stops it. The process dies with this one."""
 
-    def __init__(self, fn: Callable, *args):
+    def __init__(self, fn: Callable, *args, niceness: int = 19):
         with _one_openmp_thread():  # the pool's one worker starts at the first submit
             self._pool = cf.ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
-                                                initializer=_start_worker, initargs=(os.getpid(), 19))
+                                                initializer=_start_worker, initargs=(os.getpid(), int(niceness)))
             self._future = self._pool.submit(fn, *args)
 
     def wait(self):

@@ -88,6 +88,37 @@ class PolicyNetwork(nn.Module):
 
         return pi
 
+    def folded(self, like: torch.Tensor):
+        """pi as a function x -> u [N] (unclipped) with the input and output normalisation
+        and the hover pin folded into the first and last layers, computed once from the
+        weights: a plain MLP of 2 L - 1 operations for loops that call pi many times with
+        the same weights (the refinement's RK4 rollouts, whose cost is the number of
+        small operations). Differentiable in the weights; it equals ``forward`` up to the
+        rounding of the folded products (float32: a few ulps), not bit for bit."""
+        linears = [m for m in self.net if isinstance(m, nn.Linear)]
+        Ws = [lin.weight for lin in linears]
+        bs = [lin.bias for lin in linears]
+        inv = 1.0 / self.x_std
+        first_W = Ws[0] * inv[None, :]
+        first_b = bs[0] - first_W @ self.x_mean
+        last_b = bs[-1]
+        if self.pin_equilibrium:
+            y0 = self.net((-self.x_mean / self.x_std)[None])[0]
+            last_b = last_b - y0 + (self.hover_thrust_in(like) - self.u_mean) / self.u_std
+        last_W = self.u_std[:, None] * Ws[-1]
+        last_b = self.u_std * last_b + self.u_mean
+        layers = list(zip([first_W, *Ws[1:-1], last_W], [first_b, *bs[1:-1], last_b]))  # >= 1 hidden layer
+
+        def pi(x: torch.Tensor) -> torch.Tensor:
+            h = x
+            for i, (W, b) in enumerate(layers):
+                h = torch.addmm(b, h, W.T)
+                if i < len(layers) - 1:
+                    h = torch.tanh(h)
+            return h
+
+        return pi
+
     def hover_thrust_in(self, like: torch.Tensor) -> torch.Tensor:
         """u_eq [N] from the spec, in the dtype and on the device of ``like``."""
         return torch.as_tensor(self._hover, dtype=like.dtype, device=like.device)

@@ -150,7 +150,53 @@ class ExpertStarts:
 
 def rollout(policy: PolicyNetwork, spec: LanderSpec, x0: torch.Tensor, horizon: torch.Tensor, dt: float):
     """RK4 rollouts of the saturated policy, each to its own horizon [s] (rounded to a
-    multiple of dt). Returns (x(horizon) [B, n_x], fuel integral of |u| [B] in N s)."""
+    multiple of dt). Returns (x(horizon) [B, n_x], fuel integral of |u| [B] in N s).
+
+    The rollouts run longest first, and each leaves the batch at its own horizon, so a
+    step costs what the rollouts still running need: horizons drawn along the expert's
+    trajectories (the refinement's) average half the longest, and a batch stepped to the
+    longest throughout did about twice the work."""
+    lo = torch.as_tensor(spec.control_lower, dtype=x0.dtype, device=x0.device)
+    hi = torch.as_tensor(spec.control_upper, dtype=x0.dtype, device=x0.device)
+    n = torch.round(horizon / dt).long().clamp_min(1)
+    order = torch.argsort(n, descending=True, stable=True)
+    steps = n[order].tolist()  # descending: the rollouts still running are a prefix
+    x = x0[order]
+    fuel = torch.zeros(len(x0), dtype=x0.dtype, device=x0.device)
+    done_x, done_fuel = [], []
+
+    pi = policy.folded(x0)
+
+    def f(z):
+        u = torch.clamp(pi(z), lo, hi)
+        return torch_dynamics(spec, z, u), u
+
+    running = len(steps)
+    for k in range(steps[0] if steps else 0):
+        while steps[running - 1] <= k:  # these have taken their k steps
+            running -= 1
+        if running < len(x):
+            done_x.append(x[running:])
+            done_fuel.append(fuel[running:])
+            x, fuel = x[:running], fuel[:running]
+        k1, u1 = f(x)
+        k2, u2 = f(x + 0.5 * dt * k1)
+        k3, u3 = f(x + 0.5 * dt * k2)
+        k4, u4 = f(x + dt * k3)
+        x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        # The fuel integral rides along as a seventh RK4 state.
+        fuel = fuel + dt / 6 * (u1.norm(dim=1) + 2 * u2.norm(dim=1) + 2 * u3.norm(dim=1) + u4.norm(dim=1))
+    done_x.append(x)
+    done_fuel.append(fuel)
+    inverse = torch.empty_like(order)
+    inverse[order] = torch.arange(len(order), device=order.device)
+    return torch.cat(done_x[::-1])[inverse], torch.cat(done_fuel[::-1])[inverse]
+
+
+def rollout_fixed_batch(policy: PolicyNetwork, spec: LanderSpec, x0: torch.Tensor, horizon: torch.Tensor, dt: float):
+    """The same rollouts with every one stepped to the longest horizon (the earlier
+    implementation), kept as the reference that tests and benchmarks/rollouts.py compare
+    :func:`rollout` with."""
     lo = torch.as_tensor(spec.control_lower, dtype=x0.dtype, device=x0.device)
     hi = torch.as_tensor(spec.control_upper, dtype=x0.dtype, device=x0.device)
     n = torch.round(horizon / dt).long().clamp_min(1)
@@ -170,7 +216,6 @@ def rollout(policy: PolicyNetwork, spec: LanderSpec, x0: torch.Tensor, horizon: 
         k3, u3 = f(x + 0.5 * dt * k2)
         k4, u4 = f(x + dt * k3)
         x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-        # The fuel integral rides along as a seventh RK4 state.
         fuel = fuel + active * dt / 6 * (u1.norm(dim=1) + 2 * u2.norm(dim=1) + 2 * u3.norm(dim=1) + u4.norm(dim=1))
         x_end = torch.where((k + 1 == n)[:, None], x, x_end)
     return x_end, fuel

@@ -84,22 +84,70 @@ class Run:
               log: Callable[[str], None] = print) -> dict:
         """Runs ``fn`` unless a record with the same key exists and every file in
         ``outputs`` (relative to RUN/<lander>) is there; returns the stage's record."""
+        done, key = self._cached(lander, name, key_material, outputs, log)
+        if done is not None:
+            return done
+        log(f"[{lander}] {name}: running")
+        start = time.perf_counter()
+        info = fn() or {}
+        return self._record(lander, name, key, time.perf_counter() - start, info)
+
+    def stage_started(self, lander: str, name: str, key_material, outputs: list[str], start: Callable,
+                      log: Callable[[str], None] = print, where: str = "in the background") -> "StartedStage":
+        """A stage in two halves, for work that runs beside others: ``start()`` begins it
+        and returns a task with ``wait()``, which returns the record's fields ({"seconds":
+        the task's own seconds, ...}), and ``cancel()``. Returns a StartedStage, whose
+        ``result()`` waits, records the stage as :meth:`stage` does and returns the
+        record (at once when the stage was cached)."""
+        done, key = self._cached(lander, name, key_material, outputs, log)
+        if done is not None:
+            return StartedStage(lambda: done, lambda: None)
+        log(f"[{lander}] {name}: running {where}")
+        task = start()
+
+        def result() -> dict:
+            waited = time.perf_counter()
+            info = dict(task.wait() or {})
+            seconds = float(info.pop("seconds"))
+            return self._record(lander, name, key, seconds, {**info, "waited": time.perf_counter() - waited})
+
+        return StartedStage(result, task.cancel)
+
+    def _cached(self, lander: str, name: str, key_material, outputs: list[str], log) -> tuple:
+        """(the finished record, or None when the stage must run; its key)."""
         d = self.lander_dir(lander)
         d.mkdir(parents=True, exist_ok=True)
         key = settings_hash(key_material)
         done = self.stages(lander).get(name)
         if done and done.get("key") == key and all((d / o).exists() for o in outputs):
             log(f"[{lander}] {name}: cached ({done.get('seconds', 0):.1f} s when run)")
-            return done
-        log(f"[{lander}] {name}: running")
-        start = time.perf_counter()
-        info = fn() or {}
-        record = {"key": key, "seconds": time.perf_counter() - start, "finished": time.time(), **info}
+            return done, key
+        return None, key
+
+    def _record(self, lander: str, name: str, key: str, seconds: float, info: dict) -> dict:
+        record = {"key": key, "seconds": seconds, "finished": time.time(), **info}
         st = self.stages(lander)
         st[name] = record
-        write_json_atomic(d / "stages.json", st)
+        write_json_atomic(self.lander_dir(lander) / "stages.json", st)
         with self._report_lock():
             rep = self.report()
             rep.setdefault(canonical_lander_name(lander), {}).setdefault("timings", {})[name] = record["seconds"]
             write_json_atomic(self.report_path, rep)
         return record
+
+
+class StartedStage:
+    """A stage started by :meth:`Run.stage_started`: ``result()`` finishes and records it
+    (once; later calls return the same record), ``cancel()`` stops its task unrecorded."""
+
+    def __init__(self, result: Callable[[], dict], cancel: Callable[[], None]):
+        self._result, self._cancel, self._record = result, cancel, None
+
+    def result(self) -> dict:
+        if self._record is None:
+            self._record = self._result()
+        return self._record
+
+    def cancel(self) -> None:
+        if self._record is None:
+            self._cancel()

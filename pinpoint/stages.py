@@ -215,22 +215,104 @@ def _key_settings(settings, later_fields: tuple) -> dict:
     return out
 
 
+def _nnlf_expert_key(s: StudySettings, pairs: TrainingPairs) -> dict:
+    """NNLF step 1's key: the pairs it trains on and the NNLF's settings but step 2's."""
+    nnlf = _key_settings(s.nnlf, ("input_scale",))
+    del nnlf["policy_steps"]
+    key = {"data": pairs.data_key, "symmetry_augmentation": bool(s.imitation.symmetry_augmentation), "nnlf": nnlf}
+    if pairs.terminal_key is not None:
+        key["terminal"] = pairs.terminal_key
+    return key
+
+
+def nnlf_expert_task(spec, X: np.ndarray, U: np.ndarray, settings, folder: str, device: str,
+                     progress: bool = True) -> dict:
+    """NNLF step 1 (eq. 15, expert pairs only) from a fresh NNLF -> ``folder``/nnlf_step1.pt
+    and its steps' log nnlf_step1_log.json; returns {"seconds", "threads"}. Module-level,
+    so that a background process can run it (BackgroundTask) while this one refines the
+    policy."""
+    import torch
+
+    start = time.perf_counter()
+    V = make_nnlf(spec, settings)
+    log1 = pretrain_on_expert(V, spec, X, U, settings, progress=progress, device=device)
+    write_json_atomic(Path(folder) / "nnlf_step1_log.json", log1)
+    V.save(Path(folder) / "nnlf_step1.pt")
+    return {"seconds": time.perf_counter() - start, "threads": torch.get_num_threads()}
+
+
+def start_nnlf_expert(run: Run, lander: str, s: StudySettings, pairs: TrainingPairs, log: Log = print):
+    """Starts NNLF step 1 -> nnlf_step1.pt, nnlf_step1_log.json; returns its StartedStage
+    (``result()``: the stage's record, once step 1 is done).
+
+    Step 1 needs the expert pairs only, not the policy. When the refinement leaves a core
+    idle (its rollouts run on ``refinement.rollout_threads`` of this process's torch
+    threads, on the CPU), step 1 runs on that core in a background process with one torch
+    thread, beside the refinement; otherwise it runs here, now, on this process's threads.
+    Its numbers depend on that thread count (the stage records it), as every torch
+    stage's do. It starts after the cloning, which uses every thread."""
+    import torch
+
+    d = str(run.lander_dir(lander))
+    spare = (s.device == "cpu" and s.refinement.steps > 0
+             and torch.get_num_threads() > s.refinement.rollout_threads)
+
+    def start():
+        if spare:  # no progress bar: it would draw over the refinement's
+            from controllers.parallel import BackgroundTask
+
+            return _Flagged(BackgroundTask(nnlf_expert_task, pairs.spec, pairs.X, pairs.U, s.nnlf, d, s.device,
+                                           False, niceness=0), background=True)
+        return _Flagged(_Finished(nnlf_expert_task(pairs.spec, pairs.X, pairs.U, s.nnlf, d, s.device)),
+                        background=False)
+
+    where = ("in a background process (one torch thread) beside the refinement" if spare
+             else "(the expert pairs)")
+    return run.stage_started(lander, "train.nnlf_expert", _nnlf_expert_key(s, pairs),
+                             ["nnlf_step1.pt", "nnlf_step1_log.json"], start, log, where)
+
+
+class _Finished:
+    """A task that already ran here: its result, as BackgroundTask.wait gives one."""
+
+    def __init__(self, value: dict):
+        self.value = value
+
+    def wait(self) -> dict:
+        return self.value
+
+    def cancel(self) -> None:
+        pass
+
+
+class _Flagged:
+    """``task`` whose result also says where it ran (the stage record's "background")."""
+
+    def __init__(self, task, background: bool):
+        self.task, self.background = task, background
+
+    def wait(self) -> dict:
+        return {**self.task.wait(), "background": self.background}
+
+    def cancel(self) -> None:
+        self.task.cancel()
+
+
 def stage_nnlf(run: Run, lander: str, s: StudySettings, pairs: TrainingPairs, policy_file: str, upstream: dict,
-               log: Log = print) -> dict:
-    """NNLF steps 1 (expert pairs) and 2 (X_MC under the policy) -> nnlf_step1.pt, nnlf_step2.pt."""
+               expert: dict, log: Log = print) -> dict:
+    """NNLF step 2 (X_MC under the policy), from step 1's nnlf_step1.pt (``expert``, its
+    record) -> nnlf_step2.pt, nnlf_log.json with both steps' logs."""
     d = run.lander_dir(lander)
 
     def fn():
-        V = make_nnlf(pairs.spec, s.nnlf)
-        log1 = pretrain_on_expert(V, pairs.spec, pairs.X, pairs.U, s.nnlf, device=s.device)
-        V.save(d / "nnlf_step1.pt")
+        V = NeuralLyapunov.load(d / "nnlf_step1.pt")
         log2 = pretrain_on_policy(V, PolicyNetwork.load(d / policy_file), pairs.spec, s.nnlf, device=s.device)
         V.save(d / "nnlf_step2.pt")
-        write_json_atomic(d / "nnlf_log.json", {"step1": log1, "step2": log2})
+        write_json_atomic(d / "nnlf_log.json", {"step1": read_json(d / "nnlf_step1_log.json", []), "step2": log2})
         return {"device": s.device}
 
-    key = {"bc": upstream["key"], "nnlf": _key_settings(s.nnlf, ("input_scale",))}
-    return run.stage(lander, "train.nnlf", key, ["nnlf_step1.pt", "nnlf_step2.pt"], fn, log)
+    key = {"bc": upstream["key"], "nnlf_expert": expert["key"], "nnlf": _key_settings(s.nnlf, ("input_scale",))}
+    return run.stage(lander, "train.nnlf", key, ["nnlf_step2.pt"], fn, log)
 
 
 def stage_constrained(run: Run, lander: str, s: StudySettings, pairs: TrainingPairs, policy_file: str,
@@ -316,10 +398,16 @@ def stage_train(run: Run, lander: str, s: StudySettings, data: Path, log: Log = 
     bc = stage_imitation(run, lander, s, pairs, log)
     refine = s.refinement.steps > 0
     policy_file, upstream = "policy_pretrained.pt", bc
-    if refine:
-        upstream = stage_refinement(run, lander, s, pairs, bc, log)
-        policy_file = "policy_refined.pt"
-    nnlf = stage_nnlf(run, lander, s, pairs, policy_file, upstream, log)
+    expert = start_nnlf_expert(run, lander, s, pairs, log)
+    try:
+        if refine:
+            upstream = stage_refinement(run, lander, s, pairs, bc, log)
+            policy_file = "policy_refined.pt"
+        step1 = expert.result()
+    except BaseException:
+        expert.cancel()
+        raise
+    nnlf = stage_nnlf(run, lander, s, pairs, policy_file, upstream, step1, log)
     con = stage_constrained(run, lander, s, pairs, policy_file, nnlf, log)
     decay = stage_local_decay(run, lander, s, con, log)
     polish = stage_polish(run, lander, s, decay, log)

@@ -73,7 +73,7 @@ def test_per_step_pieces_follow_their_inputs_device(name):
     V = make_nnlf(spec, NnlfSettings(layers=(8, 8))).to(meta)
     x = torch.zeros(5, 6, device=meta)
     u = p.clipped(x)
-    assert u.device == meta and p.repeated(x)(x).device == meta
+    assert u.device == meta and p.repeated(x)(x).device == meta and p.folded(x)(x).device == meta
     assert p.imitation_loss(x, torch.zeros(5, spec.num_controls, device=meta)).device == meta
     r, vd = normalised_vdot(V, spec, x, u)
     assert r.device == vd.device == meta

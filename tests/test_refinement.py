@@ -6,7 +6,8 @@ import torch
 
 from certification.monte_carlo import ClosedLoopSimulator
 from certification.nnlf_training import ConstrainedSettings, constrained_training, make_nnlf, NnlfSettings
-from controllers.refinement import RefinementSettings, ExpertStarts, RolloutObjective, refine_policy, rollout, state_scale
+from controllers.refinement import (RefinementSettings, ExpertStarts, RolloutObjective, refine_policy, rollout,
+                                    rollout_fixed_batch, state_scale)
 from controllers.expert import ExpertSettings, FuelOptimalExpert
 from controllers.cloning import ImitationSettings, train_policy
 from landers import get_spec
@@ -127,6 +128,49 @@ def test_repeated_policy_equals_forward_in_values_and_gradients(pin):
     ga = torch.autograd.grad(a.square().sum(), list(p.parameters()))
     gb = torch.autograd.grad(b.square().sum(), list(p.parameters()))
     assert all(torch.equal(u, v) for u, v in zip(ga, gb))
+
+
+@pytest.mark.parametrize("pin", [True, False])
+def test_folded_policy_equals_forward_in_values_and_gradients(pin):
+    """The refinement's pi (normalisation and pin folded into the layers) is forward up to
+    rounding, in values and in the weights' gradients, and keeps pi(0) = u_eq."""
+    from controllers.policy import PolicyNetwork
+
+    torch.manual_seed(3)
+    p = PolicyNetwork("rigid-body", (16, 16), x_mean=np.full(6, 0.3), x_std=np.full(6, 2.0),
+                      u_mean=[10.0, 0.0], u_std=[3.0, 1.0], pin_equilibrium=pin).double()
+    x = torch.randn(40, 6, dtype=torch.float64)
+    a, b = p(x), p.folded(x)(x)
+    torch.testing.assert_close(b, a, rtol=1e-12, atol=1e-12)
+    ga = torch.autograd.grad(a.square().sum(), list(p.parameters()))
+    gb = torch.autograd.grad(b.square().sum(), list(p.parameters()))
+    for u, v in zip(ga, gb):
+        torch.testing.assert_close(v, u, rtol=1e-10, atol=1e-10)
+    if pin:
+        z = torch.zeros(1, 6, dtype=torch.float64)
+        assert float((p.folded(z)(z) - p.hover_thrust_in(z)).abs().max().detach()) < 1e-12
+
+
+@pytest.mark.parametrize("name", ["point-mass", "rigid-body"])
+def test_shrinking_rollout_equals_the_fixed_batch_in_values_and_gradients(name):
+    """Rollouts that leave the batch at their own horizons give the states, the fuel and
+    the gradients of a batch stepped to the longest horizon (float64, rounding apart),
+    for horizons in shuffled order and with ties."""
+    from tests.test_learning import _policy
+
+    pol = _policy(name, seed=2).double()
+    spec = get_spec(name)
+    rng = np.random.default_rng(4)
+    x0 = torch.as_tensor(spec.sample_initial_states(rng, 9) * 0.3)
+    horizon = torch.as_tensor([0.3, 1.0, 0.05, 1.0, 0.6, 0.01, 0.45, 0.3, 0.8], dtype=torch.float64)
+    a = rollout(pol, spec, x0, horizon, 0.05)
+    b = rollout_fixed_batch(pol, spec, x0, horizon, 0.05)
+    for u, v in zip(a, b):
+        torch.testing.assert_close(u, v, rtol=1e-10, atol=1e-10)
+    ga = torch.autograd.grad(a[0].square().sum() + a[1].sum(), list(pol.parameters()))
+    gb = torch.autograd.grad(b[0].square().sum() + b[1].sum(), list(pol.parameters()))
+    for u, v in zip(ga, gb):
+        torch.testing.assert_close(u, v, rtol=1e-9, atol=1e-9)
 
 
 def test_torch_threads_is_restored():
