@@ -20,7 +20,8 @@ from pathlib import Path
 # there had no figure in the issue.
 ISSUE_14_BASELINE = {"data": 81, "train.imitation": 475, "train.refinement": 161, "train.constrained": 294,
                      "simulate": 44}
-ORDER = ("data", "data.terminal", "train.imitation", "train.refinement", "train.nnlf", "train.constrained",
+ORDER = ("data", "data.terminal", "train.imitation", "train.refinement", "train.nnlf_expert", "train.nnlf",
+         "train.constrained",
          "train.local_decay", "train.polish", "certify", "simulate", "sos", "verify")
 
 
@@ -33,8 +34,18 @@ def _run_json(path: Path) -> dict:
 
 
 def stage_seconds(run: Path, lander: str) -> dict:
+    """{stage: seconds on the run's critical path}: a stage that ran in a background
+    process beside others (its record says "background") counts the seconds the run
+    waited for it, not its own (background_seconds gives those)."""
     stages = _run_json(run / lander / "stages.json")
-    return {k: float(v["seconds"]) for k, v in stages.items() if isinstance(v, dict) and "seconds" in v}
+    return {k: float(v["waited"] if v.get("background") else v["seconds"]) for k, v in stages.items()
+            if isinstance(v, dict) and "seconds" in v}
+
+
+def background_seconds(run: Path, lander: str) -> dict:
+    """{stage: its own seconds} for the stages that ran in a background process."""
+    stages = _run_json(run / lander / "stages.json")
+    return {k: float(v["seconds"]) for k, v in stages.items() if isinstance(v, dict) and v.get("background")}
 
 
 def estimated_seconds(run: Path, lander: str, workers: int) -> dict:
@@ -82,6 +93,8 @@ def main():
     if base is not None:
         row += f" {sum(base.values()):>17.0f} {total / sum(base.values()):>7.2f}"
     print(row + f" {sum(est.values()):>13.0f} {'':>13}")
+    for s, own in background_seconds(args.run, args.lander).items():
+        print(f"{s}: {own:.0f} s of its own in a background process; the row counts the wait for it")
 
 
 if __name__ == "__main__":

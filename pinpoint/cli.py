@@ -253,10 +253,11 @@ def cmd_run(args) -> int:
             probe = DaskExecutor(args.scheduler)
             workers = probe.workers
             probe.close()
-        for lander in landers:
-            _log(f"[{lander}] {estimate_line(s, lander, workers)}")
+        side_by_side = len(landers) > 1 and not args.one_lander_at_a_time
+        for lander in landers:  # side by side, each lander's process has one torch thread
+            _log(f"[{lander}] {estimate_line(s, lander, workers, 1 if side_by_side else 2)}")
         start = time.perf_counter()
-        if len(landers) > 1 and not args.one_lander_at_a_time:
+        if side_by_side:
             # The landers run side by side, a process and a torch thread each: the rollouts
             # gain nothing from a second thread (the V_dot batches and the verifier do),
             # so two single-threaded landers keep both cores busier than one lander on two.
@@ -266,7 +267,7 @@ def cmd_run(args) -> int:
             # scheduler, every campaign uses the whole cluster before the landers start.
             share = max(1, args.workers // len(landers))
             first = landers if args.scheduler else [max(
-                landers, key=lambda ld: sum(estimate_seconds(s.for_lander(ld), ld, share).values()))]
+                landers, key=lambda ld: sum(estimate_seconds(s.for_lander(ld), ld, share, 1).values()))]
             for lander in first:
                 sl = s.for_lander(lander)
                 stages.stage_data(run, lander, sl, args.workers, _log, scheduler=args.scheduler)

@@ -16,15 +16,21 @@ SECONDS_PER_SOLVE = {"point-mass": 1.6, "rigid-body": 5.3}
 SECONDS_PER_CLONING_STEP = 1.4e-3  # cloning: per Adam step ...
 SECONDS_PER_CLONING_PAIR = 2.8e-6  # ... plus per pair in it
 SAMPLES_PER_SECOND = 90000.0  # V_dot with gradients (NNLF steps, local decay)
+ONE_THREAD_SLOWDOWN = 2.2  # the same on one torch thread: NNLF step 1 beside the refinement
 CO_TRAINING_SAMPLES_PER_SECOND = 66000.0  # V_dot, the imitation term and both networks' gradients
 EVALUATIONS_PER_SECOND = 270000.0  # V_dot without gradients (local decay's validation and mining)
-ROLLOUTS_PER_SECOND = 750.0  # with gradients at 0.04 s RK4 steps, one torch thread
+ROLLOUTS_PER_SECOND = 1190.0  # with gradients at 0.04 s RK4 steps, one torch thread (shrinking batches;
+# this and ONE_THREAD_SLOWDOWN from the fresh clone of command 1 after the rollouts' speed-up)
 SECONDS_PER_LANDING = 0.25  # a Drake closed-loop landing and its certificate, per worker
 FREE_ROLLOUT_STEPS_PER_SECOND = 55000.0  # rollout x RK4 steps, float64 without gradients (polish)
 
 
-def estimate_seconds(s: StudySettings, lander: str, workers: int) -> dict:
-    """{stage: seconds} for ``lander`` with ``workers`` processes for the campaigns."""
+def estimate_seconds(s: StudySettings, lander: str, workers: int, threads: int = 2) -> dict:
+    """{stage: seconds on the critical path} for ``lander`` with ``workers`` processes for
+    the campaigns and ``threads`` torch threads in the lander's process (1 for each
+    lander of `--lander both`). NNLF step 1 (``train.nnlf_expert``) counts only what it
+    adds beside the refinement when it runs there, on the core the refinement leaves idle
+    (pinpoint.stages.start_nnlf_expert)."""
     per_solve = SECONDS_PER_SOLVE[get_spec(lander).name]
     if s.data.expert.tolerance >= 1e-5:
         per_solve *= 0.5
@@ -33,10 +39,16 @@ def estimate_seconds(s: StudySettings, lander: str, workers: int) -> dict:
     aug = (1 + len(get_spec(lander).symmetries)) if s.imitation.symmetry_augmentation else 1
     steps_per_epoch = -(-pairs * aug // s.imitation.batch_size)
     bc = s.imitation.max_epochs * (steps_per_epoch * SECONDS_PER_CLONING_STEP + pairs * aug * SECONDS_PER_CLONING_PAIR)
-    nnlf = (s.nnlf.expert_steps + s.nnlf.policy_steps) * s.nnlf.batch_size / SAMPLES_PER_SECOND
+    step1 = s.nnlf.expert_steps * s.nnlf.batch_size / SAMPLES_PER_SECOND
+    nnlf = s.nnlf.policy_steps * s.nnlf.batch_size / SAMPLES_PER_SECOND
     con = s.constrained.max_episodes * s.constrained.samples_per_episode * 2 / CO_TRAINING_SAMPLES_PER_SECOND
     rollouts_per_second = ROLLOUTS_PER_SECOND * s.refinement.time_step / 0.04
-    refine = s.refinement.steps * s.refinement.batch_size / rollouts_per_second
+    refine = min(s.refinement.steps * s.refinement.batch_size / rollouts_per_second, 60 * s.refinement.max_minutes)
+    beside = s.device == "cpu" and s.refinement.steps > 0 and threads > s.refinement.rollout_threads
+    if beside or threads == 1:
+        step1 *= ONE_THREAD_SLOWDOWN
+    if beside:
+        step1 = max(0.0, step1 - refine)
     if s.constrained.rollout_weight > 0:
         steps = s.constrained.max_episodes * -(-s.constrained.samples_per_episode // s.constrained.batch_size)
         con += steps * s.constrained.rollout_batch_size / rollouts_per_second
@@ -71,16 +83,16 @@ def estimate_seconds(s: StudySettings, lander: str, workers: int) -> dict:
     solves = max(0, min(s.monte_carlo.expert_fuel_landings, s.monte_carlo.landings) - test)
     mc = s.monte_carlo.landings * SECONDS_PER_LANDING / max(workers, 1) + solves * per_solve / max(workers, 1)
     return {"data": data, "train.imitation": min(bc, 60 * s.imitation.max_minutes),
-            "train.refinement": min(refine, 60 * s.refinement.max_minutes), "train.nnlf": nnlf,
+            "train.refinement": refine, "train.nnlf_expert": step1, "train.nnlf": nnlf,
             "train.constrained": min(con, 60 * s.constrained.max_minutes), "train.local_decay": decay,
             "train.polish": polish,
             "certify": cert, "simulate": mc, "sos": 5, "verify": 60 * s.verification.budget_minutes}
 
 
-def estimate_line(s: StudySettings, lander: str, workers: int) -> str:
+def estimate_line(s: StudySettings, lander: str, workers: int, threads: int = 2) -> str:
     """The one-line estimate `pinpoint run` prints for ``lander`` (its by_lander overrides
     applied), in minutes, the total and each stage."""
-    est = estimate_seconds(s.for_lander(lander), lander, workers)
+    est = estimate_seconds(s.for_lander(lander), lander, workers, threads)
     return (f"estimated time from measured rates (2-core machine; campaigns and landings on {workers} "
             f"worker{'s' if workers > 1 else ''}): {sum(est.values()) / 60:.1f} min "
             + ", ".join(f"{k} {v / 60:.1f}" for k, v in est.items()))

@@ -130,7 +130,9 @@ def test_main_job_benchmark_prints_the_run_beside_its_estimate(tiny_run, root):
     est = estimate_seconds(s, "rigid-body", 2)
     stages = json.loads((tiny_run / "rigid-body" / "stages.json").read_text())
     for name, seconds in est.items():
-        assert float(rows[name][0]) == pytest.approx(stages[name]["seconds"], abs=0.5), name
+        rec = stages[name]
+        own = rec["waited"] if rec.get("background") else rec["seconds"]  # the critical path's share
+        assert float(rows[name][0]) == pytest.approx(own, abs=0.5), name
         assert float(rows[name][1]) == pytest.approx(seconds, abs=0.5), name
     assert rows["data.terminal"][1:3] == ["(in", "data)"]
     assert float(rows["total"][1]) == pytest.approx(sum(est.values()), abs=0.5)
