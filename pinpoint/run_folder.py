@@ -131,7 +131,12 @@ class Run:
         write_json_atomic(self.lander_dir(lander) / "stages.json", st)
         with self._report_lock():
             rep = self.report()
-            rep.setdefault(canonical_lander_name(lander), {}).setdefault("timings", {})[name] = record["seconds"]
+            timings = rep.setdefault(canonical_lander_name(lander), {}).setdefault("timings", {})
+            for stale in [k for k in timings if k == name or k.startswith(name + " (")]:
+                del timings[stale]
+            if info.get("background"):  # beside other stages: say how much of it the run waited for
+                name = f"{name} (in a background process; the run waited {info.get('waited', 0.0):.1f} s)"
+            timings[name] = record["seconds"]
             write_json_atomic(self.report_path, rep)
         return record
 

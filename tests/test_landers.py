@@ -61,6 +61,34 @@ def test_torch_twin_matches_drake(name):
     np.testing.assert_allclose(got, np.array(ref), atol=1e-10, rtol=0)
 
 
+def test_affine_twin_is_read_off_the_equations():
+    """The point mass's twin is f = M [x; u] + c, read off landers.dynamics symbolically:
+    equal to the column-wise equations bit for bit at the default 1 kg (every product is by
+    1 or 0), to rounding at another mass, with batch dimensions, and with gradients; the
+    rigid body's sin and cos keep it column-wise."""
+    from landers.parameters import PointMassParameters
+    from landers.torch_twin import affine_form, columnwise_dynamics
+
+    assert affine_form(get_spec("rigid-body")) is None
+    spec = get_spec("point-mass")
+    M, c = affine_form(spec)
+    np.testing.assert_array_equal(M[:3, 3:6], np.eye(3))
+    np.testing.assert_array_equal(c, [0, 0, 0, 0, 0, -spec.parameters.gravity])
+    rng = np.random.default_rng(3)
+    x = torch.tensor(spec.sample_xmc(rng, 200), requires_grad=True)
+    u = torch.tensor(rng.uniform(spec.control_lower, spec.control_upper, (200, 3)))
+    a, b = torch_dynamics(spec, x, u), columnwise_dynamics(spec, x, u)
+    assert torch.equal(a, b)
+    ga, gb = (torch.autograd.grad(f.square().sum(), x)[0] for f in (a, b))
+    assert torch.equal(ga, gb)
+    assert torch.equal(torch_dynamics(spec, x[:12].reshape(3, 4, 6), u[:12].reshape(3, 4, 3)),
+                       b[:12].reshape(3, 4, 6))
+    heavy = get_spec("point-mass", PointMassParameters(mass=3.0, gravity=1.62))
+    a, b = torch_dynamics(heavy, x, u), columnwise_dynamics(heavy, x, u)
+    torch.testing.assert_close(a, b, rtol=1e-15, atol=1e-15)
+    assert float(a[0, 5] - u[0, 2] / 3.0 + 1.62) == pytest.approx(0.0, abs=1e-14)
+
+
 @pytest.mark.parametrize("name", ["point-mass", "rigid-body"])
 def test_equilibrium_is_hover(name):
     spec = get_spec(name)
