@@ -239,6 +239,39 @@ def test_settings_rebuild_from_settings_json(root, tmp_path):
     assert back == s and back.for_lander("rigid-body") == s.for_lander("rigid-body")
 
 
+def test_nnlf_step1_beside_the_refinement_equals_it_in_line(tiny_run, root, tmp_path):
+    """With a core to spare (2 torch threads, the refinement on 1), NNLF step 1 runs in a
+    background process on one thread; it trains the network that the step gives in line on
+    one thread (the tiny run's, whose landers had one thread each), and a rerun is cached."""
+    import torch
+
+    from controllers.training_loop import torch_threads
+    from pinpoint.run_folder import Run
+    from pinpoint.settings import load_settings
+    from pinpoint.stages import load_training_pairs, start_nnlf_expert
+
+    s = load_settings("quick", str(root / "tests" / "tiny.yaml")).for_lander("point-mass")
+    d = tiny_run / "point-mass"
+    pairs = load_training_pairs(Run(tiny_run), "point-mass", s, d / "data", d / "data_terminal", log=lambda m: None)
+    logs = []
+    with torch_threads(2):
+        rec = start_nnlf_expert(Run(tmp_path / "beside"), "point-mass", s, pairs, logs.append).result()
+    assert rec["background"] and rec["threads"] == 1 and rec["seconds"] > 0, rec
+    assert "background process" in logs[0]
+    with torch_threads(1):
+        inline = start_nnlf_expert(Run(tmp_path / "inline"), "point-mass", s, pairs, logs.append).result()
+    assert not inline["background"] and inline["key"] == rec["key"]
+    files = [tmp_path / "beside" / "point-mass" / "nnlf_step1.pt", tmp_path / "inline" / "point-mass" / "nnlf_step1.pt",
+             d / "nnlf_step1.pt"]
+    nets = [torch.load(f, weights_only=True)["state_dict"] for f in files]
+    assert all(torch.equal(nets[0][k], other[k]) for other in nets[1:] for k in nets[0])
+    with torch_threads(2):
+        start_nnlf_expert(Run(tmp_path / "beside"), "point-mass", s, pairs, logs.append).result()
+    assert "train.nnlf_expert: cached" in logs[-1]
+    timings = json.loads((tmp_path / "beside" / "report.json").read_text())["point-mass"]["timings"]
+    assert [k for k in timings if k.startswith("train.nnlf_expert (in a background process")], timings
+
+
 def test_train_certify_simulate_sos_verify_from_the_cli(tiny_run, root, tmp_path):
     """Each stage command on its own, on the tiny run's point-mass dataset."""
     run = tmp_path / "RUN2"
