@@ -154,8 +154,10 @@ def rollout(policy: PolicyNetwork, spec: LanderSpec, x0: torch.Tensor, horizon: 
 
     The rollouts run longest first, and each leaves the batch at its own horizon, so a
     step costs what the rollouts still running need: horizons drawn along the expert's
-    trajectories (the refinement's) average half the longest, and a batch stepped to the
-    longest throughout did about twice the work."""
+    trajectories (the refinement's) average well under the longest, and a batch stepped
+    to the longest throughout spent most of its steps on finished rollouts. pi is the
+    policy folded into plain layers (PolicyNetwork.folded). The states, the fuel and the
+    gradients equal :func:`rollout_fixed_batch`'s up to rounding (tested)."""
     lo = torch.as_tensor(spec.control_lower, dtype=x0.dtype, device=x0.device)
     hi = torch.as_tensor(spec.control_upper, dtype=x0.dtype, device=x0.device)
     n = torch.round(horizon / dt).long().clamp_min(1)
@@ -194,9 +196,9 @@ def rollout(policy: PolicyNetwork, spec: LanderSpec, x0: torch.Tensor, horizon: 
 
 
 def rollout_fixed_batch(policy: PolicyNetwork, spec: LanderSpec, x0: torch.Tensor, horizon: torch.Tensor, dt: float):
-    """The same rollouts with every one stepped to the longest horizon (the earlier
-    implementation), kept as the reference that tests and benchmarks/rollouts.py compare
-    :func:`rollout` with."""
+    """The same rollouts with every one stepped to the longest horizon and pi evaluated as
+    ``forward`` does (PolicyNetwork.repeated): the earlier implementation, kept as the
+    reference that the tests and benchmarks/training_steps.py compare :func:`rollout` with."""
     lo = torch.as_tensor(spec.control_lower, dtype=x0.dtype, device=x0.device)
     hi = torch.as_tensor(spec.control_upper, dtype=x0.dtype, device=x0.device)
     n = torch.round(horizon / dt).long().clamp_min(1)

@@ -177,7 +177,8 @@ def preset(name: str) -> StudySettings:
         # quarter and left its figures within their spread over variants.
         # Its policy then gets a polish with that NNLF frozen: 400 steps on the V_dot
         # penalty at its own closed-loop states (a state every 0.02 s), anchored to the
-        # co-trained outputs (README, "The policy polish").
+        # co-trained outputs (README, "The policy polish"). Its seed draws the pools;
+        # the closed-loop count it reaches varies with it (README gives each seed's).
         # Its NNLF decays slowly near the target, and at 1/16 of the tolerance bound the
         # verifier did not close the first shell in its minute; at 1/256 it closes it in
         # about 40 s (README, "What the verifier proved").
@@ -186,7 +187,7 @@ def preset(name: str) -> StudySettings:
                                                       "near_target_share": 0.15, "steps": 2000,
                                                       "hard_share": 0.5, "hard_xmc_states": 100000,
                                                       "validation_every": 100},
-                                      "polish": {"steps": 400},
+                                      "polish": {"steps": 400, "seed": 3},
                                       "refinement": {"time_step": 0.04},
                                       "constrained": {"max_episodes": 200},
                                       "verification": {"inner_level_fraction": 1.0 / 256.0}}}
