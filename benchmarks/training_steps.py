@@ -20,7 +20,6 @@ import os
 import platform
 import statistics
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -33,16 +32,11 @@ from controllers.policy import PolicyNetwork
 from controllers.training_loop import torch_threads
 from landers.torch_twin import affine_form, columnwise_dynamics, torch_dynamics
 from pinpoint.settings import preset
+from throughput import timeit as median_time  # benchmarks/throughput.py: median of reps after a warm-up
 
 
 def _median_ms(fn, reps: int) -> float:
-    fn()
-    times = []
-    for _ in range(reps):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return 1000 * statistics.median(times)
+    return 1000 * median_time(fn, reps)
 
 
 def _alternate(before, after, reps: int, rounds: int = 3) -> tuple:
