@@ -33,19 +33,21 @@ def _run_json(path: Path) -> dict:
     return json.loads(path.read_text())
 
 
-def stage_seconds(run: Path, lander: str) -> dict:
-    """{stage: seconds on the run's critical path}: a stage that ran in a background
-    process beside others (its record says "background") counts the seconds the run
-    waited for it, not its own (background_seconds gives those)."""
+def _records(run: Path, lander: str) -> dict:
     stages = _run_json(run / lander / "stages.json")
-    return {k: float(v["waited"] if v.get("background") else v["seconds"]) for k, v in stages.items()
-            if isinstance(v, dict) and "seconds" in v}
+    return {k: v for k, v in stages.items() if isinstance(v, dict) and "seconds" in v}
 
 
-def background_seconds(run: Path, lander: str) -> dict:
+def stage_seconds(records: dict) -> dict:
+    """{stage: seconds on the run's critical path} of a run's stage records: a stage that
+    ran in a background process beside others (its record says "background") counts the
+    seconds the run waited for it, not its own (background_seconds gives those)."""
+    return {k: float(v["waited"] if v.get("background") else v["seconds"]) for k, v in records.items()}
+
+
+def background_seconds(records: dict) -> dict:
     """{stage: its own seconds} for the stages that ran in a background process."""
-    stages = _run_json(run / lander / "stages.json")
-    return {k: float(v["seconds"]) for k, v in stages.items() if isinstance(v, dict) and v.get("background")}
+    return {k: float(v["seconds"]) for k, v in records.items() if v.get("background")}
 
 
 def estimated_seconds(run: Path, lander: str, workers: int) -> dict:
@@ -67,9 +69,10 @@ def main():
     if args.workers < 1:
         print("error: --workers must be >= 1", file=sys.stderr)
         raise SystemExit(2)
-    now = stage_seconds(args.run, args.lander)
+    records = _records(args.run, args.lander)
+    now = stage_seconds(records)
     est = estimated_seconds(args.run, args.lander, args.workers)
-    base = stage_seconds(args.baseline, args.lander) if args.baseline else None
+    base = stage_seconds(_records(args.baseline, args.lander)) if args.baseline else None
     names = [s for s in ORDER if s in now or (base and s in base)]
     names += sorted(set(now) - set(names))
     head = f"{'stage':<20} {'this run [s]':>13}"
@@ -93,7 +96,7 @@ def main():
     if base is not None:
         row += f" {sum(base.values()):>17.0f} {total / sum(base.values()):>7.2f}"
     print(row + f" {sum(est.values()):>13.0f} {'':>13}")
-    for s, own in background_seconds(args.run, args.lander).items():
+    for s, own in background_seconds(records).items():
         print(f"{s}: {own:.0f} s of its own in a background process; the row counts the wait for it")
 
 

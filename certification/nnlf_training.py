@@ -264,6 +264,11 @@ POOL_TIME_STEP = 0.02
 """RK4 step of the torch rollouts behind the closed-loop pools [s]."""
 
 
+POLISH_VALIDATION_PERIOD = 0.1
+"""Time between two states of the polish's validation rollouts [s] (its pool's period is
+a setting, polish.pool_period)."""
+
+
 def _steps_per_period(period: float) -> int:
     """RK4 steps between two recorded pool states (0 when ``period`` is not a positive
     multiple of POOL_TIME_STEP)."""
@@ -712,7 +717,8 @@ def _polish_policy(policy, V, spec, s: PolishSettings, progress: bool, dev: torc
     def evaluate(step):
         # the same starts at every validation (a fresh generator of the same seed)
         roll = torch.as_tensor(closed_loop_pool(policy, spec, max(1, s.rollouts // 2), s.rollout_horizon,
-                                                np.random.default_rng([s.seed, 43]), s.rollout_floor, 0.1),
+                                                np.random.default_rng([s.seed, 43]), s.rollout_floor,
+                                                POLISH_VALIDATION_PERIOD),
                                dtype=torch.float32, device=dev)
         bad = {k: float((evaluated_vdot(V, spec, policy, x)[1] > 0).double().mean())
                for k, x in (("xmc", val_xmc), ("closed_loop", roll))}

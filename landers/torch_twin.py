@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Optional
 
 import numpy as np
@@ -46,7 +45,7 @@ def affine_form(spec: LanderSpec) -> Optional[tuple[np.ndarray, np.ndarray]]:
     equations are not affine (the rigid body's sin and cos). Decided by evaluating
     ``spec.derivatives`` on Drake symbolic variables: every derivative must be a
     polynomial of total degree <= 1."""
-    key = (spec.derivatives, _parameter_key(spec.parameters))
+    key = _lander_key(spec)
     if key not in _FORMS:
         _FORMS[key] = _symbolic_affine_form(spec)
     return _FORMS[key]
@@ -55,8 +54,11 @@ def affine_form(spec: LanderSpec) -> Optional[tuple[np.ndarray, np.ndarray]]:
 _FORMS: dict = {}
 
 
-def _parameter_key(params) -> tuple:
-    return (type(params).__qualname__, tuple(sorted(dataclasses.asdict(params).items())))
+def _lander_key(spec: LanderSpec) -> tuple:
+    """The equations and their parameters' values, hashable (the specs and the parameter
+    dataclasses are not). Taken on every torch_dynamics call, so a flat read of the
+    fields, not dataclasses.asdict's deep copy."""
+    return (spec.derivatives, type(spec.parameters), tuple(vars(spec.parameters).items()))
 
 
 def _symbolic_affine_form(spec: LanderSpec):
@@ -80,7 +82,7 @@ _TENSORS: dict = {}
 
 def _affine_tensors(spec: LanderSpec, dtype: torch.dtype, device: torch.device):
     """(M^T, c) as tensors of ``dtype`` on ``device`` (cached), or None (not affine)."""
-    key = (spec.derivatives, _parameter_key(spec.parameters), dtype, str(device))
+    key = (_lander_key(spec), dtype, device)
     if key not in _TENSORS:
         form = affine_form(spec)
         _TENSORS[key] = None if form is None else (

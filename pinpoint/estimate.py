@@ -3,6 +3,7 @@ the settings' sizes (printed before `pinpoint run` starts)."""
 
 from __future__ import annotations
 
+from certification.nnlf_training import POLISH_VALIDATION_PERIOD, POOL_TIME_STEP
 from landers.spec import get_spec
 from pinpoint.settings import StudySettings
 
@@ -44,7 +45,7 @@ def estimate_seconds(s: StudySettings, lander: str, workers: int, threads: int =
     con = s.constrained.max_episodes * s.constrained.samples_per_episode * 2 / CO_TRAINING_SAMPLES_PER_SECOND
     rollouts_per_second = ROLLOUTS_PER_SECOND * s.refinement.time_step / 0.04
     refine = min(s.refinement.steps * s.refinement.batch_size / rollouts_per_second, 60 * s.refinement.max_minutes)
-    beside = s.device == "cpu" and s.refinement.steps > 0 and threads > s.refinement.rollout_threads
+    beside = s.nnlf_step1_beside_refinement(threads)
     if beside or threads == 1:
         step1 *= ONE_THREAD_SLOWDOWN
     if beside:
@@ -68,10 +69,10 @@ def estimate_seconds(s: StudySettings, lander: str, workers: int, threads: int =
         # Pools of `rollouts` at each draw, validations of half as many at each draw and
         # at the end, all at 0.02 s steps.
         draws = -(-po.steps // po.redraw_every)
-        rollout_steps = (draws * po.rollouts + (draws + 1) * (po.rollouts // 2)) * po.rollout_horizon / 0.02
+        rollout_steps = (draws * po.rollouts + (draws + 1) * (po.rollouts // 2)) * po.rollout_horizon / POOL_TIME_STEP
         # Mining scores every pool state, a validation its rollouts' states and 20k X_MC.
         scored = (-(-po.steps // po.mining_every) * po.rollouts * po.rollout_horizon / po.pool_period
-                  + (draws + 1) * ((po.rollouts // 2) * po.rollout_horizon / 0.1 + 20000))
+                  + (draws + 1) * ((po.rollouts // 2) * po.rollout_horizon / POLISH_VALIDATION_PERIOD + 20000))
         polish = (po.steps * (po.hard_batch + po.xmc_batch + po.rollout_batch) / CO_TRAINING_SAMPLES_PER_SECOND
                   + rollout_steps / FREE_ROLLOUT_STEPS_PER_SECOND + scored / EVALUATIONS_PER_SECOND)
     cert = s.certificates.xmc_test_samples / 25000.0 + 5

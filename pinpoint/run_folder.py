@@ -93,12 +93,15 @@ class Run:
         return self._record(lander, name, key, time.perf_counter() - start, info)
 
     def stage_started(self, lander: str, name: str, key_material, outputs: list[str], start: Callable,
-                      log: Callable[[str], None] = print, where: str = "in the background") -> "StartedStage":
+                      log: Callable[[str], None] = print, where: str = "in the background",
+                      info: Optional[dict] = None) -> "StartedStage":
         """A stage in two halves, for work that runs beside others: ``start()`` begins it
         and returns a task with ``wait()``, which returns the record's fields ({"seconds":
-        the task's own seconds, ...}), and ``cancel()``. Returns a StartedStage, whose
-        ``result()`` waits, records the stage as :meth:`stage` does and returns the
-        record (at once when the stage was cached)."""
+        the task's own seconds, ...}), and ``cancel()`` (a BackgroundTask, or a
+        FinishedTask for work done in line). Returns a StartedStage, whose ``result()``
+        waits, records the stage as :meth:`stage` does, with ``info`` too (a "background"
+        field makes the report's timing say so), and returns the record (at once when
+        the stage was cached)."""
         done, key = self._cached(lander, name, key_material, outputs, log)
         if done is not None:
             return StartedStage(lambda: done, lambda: None)
@@ -107,9 +110,9 @@ class Run:
 
         def result() -> dict:
             waited = time.perf_counter()
-            info = dict(task.wait() or {})
-            seconds = float(info.pop("seconds"))
-            return self._record(lander, name, key, seconds, {**info, "waited": time.perf_counter() - waited})
+            fields = {**(task.wait() or {}), **(info or {})}
+            seconds = float(fields.pop("seconds"))
+            return self._record(lander, name, key, seconds, {**fields, "waited": time.perf_counter() - waited})
 
         return StartedStage(result, task.cancel)
 
@@ -156,3 +159,16 @@ class StartedStage:
     def cancel(self) -> None:
         if self._record is None:
             self._cancel()
+
+
+class FinishedTask:
+    """A task that already ran in line: its result, as BackgroundTask.wait gives one."""
+
+    def __init__(self, value: dict):
+        self.value = value
+
+    def wait(self) -> dict:
+        return self.value
+
+    def cancel(self) -> None:
+        pass

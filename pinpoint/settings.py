@@ -107,6 +107,12 @@ class StudySettings:
         out.validate()
         return out
 
+    def nnlf_step1_beside_refinement(self, threads: int) -> bool:
+        """Whether NNLF step 1 runs in a background process beside the refinement, for a
+        lander's process with ``threads`` torch threads: on the CPU, when the refinement
+        runs and leaves one of them idle (its rollouts use refinement.rollout_threads)."""
+        return self.device == "cpu" and self.refinement.steps > 0 and threads > self.refinement.rollout_threads
+
     def validate(self) -> None:
         """Raises InputError naming the first bad setting (section.field)."""
         if self.preset not in PRESETS:

@@ -30,7 +30,7 @@ from controllers.refinement import ExpertStarts, RolloutObjective, refine_policy
 from landers.errors import InputError
 from landers.spec import canonical_lander_name
 from pinpoint import figures
-from pinpoint.run_folder import Run, settings_hash
+from pinpoint.run_folder import FinishedTask, Run, settings_hash
 from pinpoint.settings import StudySettings, to_dict
 
 Log = Callable[[str], None]
@@ -254,48 +254,20 @@ def start_nnlf_expert(run: Run, lander: str, s: StudySettings, pairs: TrainingPa
     import torch
 
     d = str(run.lander_dir(lander))
-    spare = (s.device == "cpu" and s.refinement.steps > 0
-             and torch.get_num_threads() > s.refinement.rollout_threads)
+    spare = s.nnlf_step1_beside_refinement(torch.get_num_threads())
 
     def start():
         if spare:  # no progress bar: it would draw over the refinement's
             from controllers.parallel import BackgroundTask
 
-            return _Flagged(BackgroundTask(nnlf_expert_task, pairs.spec, pairs.X, pairs.U, s.nnlf, d, s.device,
-                                           False, niceness=0), background=True)
-        return _Flagged(_Finished(nnlf_expert_task(pairs.spec, pairs.X, pairs.U, s.nnlf, d, s.device)),
-                        background=False)
+            return BackgroundTask(nnlf_expert_task, pairs.spec, pairs.X, pairs.U, s.nnlf, d, s.device, False,
+                                  niceness=0)
+        return FinishedTask(nnlf_expert_task(pairs.spec, pairs.X, pairs.U, s.nnlf, d, s.device))
 
     where = ("in a background process (one torch thread) beside the refinement" if spare
              else "(the expert pairs)")
     return run.stage_started(lander, "train.nnlf_expert", _nnlf_expert_key(s, pairs),
-                             ["nnlf_step1.pt", "nnlf_step1_log.json"], start, log, where)
-
-
-class _Finished:
-    """A task that already ran here: its result, as BackgroundTask.wait gives one."""
-
-    def __init__(self, value: dict):
-        self.value = value
-
-    def wait(self) -> dict:
-        return self.value
-
-    def cancel(self) -> None:
-        pass
-
-
-class _Flagged:
-    """``task`` whose result also says where it ran (the stage record's "background")."""
-
-    def __init__(self, task, background: bool):
-        self.task, self.background = task, background
-
-    def wait(self) -> dict:
-        return {**self.task.wait(), "background": self.background}
-
-    def cancel(self) -> None:
-        self.task.cancel()
+                             ["nnlf_step1.pt", "nnlf_step1_log.json"], start, log, where, {"background": spare})
 
 
 def stage_nnlf(run: Run, lander: str, s: StudySettings, pairs: TrainingPairs, policy_file: str, upstream: dict,
