@@ -161,7 +161,10 @@ def preset(name: str) -> StudySettings:
         # co-training); the Monte Carlo in Drake's Simulator judges the result.
         s.refinement.time_step = 0.08
         s.constrained.rollout_weight = 0.5
-        s.local_decay.steps = 1200
+        # The point mass's local decay keeps its best weights from step 100 in every run of
+        # this code (README, "Where the quick preset's minutes go"): 600 steps choose among
+        # the same weights as 1,200 did (no schedule: the first 600 steps are the same).
+        s.local_decay.steps = 600
         s.local_decay.rollouts = 1024
         s.local_decay.rollout_share = 0.45
         s.local_decay.near_target_share = 0.25
