@@ -1184,9 +1184,12 @@ def _sdp_candidate(P, spec) -> Optional[QuadraticLyapunov]:
     return QuadraticLyapunov(P, spec.num_states)
 
 
-CHECK_SHARE = 0.25
+CHECK_SHARE = 0.1
 """The most of a candidate's share that is kept for the cross-check of its proved set
-[-]; a check expected to take longer is not kept for and runs past the budget."""
+[-]; a check expected to take longer is not kept for and runs past the budget. Small,
+because the time kept is the search's: at one torch thread (each lander of
+``--lander both``) both landers' NNLFs closed their first shell 10-12 s before their
+search's end, and a 250,000-state check (the quick preset's) takes about 9 s there."""
 CHECK_PER_RAY = 20
 """States drawn along each direction by sampled_check."""
 CHECK_SCAN_POINTS = 16

@@ -205,10 +205,10 @@ def preset(name: str) -> StudySettings:
         # Two minutes of branch and bound per lander, shared by the candidates (the
         # verifier uses both cores; the issue allows at most three).
         s.verification.budget_minutes = 2.0
-        # The cross-check of each proved set on 250,000 states (the default: 10^6), so that
-        # it fits the quarter of the NNLF's share kept for it: at 10^6 it took 16-27 s, more
-        # than that quarter, and ran past the budget (README, "Where the quick preset's
-        # minutes go"). It is a sampled check of a proof, not part of it.
+        # The cross-check of each proved set on 250,000 states (the default: 10^6): at 10^6
+        # the NNLF's took 16-27 s at 2 threads and 31-34 s at one, and ran past the budget
+        # (README, "Where the quick preset's minutes go"). A sampled check of a proof, not
+        # part of it.
         s.verification.check_samples = 250_000
         s.monte_carlo.expert_fuel_landings = 60
         return s
