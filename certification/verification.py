@@ -1187,9 +1187,9 @@ def _sdp_candidate(P, spec) -> Optional[QuadraticLyapunov]:
 CHECK_SHARE = 0.1
 """The most of a candidate's share that is kept for the cross-check of its proved set
 [-]; a check expected to take longer is not kept for and runs past the budget. Small,
-because the time kept is the search's: at one torch thread (each lander of
-``--lander both``) both landers' NNLFs closed their first shell 10-12 s before their
-search's end, and a 250,000-state check (the quick preset's) takes about 9 s there."""
+because the time kept is taken from the search: at one torch thread (each lander of
+``--lander both``) the quick preset's NNLFs close their first shell only a few seconds
+before their search's end (README, "Where the quick preset's minutes go")."""
 CHECK_PER_RAY = 20
 """States drawn along each direction by sampled_check."""
 CHECK_SCAN_POINTS = 16

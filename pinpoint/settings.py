@@ -161,9 +161,10 @@ def preset(name: str) -> StudySettings:
         # co-training); the Monte Carlo in Drake's Simulator judges the result.
         s.refinement.time_step = 0.08
         s.constrained.rollout_weight = 0.5
-        # The point mass's local decay keeps its best weights from step 100 in every run of
-        # this code (README, "Where the quick preset's minutes go"): 600 steps choose among
-        # the same weights as 1,200 did (no schedule: the first 600 steps are the same).
+        # The point mass's local decay runs 600 steps: the weights it keeps (the best
+        # validated) came well before step 600 in the runs of this code (README, "Where the
+        # quick preset's minutes go"), and nothing in the stage depends on the step count,
+        # so the first 600 steps are those of a longer run.
         s.local_decay.steps = 600
         s.local_decay.rollouts = 1024
         s.local_decay.rollout_share = 0.45
@@ -206,9 +207,9 @@ def preset(name: str) -> StudySettings:
         # verifier uses both cores; the issue allows at most three).
         s.verification.budget_minutes = 2.0
         # The cross-check of each proved set on 250,000 states (the default: 10^6): at 10^6
-        # the NNLF's took 16-27 s at 2 threads and 31-34 s at one, and ran past the budget
-        # (README, "Where the quick preset's minutes go"). A sampled check of a proof, not
-        # part of it.
+        # the NNLF's check took longer than the share the budget keeps for it and ran past
+        # the budget (README, "Where the quick preset's minutes go"). A sampled check of a
+        # proof, not part of it.
         s.verification.check_samples = 250_000
         s.monte_carlo.expert_fuel_landings = 60
         return s
