@@ -150,8 +150,11 @@ def preset(name: str) -> StudySettings:
         s.nnlf.expert_steps = 800
         s.nnlf.policy_steps = 300
         s.nnlf.batch_size = 4000
-        # The validation share with V_dot <= 0 is flat after about 100 episodes (README).
-        s.constrained.max_episodes = 150
+        # The point mass: 100 episodes. Its validation share with V_dot <= 0 is flat after
+        # about 100, and at 100 every target still holds (at 75 its closed-loop states fell
+        # under 99.99 %: README, "Where the quick preset's minutes go"). The rigid body
+        # keeps 200 (below).
+        s.constrained.max_episodes = 100
         s.constrained.samples_per_episode = 20000
         s.constrained.batch_size = 4000
         s.constrained.validation_samples = 20000
@@ -161,10 +164,11 @@ def preset(name: str) -> StudySettings:
         # co-training); the Monte Carlo in Drake's Simulator judges the result.
         s.refinement.time_step = 0.08
         s.constrained.rollout_weight = 0.5
-        # The point mass's local decay runs 600 steps: the weights it keeps (the best
-        # validated) came well before step 600 in the runs of this code (README, "Where the
-        # quick preset's minutes go"), and nothing in the stage depends on the step count,
-        # so the first 600 steps are those of a longer run.
+        # The point mass's local decay runs 600 steps (README, "Where the quick preset's
+        # minutes go"). Nothing in the stage depends on the step count, so these are the
+        # first 600 steps of a longer run. After 150 co-training episodes its best validated
+        # weights came at step 100; after 100 episodes they come at its last validation,
+        # and every target still holds there.
         s.local_decay.steps = 600
         s.local_decay.rollouts = 1024
         s.local_decay.rollout_share = 0.45
@@ -200,12 +204,17 @@ def preset(name: str) -> StudySettings:
                                       "polish": {"steps": 400, "seed": 3},
                                       "refinement": {"time_step": 0.04},
                                       "constrained": {"max_episodes": 200},
-                                      "verification": {"inner_level_fraction": 1.0 / 256.0}}}
+                                      "verification": {"inner_level_fraction": 1.0 / 256.0,
+                                                       "budget_minutes": 2.0}}}
         s.certificates.xmc_test_samples = 100000
         s.monte_carlo.landings = 200
-        # Two minutes of branch and bound per lander, shared by the candidates (the
-        # verifier uses both cores; the issue allows at most three).
-        s.verification.budget_minutes = 2.0
+        # A minute and a half of branch and bound for the point mass, shared equally by
+        # the candidates (the verifier uses both cores; the verification issue allows at
+        # most three). A round the budget cuts short still proves the least level left in
+        # its queue, so a shorter budget gives a smaller proved level, not an unsound one
+        # (README, "Where the quick preset's minutes go"). The rigid body keeps two
+        # minutes (below): its NNLF needs them to close its first shell at one thread.
+        s.verification.budget_minutes = 1.5
         # The cross-check of each proved set on 250,000 states (the default: 10^6): at 10^6
         # the NNLF's check took longer than the share the budget keeps for it and ran past
         # the budget (README, "Where the quick preset's minutes go"). A sampled check of a
