@@ -227,8 +227,18 @@ def closed_loop_field(policy, x: torch.Tensor) -> torch.Tensor:
     return out
 
 
+EVALUATION_CHUNK = 4096
+"""States per batch when V_dot is only evaluated, on the CPU (validation, mining, the
+sampled certificates): [chunk, 300] layers stay in cache, where one batch of 20,000 states
+or more streams hundreds of MB through memory on every operation; the values are the
+same, row by row (tested)."""
+
+GPU_EVALUATION_BATCH = 65536
+"""States per batch for batched_vdot on a GPU, where large batches fill the device."""
+
+
 def batched_vdot(candidate, spec, X: np.ndarray, U: Optional[np.ndarray] = None, policy=None,
-                 batch: int = 65536, dtype=torch.float64, device=None) -> np.ndarray:
+                 batch: Optional[int] = None, dtype=torch.float64, device=None) -> np.ndarray:
     """V_dot over a large array in batches, float64 by default, no gradients; the
     candidate and the policy are evaluated on copies in ``dtype`` (the modules keep theirs),
     and the closed loop's field by closed_loop_field, accurate near the target.
@@ -238,10 +248,14 @@ def batched_vdot(candidate, spec, X: np.ndarray, U: Optional[np.ndarray] = None,
         spec: the lander.
         X: states [P, n_x]; U: their controls [P, n_u] (N), or None with ``policy``.
         policy: u = clip(pi(x)) when given.
+        batch: states per batch (default: EVALUATION_CHUNK on the CPU,
+            GPU_EVALUATION_BATCH on a GPU); the values do not depend on it.
         device: where the batches run ("cpu", the default, or "cuda"); the copies are
             made there, the modules given stay where they are.
     """
     dev = compute_device(device)
+    if batch is None:
+        batch = EVALUATION_CHUNK if dev.type == "cpu" else GPU_EVALUATION_BATCH
     cand = in_dtype(candidate, dtype).to(dev)
     pol = in_dtype(policy, dtype).to(dev) if policy is not None else None
     out = []

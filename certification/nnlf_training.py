@@ -26,7 +26,8 @@ from typing import Optional
 import numpy as np
 import torch
 
-from certification.lyapunov import NeuralLyapunov, closed_loop_jacobian, default_input_scale, local_growth_rate
+from certification.lyapunov import (EVALUATION_CHUNK, NeuralLyapunov, closed_loop_jacobian, default_input_scale,
+                                    local_growth_rate)
 from controllers.files import atomic_torch_save, safe_torch_load
 from controllers.policy import PolicyNetwork
 from controllers.training_loop import (BestWeights, Deadline, compute_device, on_device, progress_bar,
@@ -147,10 +148,6 @@ def normalised_vdot(V, spec, x, u):
     return vd / scale, vd
 
 
-EVALUATION_CHUNK = 4096
-"""States per batch when V_dot is only evaluated (validation, mining): [chunk, 300]
-float32 layers stay in cache, where one batch of 20,000 states or more streams hundreds
-of MB through memory on every operation; the values are the same, row by row."""
 
 
 def evaluated_vdot(V, spec, policy, x: torch.Tensor, chunk: int = EVALUATION_CHUNK):

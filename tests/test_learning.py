@@ -307,6 +307,31 @@ def test_local_decay_batch_shares_and_the_domain_states_scale():
         LocalDecaySettings(near_target_share=0.5, rollout_share=0.3, domain_share=0.3).validate()
 
 
+def test_batched_vdot_in_chunks_equals_one_batch():
+    """batched_vdot evaluates on the CPU in chunks of EVALUATION_CHUNK. Away from the
+    target every row's value is that of one batch over all the states, bit for bit, on
+    the closed loop and on given controls. Near it, where closed_loop_field integrates the
+    field's Jacobian by batched forward-mode products, the rounding depends on how many
+    such states share a batch (as it did across the batches before): equal to 1e-12."""
+    from certification.lyapunov import EVALUATION_CHUNK, batched_vdot
+
+    spec = get_spec("point-mass")
+    policy = _policy()
+    V = NeuralLyapunov(6, (16, 24), input_scale=default_input_scale(spec), seed=2)
+    rng = np.random.default_rng(8)
+    X = spec.sample_xmc(rng, 3 * EVALUATION_CHUNK + 123)
+    X[::3] *= 10.0 ** rng.uniform(-7, -2, (len(X[::3]), 1))  # a third of them near the target
+    U = rng.uniform(spec.control_lower, spec.control_upper, (len(X), spec.num_controls))
+    near = np.zeros(len(X), bool)
+    near[::3] = True
+    chunked = batched_vdot(V, spec, X, policy=policy)
+    whole = batched_vdot(V, spec, X, policy=policy, batch=len(X))
+    assert chunked.shape == (len(X),) and np.array_equal(chunked[~near], whole[~near])
+    np.testing.assert_allclose(chunked[near], whole[near], rtol=1e-12, atol=0)
+    assert np.array_equal(np.sign(chunked), np.sign(whole))
+    assert np.array_equal(batched_vdot(V, spec, X, U), batched_vdot(V, spec, X, U, batch=len(X)))
+
+
 def test_local_decay_hard_states_are_the_pools_active_ones_and_fill_their_share():
     """hard_share: the pool's states with an active penalty (r > -margin, found on the whole
     pool) fill that share of the batch; with none active the pool stands in."""

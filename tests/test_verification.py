@@ -217,6 +217,37 @@ def _planted_violation_levels(policy, delta):
     return np.einsum("ij,jk,ik->i", X, P, X)[vd > -delta]
 
 
+def test_a_weak_planted_violation_is_never_verified():
+    """A push of 1.78 N on the slab makes V_dot barely positive there: at most about +0.03,
+    near z = 2.1 m, vz = 0.9 m/s, against +8 for the 6 N push of ``planted``. A verifier
+    that accepted a box on an upper bound of V_dot a little above -delta (a missing margin,
+    a sign slip, a rounding slack) proves a level past it, where the strong push's
+    violation, far above any such slack, would still be caught."""
+    policy = _pd_policy(bump=1.78)
+    rec = verify_candidate(_problem(policy), VerificationSettings(check_samples=0), 25.0, progress=False)
+    levels, vdots = _violations_in_the_vertical_plane(policy, rec["delta"])
+    assert len(levels) > 100 and 0 < vdots.max() < 0.05, "the planted violation must be weak and present"
+    assert rec["sound"], rec.get("reason")
+    assert rec["level"] < levels.min(), "a proved set contains a weak planted violation"
+
+
+def _violations_in_the_vertical_plane(policy, delta):
+    """(V, V_dot) of the Lyapunov-equation quadratic at the states of a grid over the plane
+    x = y = vx = vy = 0 (z 2-2.5 m, vz 0-2 m/s, inside D) where V_dot > -delta on the true
+    loop. The weak push's violation is centred on that plane (the law is symmetric in the
+    lateral axes), so its least levels lie there."""
+    spec = policy.spec
+    P = lyapunov_equation_P(policy)
+    z, vz = np.meshgrid(np.linspace(2.0, 2.5, 501), np.linspace(0.0, 2.0, 801))
+    X = np.zeros((z.size, 6))
+    X[:, 2], X[:, 5] = z.ravel(), vz.ravel()
+    with torch.no_grad():
+        f = torch_dynamics(spec, torch.as_tensor(X), policy.clipped(torch.as_tensor(X))).numpy()
+    vd = 2 * np.einsum("ij,jk,ik->i", X, P, f)
+    bad = vd > -delta
+    return np.einsum("ij,jk,ik->i", X, P, X)[bad], vd[bad]
+
+
 def test_a_search_resumed_from_its_checkpoint_stays_sound(planted, tmp_path):
     """A search cut short and resumed from its checkpoint (the queue, the boxes set aside
     for later rounds, the earlier rounds' proof) proves no level beyond the planted
