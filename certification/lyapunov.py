@@ -230,8 +230,10 @@ def closed_loop_field(policy, x: torch.Tensor) -> torch.Tensor:
 EVALUATION_CHUNK = 4096
 """States per batch when V_dot is only evaluated, on the CPU (validation, mining, the
 sampled certificates): [chunk, 300] layers stay in cache, where one batch of 20,000 states
-or more streams hundreds of MB through memory on every operation; the values are the
-same, row by row (tested)."""
+or more streams hundreds of MB through memory on every operation. The values are the
+same, row by row, except in batched_vdot near the target, where closed_loop_field's
+batched derivatives round differently with the batch's make-up (to 1e-14 relative;
+tested)."""
 
 GPU_EVALUATION_BATCH = 65536
 """States per batch for batched_vdot on a GPU, where large batches fill the device."""
@@ -249,7 +251,8 @@ def batched_vdot(candidate, spec, X: np.ndarray, U: Optional[np.ndarray] = None,
         X: states [P, n_x]; U: their controls [P, n_u] (N), or None with ``policy``.
         policy: u = clip(pi(x)) when given.
         batch: states per batch (default: EVALUATION_CHUNK on the CPU,
-            GPU_EVALUATION_BATCH on a GPU); the values do not depend on it.
+            GPU_EVALUATION_BATCH on a GPU); away from the target the values do not
+            depend on it, near it only in the last bits (see EVALUATION_CHUNK).
         device: where the batches run ("cpu", the default, or "cuda"); the copies are
             made there, the modules given stay where they are.
     """

@@ -148,8 +148,6 @@ def normalised_vdot(V, spec, x, u):
     return vd / scale, vd
 
 
-
-
 def evaluated_vdot(V, spec, policy, x: torch.Tensor, chunk: int = EVALUATION_CHUNK):
     """(r, V_dot) of normalised_vdot under u = clip(pi(x)), without gradients, in chunks."""
     with torch.no_grad():

@@ -220,9 +220,10 @@ def _planted_violation_levels(policy, delta):
 def test_a_weak_planted_violation_is_never_verified():
     """A push of 1.78 N on the slab makes V_dot barely positive there: at most about +0.03,
     near z = 2.1 m, vz = 0.9 m/s, against +8 for the 6 N push of ``planted``. A verifier
-    that accepted a box on an upper bound of V_dot a little above -delta (a missing margin,
-    a sign slip, a rounding slack) proves a level past it, where the strong push's
-    violation, far above any such slack, would still be caught."""
+    that accepted a box on an upper bound of V_dot a few hundredths above -delta (a slack
+    in the acceptance, a bound too low by that much) proves a level past it: accepting at
+    <= +0.05 instead of <= -delta proved c = 8.70 here, and passed the 6 N tests, whose
+    violation lies far above such a slack."""
     policy = _pd_policy(bump=1.78)
     rec = verify_candidate(_problem(policy), VerificationSettings(check_samples=0), 25.0, progress=False)
     levels, vdots = _violations_in_the_vertical_plane(policy, rec["delta"])
