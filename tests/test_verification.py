@@ -219,7 +219,7 @@ def _planted_violation_levels(policy, delta):
 
 def test_a_weak_planted_violation_is_never_verified():
     """A push of 1.78 N on the slab makes V_dot barely positive there: at most about +0.03,
-    near z = 2.1 m, vz = 0.9 m/s, against +8 for the 6 N push of ``planted``. A verifier
+    near z = 2.1 m, vz = 0.9 m/s, against about +17 for the 6 N push of ``planted``. A verifier
     that accepted a box on an upper bound of V_dot a few hundredths above -delta (a slack
     in the acceptance, a bound too low by that much) proves a level past it: accepting at
     <= +0.05 instead of <= -delta proved c = 8.70 here, and passed the 6 N tests, whose
