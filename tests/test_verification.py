@@ -202,19 +202,24 @@ def test_without_the_bump_the_level_is_higher_and_a_growing_candidate_fails(plan
         assert not half["sound"] and half["growth_rate"] > 0
 
 
+def _quadratic_on_true_loop(policy, X):
+    """(V, V_dot) of the Lyapunov-equation quadratic at states X on the true closed loop."""
+    P = lyapunov_equation_P(policy)
+    with torch.no_grad():
+        f = torch_dynamics(policy.spec, torch.as_tensor(X), policy.clipped(torch.as_tensor(X))).numpy()
+    return np.einsum("ij,jk,ik->i", X, P, X), 2 * np.einsum("ij,jk,ik->i", X, P, f)
+
+
 def _planted_violation_levels(policy, delta):
     """V (the Lyapunov-equation quadratic) at sampled states of the planted slab where
     V_dot > -delta on the true loop: no proved level may reach their minimum."""
     spec = policy.spec
-    P = lyapunov_equation_P(policy)
     rng = np.random.default_rng(0)
     X = rng.uniform(spec.domain_lower, spec.domain_upper, (400_000, 6))
     X[:, 2] = rng.uniform(2.0, 3.0, len(X))
     X[:, 3:] *= 0.2
-    with torch.no_grad():
-        f = torch_dynamics(spec, torch.as_tensor(X), policy.clipped(torch.as_tensor(X))).numpy()
-    vd = 2 * np.einsum("ij,jk,ik->i", X, P, f)
-    return np.einsum("ij,jk,ik->i", X, P, X)[vd > -delta]
+    v, vd = _quadratic_on_true_loop(policy, X)
+    return v[vd > -delta]
 
 
 def test_a_weak_planted_violation_is_never_verified():
@@ -237,16 +242,12 @@ def _violations_in_the_vertical_plane(policy, delta):
     x = y = vx = vy = 0 (z 2-2.5 m, vz 0-2 m/s, inside D) where V_dot > -delta on the true
     loop. The weak push's violation is centred on that plane (the law is symmetric in the
     lateral axes), so its least levels lie there."""
-    spec = policy.spec
-    P = lyapunov_equation_P(policy)
     z, vz = np.meshgrid(np.linspace(2.0, 2.5, 501), np.linspace(0.0, 2.0, 801))
     X = np.zeros((z.size, 6))
     X[:, 2], X[:, 5] = z.ravel(), vz.ravel()
-    with torch.no_grad():
-        f = torch_dynamics(spec, torch.as_tensor(X), policy.clipped(torch.as_tensor(X))).numpy()
-    vd = 2 * np.einsum("ij,jk,ik->i", X, P, f)
+    v, vd = _quadratic_on_true_loop(policy, X)
     bad = vd > -delta
-    return np.einsum("ij,jk,ik->i", X, P, X)[bad], vd[bad]
+    return v[bad], vd[bad]
 
 
 def test_a_search_resumed_from_its_checkpoint_stays_sound(planted, tmp_path):
