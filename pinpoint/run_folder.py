@@ -81,10 +81,13 @@ class Run:
         return self.stages(lander).get(name, {}).get("key")
 
     def stage(self, lander: str, name: str, key_material, outputs: list[str], fn: Callable[[], dict],
-              log: Callable[[str], None] = print) -> dict:
+              log: Callable[[str], None] = print, legacy_keys: tuple = ()) -> dict:
         """Runs ``fn`` unless a record with the same key exists and every file in
-        ``outputs`` (relative to RUN/<lander>) is there; returns the stage's record."""
-        done, key = self._cached(lander, name, key_material, outputs, log)
+        ``outputs`` (relative to RUN/<lander>) is there; returns the stage's record.
+        ``legacy_keys``: keys an earlier version of the stage wrote for the same work; a
+        record holding one of them counts as finished and keeps its key, so the stages
+        keyed on it stay cached."""
+        done, key = self._cached(lander, name, key_material, outputs, log, legacy_keys)
         if done is not None:
             return done
         log(f"[{lander}] {name}: running")
@@ -116,13 +119,15 @@ class Run:
 
         return StartedStage(result, task.cancel)
 
-    def _cached(self, lander: str, name: str, key_material, outputs: list[str], log) -> tuple:
+    def _cached(self, lander: str, name: str, key_material, outputs: list[str], log,
+                legacy_keys: tuple = ()) -> tuple:
         """(the finished record, or None when the stage must run; its key)."""
         d = self.lander_dir(lander)
         d.mkdir(parents=True, exist_ok=True)
         key = settings_hash(key_material)
         done = self.stages(lander).get(name)
-        if done and done.get("key") == key and all((d / o).exists() for o in outputs):
+        accepted = {key, *(k for k in legacy_keys if k)}
+        if done and done.get("key") in accepted and all((d / o).exists() for o in outputs):
             log(f"[{lander}] {name}: cached ({done.get('seconds', 0):.1f} s when run)")
             return done, key
         return None, key

@@ -44,11 +44,18 @@ def record_run_metadata(run: Run, s: StudySettings, landers: list[str], argv: li
 
 
 # ----------------------------------------------------------------------------- data
+OWN_DATASET_FOLDERS = {"data": "data", "data.terminal": "data_terminal"}
+"""The folders in RUN/<lander> of the run's own expert campaigns, by stage name. A run's
+own dataset is always found there, wherever the run folder lies and however ``--out``
+spelled it; only a dataset made elsewhere (``pinpoint train --data DIR``) is found by the
+path its stage recorded."""
+
+
 def stage_data(run: Run, lander: str, s: StudySettings, workers: int, log: Log = print,
                scheduler: Optional[str] = None) -> Path:
     """The expert campaign into RUN/<lander>/data; returns the dataset folder. ``scheduler``:
     a Dask scheduler's address to solve on (default: ``workers`` local processes)."""
-    data = run.lander_dir(lander) / "data"
+    data = run.lander_dir(lander) / OWN_DATASET_FOLDERS["data"]
     campaign = CampaignSettings(lander=lander, trajectories=s.data.trajectories_for(lander), seed=s.data.seed,
                                 expert=s.data.expert)
     _campaign_stage(run, lander, "data", "dataset", campaign, data, workers, log, scheduler)
@@ -62,7 +69,7 @@ def stage_terminal_data(run: Run, lander: str, s: StudySettings, workers: int, l
     data.terminal_position_scale, split 4 : 1 : 0 (train, validation; never test)."""
     if s.data.terminal_trajectories == 0:
         return None
-    data = run.lander_dir(lander) / "data_terminal"
+    data = run.lander_dir(lander) / OWN_DATASET_FOLDERS["data.terminal"]
     campaign = CampaignSettings(lander=lander, trajectories=s.data.terminal_trajectories, seed=s.data.seed + 1,
                                 split=(4, 1, 0), expert=s.data.expert,
                                 position_scale=s.data.terminal_position_scale)
@@ -73,13 +80,18 @@ def stage_terminal_data(run: Run, lander: str, s: StudySettings, workers: int, l
 def register_external_data(run: Run, lander: str, stage: str, data: Path, log: Log = print) -> None:
     """Records a dataset made elsewhere ('pinpoint train --data DIR') as a stage of RUN."""
     data = Path(data).resolve()
-    run.stage(lander, stage, {"external": str(data)}, [], lambda: {"data_dir": str(data)}, log)
+    run.stage(lander, stage, {"external": str(data)}, [], lambda: {"data_dir": str(data), "external": True}, log)
 
 
 def _recorded_dataset_dir(run: Run, lander: str, stage: str = "data") -> Path:
-    """The dataset folder the data stage recorded (default: RUN/<lander>/data); it may not exist."""
-    rec = run.stages(lander).get(stage)
-    return Path(rec["data_dir"]) if rec and rec.get("data_dir") else run.lander_dir(lander) / "data"
+    """The dataset folder of ``stage`` ("data" or "data.terminal"): the external folder its
+    record names, else the run's own (OWN_DATASET_FOLDERS); it may not exist."""
+    rec = run.stages(lander).get(stage) or {}
+    # A record without "dataset" (the campaign's summary) is an external dataset's, also
+    # from the versions that wrote no "external" field.
+    if rec.get("data_dir") and (rec.get("external") or "dataset" not in rec):
+        return Path(rec["data_dir"])
+    return run.lander_dir(lander) / OWN_DATASET_FOLDERS[stage]
 
 
 def dataset_dir(run: Run, lander: str, stage: str = "data") -> Path:
@@ -92,17 +104,25 @@ def dataset_dir(run: Run, lander: str, stage: str = "data") -> Path:
 
 def _campaign_stage(run: Run, lander: str, stage: str, section: str, campaign: CampaignSettings, data: Path,
                     workers: int, log: Log, scheduler: Optional[str] = None) -> None:
-    """One cached expert campaign into ``data``, summarised in report section ``section``."""
+    """One cached expert campaign into ``data`` (a folder of RUN/<lander>), summarised in
+    report section ``section``. Its key is the campaign's identity alone, so a run folder
+    that was moved, or named by another path, stays cached; the earlier key, which held
+    the folder's path as --out spelled it, is still accepted."""
+    folder = data.relative_to(run.lander_dir(lander)).as_posix()
 
     def fn():
         with open_executor(workers, scheduler) as executor:
             info = run_campaign(data, campaign, executor=executor)
-        return {"data_dir": str(data), "dataset": {k: info[k] for k in ("splits", "median_solve_seconds",
-                                                                          "median_iterations", "iterations_unknown",
-                                                                          "completed")},
+        return {"data_dir": folder, "dataset": {k: info[k] for k in ("splits", "median_solve_seconds",
+                                                                      "median_iterations", "iterations_unknown",
+                                                                      "completed")},
                 "failures": len(info["failures"]), "damaged_resolved": info["damaged_resolved"]}
 
-    rec = run.stage(lander, stage, {"campaign": campaign.identity(), "data": str(data)}, [], fn, log)
+    earlier = run.stages(lander).get(stage) or {}
+    legacy = (settings_hash({"campaign": campaign.identity(), "data": earlier["data_dir"]})
+              if earlier.get("data_dir") else None)
+    rec = run.stage(lander, stage, {"campaign": campaign.identity()}, [f"{folder}/manifest.json"], fn, log,
+                    legacy_keys=(legacy,))
     run.update_report(lander, section, {**rec.get("dataset", {}), "failures": rec.get("failures", 0)})
 
 
@@ -545,9 +565,13 @@ def stage_simulate(run: Run, lander: str, s: StudySettings, workers: int, log: L
                            "NNLF on simulated closed-loop states")
         return {}
 
+    # The reference is the data stage's test split, so the data stage's key names it; the
+    # earlier key also held its source text, with the dataset's path in it.
     key = {"train": _final_key(run, lander), "mc": dataclasses.asdict(mc), "expert": dataclasses.asdict(s.data.expert),
-           "reference": None if reference is None else {"data": run.key(lander, "data"), "source": reference.source}}
-    run.stage(lander, "simulate", key, ["monte_carlo.json"], fn, log)
+           "reference": None if reference is None else {"data": run.key(lander, "data")}}
+    legacy = None if reference is None else settings_hash(
+        {**key, "reference": {"data": run.key(lander, "data"), "source": reference.source}})
+    run.stage(lander, "simulate", key, ["monte_carlo.json"], fn, log, legacy_keys=(legacy,))
     out = read_json(d / "monte_carlo.json")
     run.update_report(lander, "monte_carlo", out["summary"])
     run.update_report(lander, "certificates", {"nnlf_closed_loop": out["certificate"]})

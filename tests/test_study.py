@@ -3,6 +3,7 @@
 import copy
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -12,9 +13,9 @@ import pytest
 from landers.errors import InputError as PinpointError
 
 
-def _cli(root, *args, **env_vars):
+def _cli(root, *args, cwd=None, **env_vars):
     env = dict(os.environ, PYTHONPATH=str(root), MPLBACKEND="Agg", **env_vars)
-    return subprocess.run([sys.executable, "-m", "pinpoint", *args], capture_output=True, text=True, env=env)
+    return subprocess.run([sys.executable, "-m", "pinpoint", *args], capture_output=True, text=True, env=env, cwd=cwd)
 
 
 @pytest.fixture(scope="module")
@@ -168,6 +169,26 @@ def test_rerun_is_cached_and_report_rebuilds(tiny_run, root):
     (tiny_run / "report.md").unlink()
     assert _cli(root, "report", str(tiny_run)).returncode == 0
     assert (tiny_run / "report.md").exists()
+
+
+def test_a_moved_run_folder_stays_cached(tiny_run, root, tmp_path):
+    """A copy of the run in another folder, named by a relative path from another working
+    directory, with the settings the run recorded: every stage is cached (no key holds
+    the folder's path), and its datasets are the copy's own, not the original's."""
+    from pinpoint.run_folder import Run
+    from pinpoint.stages import dataset_dir
+
+    moved = tmp_path / "elsewhere" / "RUN"
+    shutil.copytree(tiny_run, moved)
+    recorded = json.loads((moved / "settings.json").read_text())["settings"]
+    cfg = tmp_path / "recorded.yaml"
+    cfg.write_text(json.dumps(recorded))  # JSON is YAML
+    r = _cli(root, "run", "--lander", "both", "--out", "elsewhere/RUN", "--config", str(cfg), cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stderr.count(": cached") >= 2 * 13 and ": running" not in r.stderr, r.stderr[-3000:]
+    for lander in ("point-mass", "rigid-body"):
+        assert dataset_dir(Run(moved), lander) == moved / lander / "data"
+        assert dataset_dir(Run(moved), lander, "data.terminal") == moved / lander / "data_terminal"
 
 
 def test_late_stage_change_redoes_only_that_stage(tiny_run, root, tmp_path):
