@@ -183,8 +183,8 @@ def test_a_moved_run_folder_stays_cached(tiny_run, root, tmp_path):
     recorded = json.loads((moved / "settings.json").read_text())["settings"]
     cfg = tmp_path / "recorded.yaml"
     cfg.write_text(json.dumps(recorded))  # JSON is YAML
-    # The point mass: the earlier tests of this module rerun it alone, so the settings it
-    # last recorded are those of its stages (the rigid body's may differ).
+    # The point mass: the other tests that rerun the tiny run rerun it alone, so the
+    # settings the run last recorded are those of its stages (the rigid body's may differ).
     r = _cli(root, "run", "--lander", "point-mass", "--out", "elsewhere/RUN", "--config", str(cfg), cwd=tmp_path)
     assert r.returncode == 0, r.stderr[-2000:]
     assert r.stderr.count(": cached") >= 13 and ": running" not in r.stderr, r.stderr[-3000:]
