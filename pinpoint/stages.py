@@ -55,11 +55,9 @@ def stage_data(run: Run, lander: str, s: StudySettings, workers: int, log: Log =
                scheduler: Optional[str] = None) -> Path:
     """The expert campaign into RUN/<lander>/data; returns the dataset folder. ``scheduler``:
     a Dask scheduler's address to solve on (default: ``workers`` local processes)."""
-    data = run.lander_dir(lander) / OWN_DATASET_FOLDERS["data"]
     campaign = CampaignSettings(lander=lander, trajectories=s.data.trajectories_for(lander), seed=s.data.seed,
                                 expert=s.data.expert)
-    _campaign_stage(run, lander, "data", "dataset", campaign, data, workers, log, scheduler)
-    return data
+    return _campaign_stage(run, lander, "data", "dataset", campaign, workers, log, scheduler)
 
 
 def stage_terminal_data(run: Run, lander: str, s: StudySettings, workers: int, log: Log = print,
@@ -69,27 +67,23 @@ def stage_terminal_data(run: Run, lander: str, s: StudySettings, workers: int, l
     data.terminal_position_scale, split 4 : 1 : 0 (train, validation; never test)."""
     if s.data.terminal_trajectories == 0:
         return None
-    data = run.lander_dir(lander) / OWN_DATASET_FOLDERS["data.terminal"]
     campaign = CampaignSettings(lander=lander, trajectories=s.data.terminal_trajectories, seed=s.data.seed + 1,
                                 split=(4, 1, 0), expert=s.data.expert,
                                 position_scale=s.data.terminal_position_scale)
-    _campaign_stage(run, lander, "data.terminal", "dataset_terminal", campaign, data, workers, log, scheduler)
-    return data
+    return _campaign_stage(run, lander, "data.terminal", "dataset_terminal", campaign, workers, log, scheduler)
 
 
 def register_external_data(run: Run, lander: str, stage: str, data: Path, log: Log = print) -> None:
     """Records a dataset made elsewhere ('pinpoint train --data DIR') as a stage of RUN."""
     data = Path(data).resolve()
-    run.stage(lander, stage, {"external": str(data)}, [], lambda: {"data_dir": str(data), "external": True}, log)
+    run.stage(lander, stage, {"external": str(data)}, [], lambda: {"data_dir": str(data)}, log)
 
 
 def _recorded_dataset_dir(run: Run, lander: str, stage: str = "data") -> Path:
     """The dataset folder of ``stage`` ("data" or "data.terminal"): the external folder its
     record names, else the run's own (OWN_DATASET_FOLDERS); it may not exist."""
     rec = run.stages(lander).get(stage) or {}
-    # A record without "dataset" (the campaign's summary) is an external dataset's, also
-    # from the versions that wrote no "external" field.
-    if rec.get("data_dir") and (rec.get("external") or "dataset" not in rec):
+    if rec.get("data_dir") and "dataset" not in rec:  # the run's own campaigns record their summary
         return Path(rec["data_dir"])
     return run.lander_dir(lander) / OWN_DATASET_FOLDERS[stage]
 
@@ -102,13 +96,15 @@ def dataset_dir(run: Run, lander: str, stage: str = "data") -> Path:
     return d
 
 
-def _campaign_stage(run: Run, lander: str, stage: str, section: str, campaign: CampaignSettings, data: Path,
-                    workers: int, log: Log, scheduler: Optional[str] = None) -> None:
-    """One cached expert campaign into ``data`` (a folder of RUN/<lander>), summarised in
-    report section ``section``. Its key is the campaign's identity alone, so a run folder
-    that was moved, or named by another path, stays cached; the earlier key, which held
-    the folder's path as --out spelled it, is still accepted."""
-    folder = data.relative_to(run.lander_dir(lander)).as_posix()
+def _campaign_stage(run: Run, lander: str, stage: str, section: str, campaign: CampaignSettings,
+                    workers: int, log: Log, scheduler: Optional[str] = None) -> Path:
+    """One cached expert campaign into its folder of RUN/<lander> (OWN_DATASET_FOLDERS),
+    summarised in report section ``section``; returns the folder. Its key is the
+    campaign's identity alone, so a run folder that was moved, or named by another path,
+    stays cached; the earlier key, which held the folder's path as --out spelled it, is
+    still accepted."""
+    folder = OWN_DATASET_FOLDERS[stage]
+    data = run.lander_dir(lander) / folder
 
     def fn():
         with open_executor(workers, scheduler) as executor:
@@ -124,6 +120,7 @@ def _campaign_stage(run: Run, lander: str, stage: str, section: str, campaign: C
     rec = run.stage(lander, stage, {"campaign": campaign.identity()}, [f"{folder}/manifest.json"], fn, log,
                     legacy_keys=(legacy,))
     run.update_report(lander, section, {**rec.get("dataset", {}), "failures": rec.get("failures", 0)})
+    return data
 
 
 # ----------------------------------------------------------------------------- training

@@ -193,6 +193,34 @@ def test_a_moved_run_folder_stays_cached(tiny_run, root, tmp_path):
         assert dataset_dir(Run(moved), lander, "data.terminal") == moved / lander / "data_terminal"
 
 
+def test_a_data_stage_of_the_earlier_key_stays_cached(tiny_run, tmp_path):
+    """A data-stage record of the earlier versions (its key held the dataset's path as
+    --out spelled it) counts as finished and keeps its key, so the stages after it stay
+    cached; its dataset is still the run's own folder."""
+    from controllers.campaign import CampaignSettings
+    from pinpoint import stages
+    from pinpoint.run_folder import Run, settings_hash
+    from pinpoint.settings import settings_from_record
+
+    run = tmp_path / "RUN"
+    shutil.copytree(tiny_run, run)
+    s = settings_from_record(json.loads((run / "settings.json").read_text())).for_lander("point-mass")
+    campaign = CampaignSettings(lander="point-mass", trajectories=s.data.trajectories_for("point-mass"),
+                                seed=s.data.seed, expert=s.data.expert)
+    old_path = "runs/as-spelled-then/point-mass/data"
+    legacy = settings_hash({"campaign": campaign.identity(), "data": old_path})
+    record = run / "point-mass" / "stages.json"
+    st = json.loads(record.read_text())
+    assert st["data"]["key"] != legacy
+    st["data"].update(key=legacy, data_dir=old_path)
+    record.write_text(json.dumps(st))
+    logs = []
+    assert stages.stage_data(Run(run), "point-mass", s, workers=1, log=logs.append) == run / "point-mass" / "data"
+    assert len(logs) == 1 and "data: cached" in logs[0], logs
+    assert json.loads(record.read_text())["data"]["key"] == legacy
+    assert stages.dataset_dir(Run(run), "point-mass") == run / "point-mass" / "data"
+
+
 def test_late_stage_change_redoes_only_that_stage(tiny_run, root, tmp_path):
     cfg = tmp_path / "c.yaml"
     cfg.write_text((root / "tests" / "tiny.yaml").read_text().replace("landings: 6", "landings: 4"))
