@@ -94,8 +94,15 @@ class CampaignSettings:
 
     def _expert_identity(self) -> dict:
         expert = dataclasses.asdict(self.expert)
-        if expert.get("solver") == "ipopt":  # the default, not recorded: older folders resume
+        # Not recorded where they equal what folders written before the fields existed
+        # solved with (Drake's IPOPT from the SOCP guess), so those folders resume under
+        # expert.backend: drake.
+        if expert.get("solver") == "ipopt":
             del expert["solver"]
+        if expert.get("backend") == "drake":
+            del expert["backend"]
+        if expert.get("initial_guess") == "auto":
+            del expert["initial_guess"]
         return expert
 
     def identity(self) -> dict:
@@ -112,6 +119,13 @@ class CampaignSettings:
             # field existed still resume.
             **({"position_scale": float(self.position_scale)} if self.position_scale != 1.0 else {}),
         }
+
+
+def expert_backend_name(expert: dict) -> str:
+    """How a campaign's expert solved its programs, from its recorded settings: "exact"
+    (IPOPT with exact Hessians) or "drake/ipopt", "drake/snopt"."""
+    backend = expert.get("backend", "drake")
+    return backend if backend == "exact" else f"drake/{expert.get('solver', 'ipopt')}"
 
 
 def initial_state(settings: CampaignSettings, trajectory_id: int) -> np.ndarray:
@@ -441,6 +455,7 @@ def dataset_info(root: Path) -> dict:
         "splits": splits,
         "failures": failures,
         "trajectory_ids": sorted(recs),
+        "backend": expert_backend_name(ds.identity.get("expert", {})),
         "median_solve_seconds": float(np.median([r["solve_seconds"] for r in solved])) if solved else None,
         "median_iterations": float(np.median(known)) if known else None,
         "iterations_unknown": len(solved) - len(known),

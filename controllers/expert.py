@@ -8,13 +8,23 @@ of the equations. The running cost sqrt(u.u + eps) is integrated with the same
 trapezoid rule. Controls are piecewise linear between nodes (first-order hold), which
 is the interpolation to replay them with.
 
-A good initial guess is the lever on speed (Drake's IPOPT runs a limited-memory
-Hessian, so iterations are expensive): for a fixed t_f the point-mass problem is a
-convex SOCP (sqrt(u.u + eps) = ||[u; sqrt(eps)]||), solved by Clarabel in
-milliseconds; a short search over t_f gives the global optimum of the fixed-t_f
-problems, from which IPOPT polishes t_f and the rest. For the rigid body the same
-SOCP on the planar point mass, with the tilt limit as a linear cone on the thrust
-direction, gives the translational guess, and the attitude follows the thrust.
+Two backends solve the same program (``ExpertSettings.backend``):
+
+- ``exact`` (the default): IPOPT with the exact Hessian of the Lagrangian, taken from the
+  program's own expressions (:mod:`controllers.program_nlp`, through CasADi's IPOPT).
+  Newton steps converge in tens of iterations, so the straight-line guess is the first one
+  tried: a search for a better guess costs more than it saves.
+- ``drake``: Drake's ``IpoptSolver`` (limited-memory Hessian; the exact Jacobian sparsity
+  of the defects and costs is declared to it) or ``SnoptSolver``. Its iterations are
+  many and expensive, so a good guess is the lever on speed: for a fixed t_f the
+  point-mass problem is a convex SOCP (sqrt(u.u + eps) = ||[u; sqrt(eps)]||), solved by
+  Clarabel in milliseconds; a short search over t_f gives the global optimum of the
+  fixed-t_f problems, from which IPOPT polishes t_f and the rest. For the rigid body the
+  same SOCP on the planar point mass, with the tilt limit as a linear cone on the thrust
+  direction, gives the translational guess, and the attitude follows the thrust.
+
+Every solution, from either backend, is validated by the same code (defects, bounds and
+the terminal state, :func:`validate_solution`).
 """
 
 from __future__ import annotations
@@ -37,12 +47,15 @@ from pydrake.solvers import (
     SolverOptions,
 )
 
+from controllers.program_nlp import expression_sparsity
 from landers.errors import InputError, raise_first_bad
 from landers.spec import LanderSpec, get_spec
 from landers.systems import make_lander
 
 
 SOLVERS = ("ipopt", "snopt")
+BACKENDS = ("exact", "drake")
+GUESSES = ("auto", "linear", "socp")
 
 
 @dataclasses.dataclass
@@ -71,11 +84,20 @@ class ExpertSettings:
     """Validation: max |x(t_f) - 0| allowed [state units]."""
     t_final_grid: int = 7
     """Fixed-t_f SOCP evaluations in the coarse initial-guess search (0 disables)."""
+    backend: str = "exact"
+    """How the program is solved: "exact" (IPOPT with the exact Hessian, the program's
+    expressions differentiated by CasADi: controllers.program_nlp) or "drake" (Drake's
+    own solver interfaces, ``solver`` below). Both solve the same MathematicalProgram,
+    with the same validation; benchmarks/expert.py times them in one run."""
     solver: str = "ipopt"
-    """NLP solver: "ipopt" (the authors' choice; Drake's interface runs IPOPT with a
-    limited-memory Hessian) or "snopt" (in Drake's wheel; SQP with a quasi-Newton
-    Hessian). Both solve the same program from the same guesses, with the same
-    validation; benchmarks/expert.py times them in one run."""
+    """The NLP solver of the "drake" backend: "ipopt" (the authors' choice; Drake's
+    interface runs IPOPT with a limited-memory Hessian) or "snopt" (in Drake's wheel; SQP
+    with a quasi-Newton Hessian). The "exact" backend always runs IPOPT."""
+    initial_guess: str = "auto"
+    """The first initial guess: "linear" (states on the straight line to the target at
+    hover thrust, t_f = 8 s), "socp" (the fixed-t_f convex problem searched over t_f, see
+    the module docstring) or "auto" (linear for the exact backend, socp for drake). The
+    other guesses follow while ``attempts`` last."""
 
     def validate(self, section: str = "expert") -> None:
         """Raises InputError naming the first bad field as ``section.field``."""
@@ -91,8 +113,17 @@ class ExpertSettings:
             ("bound_tolerance", self.bound_tolerance >= 0, "must be >= 0"),
             ("terminal_tolerance", self.terminal_tolerance >= 0, "must be >= 0"),
             ("t_final_grid", self.t_final_grid >= 0, "must be >= 0 (0 disables the SOCP search)"),
-            ("solver", self.solver in SOLVERS, f"must be one of {', '.join(SOLVERS)}"),
+            ("backend", self.backend in BACKENDS, f"must be one of {', '.join(BACKENDS)}"),
+            ("solver", self.solver in SOLVERS and (self.backend == "drake" or self.solver == "ipopt"),
+             f"must be one of {', '.join(SOLVERS)} (snopt only with backend: drake)"),
+            ("initial_guess", self.initial_guess in GUESSES, f"must be one of {', '.join(GUESSES)}"),
         ])
+
+    def first_guess(self) -> str:
+        """The guess tried first ("linear" or "socp"), ``initial_guess`` resolved."""
+        if self.initial_guess != "auto":
+            return self.initial_guess
+        return "linear" if self.backend == "exact" else "socp"
 
 
 @dataclasses.dataclass
@@ -354,8 +385,9 @@ def _linear_guess(spec, x0, tf, nodes):
 class FuelOptimalExpert:
     """Builds and solves the free-final-time fuel-optimal landing OCP for one lander.
 
-    The symbolic dynamics are taken once from the lander system (``ToSymbolic()``) and
-    reused for every solve.
+    The symbolic dynamics are taken once from the lander system (``ToSymbolic()``), and
+    the program is built once from them; a solve changes only the bounds of the initial
+    state (and, for the exact backend, its NLP is made once, at the first solve).
     """
 
     def __init__(self, lander: str, settings: Optional[ExpertSettings] = None, parameters=None):
@@ -370,13 +402,17 @@ class FuelOptimalExpert:
         context.SetContinuousState(self._xs)
         symbolic.get_input_port(0).FixValue(context, self._us)
         self._f = symbolic.EvalTimeDerivatives(context).CopyToVector()
+        self.prog, self._X, self._U, self._H, self._initial_state = self._build()
+        self._nlps = {}  # exact backend: {warm: ProgramNlp}, made at first use
 
     def _f_at(self, x_vars, u_vars):
         env = {v: e for v, e in zip(self._xs, x_vars)}
         env.update({v: e for v, e in zip(self._us, u_vars)})
         return np.array([fi.Substitute(env) for fi in self._f])
 
-    def _build(self, x0):
+    def _build(self):
+        """(prog, X, U, H, the initial state's bounding box) with x(0) = 0 until a solve
+        sets it."""
         s, spec, n = self.settings, self.spec, self.settings.nodes
         prog = MathematicalProgram()
         X = prog.NewContinuousVariables(n, spec.num_states, "x")
@@ -390,7 +426,7 @@ class FuelOptimalExpert:
         )
         for k in range(n - 2):
             prog.AddLinearEqualityConstraint(np.array([[1.0, -1.0]]), np.zeros(1), H[k:k + 2])
-        prog.AddBoundingBoxConstraint(x0, x0, X[0])
+        initial = prog.AddBoundingBoxConstraint(np.zeros(spec.num_states), np.zeros(spec.num_states), X[0])
         prog.AddBoundingBoxConstraint(spec.equilibrium, spec.equilibrium, X[-1])
         prog.AddBoundingBoxConstraint(
             np.tile(spec.control_lower, n), np.tile(spec.control_upper, n), U.flatten()
@@ -402,12 +438,33 @@ class FuelOptimalExpert:
         F = [self._f_at(X[k], U[k]) for k in range(n)]
         for k in range(n - 1):
             defect = X[k + 1] - X[k] - 0.5 * H[k] * (F[k] + F[k + 1])
-            prog.AddConstraint(eq(defect, 0))
+            binding = prog.AddConstraint(eq(defect, 0))
+            binding.evaluator().SetGradientSparsityPattern(expression_sparsity(binding))
         # Trapezoid cost: sum_k h_k (c_k + c_{k+1}) / 2, c_k = sqrt(u_k.u_k + eps).
         c = [sym.sqrt(U[k].dot(U[k]) + s.smoothing) for k in range(n)]
         for k in range(n - 1):
-            prog.AddCost(0.5 * H[k] * (c[k] + c[k + 1]))
-        return prog, X, U, H
+            binding = prog.AddCost(0.5 * H[k] * (c[k] + c[k + 1]))
+            binding.evaluator().SetGradientSparsityPattern(expression_sparsity(binding))
+        return prog, X, U, H, initial
+
+    def _guesses(self, x0):
+        """(name, thunk) per initial guess, in the order tried; a thunk gives (t_f, X, U),
+        or None when the guess does not exist (an infeasible SOCP)."""
+        s, spec, n = self.settings, self.spec, self.settings.nodes
+        tf_mid = math.sqrt(s.t_final_min * s.t_final_max)
+        linear = []
+        for tf in (8.0, 15.0, tf_mid, 4.0):
+            tf = min(max(tf, s.t_final_min), s.t_final_max)
+            linear.append((f"linear(tf={tf:g})", lambda tf=tf: _linear_guess(spec, x0, tf, n)))
+        socp = ("socp", lambda: _socp_guess(self, x0))
+        return [linear[0], socp] + linear[1:] if s.first_guess() == "linear" else [socp] + linear
+
+    def _nlp(self, warm: bool):
+        if warm not in self._nlps:
+            from controllers.program_nlp import ProgramNlp
+
+            self._nlps[warm] = ProgramNlp(self.prog, _exact_ipopt_options(self.settings, warm))
+        return self._nlps[warm]
 
     def solve(self, x0) -> ExpertSolution:
         """Solves the OCP from x0 (6 floats), trying several initial guesses."""
@@ -422,43 +479,56 @@ class FuelOptimalExpert:
                 f"x0 tilt |{x0[spec.tilt_index]:.4f}| rad exceeds the limit {spec.tilt_limit:.4f} rad"
             )
         start = time.perf_counter()
-        prog, X, U, h = self._build(x0)
-        guesses = []
-        g = _socp_guess(self, x0)
-        if g is not None:
-            guesses.append(("socp", g))
-        tf_mid = math.sqrt(s.t_final_min * s.t_final_max)
-        for tf in (8.0, 15.0, tf_mid, 4.0):
-            tf = min(max(tf, s.t_final_min), s.t_final_max)
-            guesses.append((f"linear(tf={tf:g})", _linear_guess(spec, x0, tf, n)))
-        guesses = guesses[: s.attempts]
-        solver = IpoptSolver() if s.solver == "ipopt" else SnoptSolver()
+        prog, X, U, h = self.prog, self._X, self._U, self._H
+        self._initial_state.evaluator().set_bounds(x0, x0)
+        if s.backend == "drake":
+            solver = IpoptSolver() if s.solver == "ipopt" else SnoptSolver()
         total_iters = 0
+        attempt = 0
         last = None
-        for attempt, (name, (tf, Xg, Ug)) in enumerate(guesses, start=1):
+        for name, make in self._guesses(x0):
+            if attempt >= s.attempts:
+                break
+            guess = make()
+            if guess is None:
+                continue
+            attempt += 1
+            tf, Xg, Ug = guess
             prog.SetInitialGuess(X, Xg)
             prog.SetInitialGuess(U, Ug)
             prog.SetInitialGuess(h, np.full(n - 1, tf / (n - 1)))
-            if s.solver == "ipopt":
-                options, log_path = _ipopt_options(solver, s, warm=(name == "socp"))
-                try:
-                    result = solver.Solve(prog, None, options)
-                    iters = _read_iterations(log_path)
-                finally:
-                    if os.path.exists(log_path):
-                        os.remove(log_path)
-            else:  # SNOPT reports no iteration count through Drake: -1, unknown
-                result, iters = solver.Solve(prog, None, _snopt_options(s)), -1
+            warm = name == "socp"
+            if s.backend == "exact":
+                out = self._nlp(warm).solve(prog.GetInitialGuess(prog.decision_variables()))
+                iters, ok = out.iterations, out.success
+                reason = "ok" if ok else f"IPOPT: {out.status}"
+                solution = out.x
+                Xs = solution[prog.FindDecisionVariableIndices(X.flatten())].reshape(X.shape)
+                Us = solution[prog.FindDecisionVariableIndices(U.flatten())].reshape(U.shape)
+                hs = float(np.mean(solution[prog.FindDecisionVariableIndices(h)]))
+            else:
+                if s.solver == "ipopt":
+                    options, log_path = _ipopt_options(solver, s, warm=warm)
+                    try:
+                        result = solver.Solve(prog, None, options)
+                        iters = _read_iterations(log_path)
+                    finally:
+                        if os.path.exists(log_path):
+                            os.remove(log_path)
+                else:  # SNOPT reports no iteration count through Drake: -1, unknown
+                    result, iters = solver.Solve(prog, None, _snopt_options(s)), -1
+                ok = result.is_success()
+                reason = "ok"
+                if not ok:
+                    details = result.get_solver_details()
+                    reason = (f"IPOPT: {details.ConvertStatusToString()}" if s.solver == "ipopt"
+                              else f"SNOPT: info {details.info}")
+                Xs, Us, hs = result.GetSolution(X), result.GetSolution(U), float(np.mean(result.GetSolution(h)))
             total_iters += max(iters, 0)  # an unknown count (-1) is not summed
-            Xs, Us, hs = result.GetSolution(X), result.GetSolution(U), float(np.mean(result.GetSolution(h)))
             times = np.arange(n) * hs
             defect, viol, term = validate_solution(spec, Xs, Us, hs, s)
-            ok = result.is_success()
-            reason = "ok"
-            if not ok:
-                details = result.get_solver_details()
-                reason = (f"IPOPT: {details.ConvertStatusToString()}" if s.solver == "ipopt"
-                          else f"SNOPT: info {details.info}")
+            if not ok:  # the solver's own failure (reason says which)
+                pass
             elif defect > s.defect_tolerance:
                 ok, reason = False, f"max defect {defect:.2e} > {s.defect_tolerance:.0e}"
             elif viol > s.bound_tolerance:
@@ -478,28 +548,34 @@ class FuelOptimalExpert:
         return last
 
 
+def _ipopt_tolerances(s: ExpertSettings, warm: bool) -> dict:
+    """The IPOPT options both backends set (names as IPOPT spells them)."""
+    options = {"tol": s.tolerance, "constr_viol_tol": s.tolerance, "acceptable_tol": 1e-6,
+               "acceptable_constr_viol_tol": 1e-6, "dual_inf_tol": 1.0, "compl_inf_tol": 1e-4,
+               "max_iter": int(s.max_iterations)}
+    if warm:
+        # Start near the guess: a small barrier and bound push keep IPOPT from
+        # first pushing a near-optimal guess far from its active bounds.
+        options.update({"mu_init": 1e-4, "bound_push": 1e-6, "bound_frac": 1e-6})
+    return options
+
+
+def _exact_ipopt_options(s: ExpertSettings, warm: bool) -> dict:
+    """CasADi's IPOPT: the shared tolerances, MUMPS (the linear solver it bundles)."""
+    return {**_ipopt_tolerances(s, warm), "linear_solver": "mumps"}
+
+
 def _ipopt_options(solver, s: ExpertSettings, warm: bool = False):
     options = SolverOptions()
     sid = solver.solver_id()
     fd, path = tempfile.mkstemp(prefix="pinpoint_ipopt_", suffix=".txt")
     os.close(fd)
-    options.SetOption(sid, "tol", s.tolerance)
-    options.SetOption(sid, "constr_viol_tol", s.tolerance)
-    options.SetOption(sid, "acceptable_tol", 1e-6)
-    options.SetOption(sid, "acceptable_constr_viol_tol", 1e-6)
-    options.SetOption(sid, "dual_inf_tol", 1.0)
-    options.SetOption(sid, "compl_inf_tol", 1e-4)
-    options.SetOption(sid, "max_iter", int(s.max_iterations))
+    for name, value in _ipopt_tolerances(s, warm).items():
+        options.SetOption(sid, name, value)
     # SPRAL's default MC64-style scaling and supernode amalgamation make each iteration
     # several times slower on these banded KKT systems.
     options.SetOption(sid, "spral_scaling", "none")
     options.SetOption(sid, "spral_nemin", 8)
-    if warm:
-        # Start near the guess: a small barrier and bound push keep IPOPT from
-        # first pushing a near-optimal guess far from its active bounds.
-        options.SetOption(sid, "mu_init", 1e-4)
-        options.SetOption(sid, "bound_push", 1e-6)
-        options.SetOption(sid, "bound_frac", 1e-6)
     options.SetOption(sid, "print_level", 0)
     options.SetOption(sid, "output_file", path)
     options.SetOption(sid, "file_print_level", 3)

@@ -49,8 +49,8 @@ def cmd_expert(args) -> int:
     x0 = _parse_x0(args.x0)
     if len(x0) != spec.num_states:
         raise InputError(f"--x0 needs {spec.num_states} values for {spec.name} ({', '.join(spec.state_names)}), got {len(x0)}")
-    settings = ExpertSettings(nodes=args.nodes, smoothing=args.smoothing)
-    settings.validate("expert (--nodes, --smoothing)")
+    settings = ExpertSettings(nodes=args.nodes, smoothing=args.smoothing, backend=args.backend)
+    settings.validate("expert (--nodes, --smoothing, --backend)")
     sol = FuelOptimalExpert(spec.name, settings).solve(np.array(x0))
     if args.json:
         print(json.dumps(sol.to_json()))
@@ -70,7 +70,7 @@ def cmd_generate(args) -> int:
 
     settings = CampaignSettings(
         lander=args.lander, trajectories=args.trajectories, seed=args.seed,
-        expert=ExpertSettings(nodes=args.nodes, smoothing=args.smoothing),
+        expert=ExpertSettings(nodes=args.nodes, smoothing=args.smoothing, backend=args.backend),
     )
     _positive("--workers", args.workers)
     with open_executor(args.workers, args.scheduler) as executor:
@@ -350,9 +350,11 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("expert", help="solve one fuel-optimal landing")
     e.add_argument("--lander", required=True, help="point-mass or rigid-body")
     e.add_argument("--x0", required=True, help='initial state "a,b,c,d,e,f"')
-    e.add_argument("--nodes", type=int, default=100)
+    e.add_argument("--nodes", type=int, default=100, help="collocation nodes N (>= 5)")
     e.add_argument("--smoothing", type=float, default=0.1, help="eps in sqrt(u.u + eps) [N^2]")
-    e.add_argument("--json", action="store_true")
+    e.add_argument("--backend", choices=("exact", "drake"), default="exact",
+                   help="exact: IPOPT with exact Hessians (default); drake: Drake's IpoptSolver")
+    e.add_argument("--json", action="store_true", help="print the whole solution as JSON")
     e.set_defaults(func=cmd_expert)
 
     g = sub.add_parser("generate", help="run a resumable expert campaign")
@@ -362,9 +364,11 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--scheduler", help="a Dask scheduler's address (tcp://HOST:PORT) to run on instead of local processes")
     g.add_argument("--out", required=True)
     g.add_argument("--seed", type=int, default=0)
-    g.add_argument("--nodes", type=int, default=100)
-    g.add_argument("--smoothing", type=float, default=0.1)
-    g.add_argument("--quiet", action="store_true")
+    g.add_argument("--nodes", type=int, default=100, help="collocation nodes N (>= 5)")
+    g.add_argument("--smoothing", type=float, default=0.1, help="eps in sqrt(u.u + eps) [N^2]")
+    g.add_argument("--backend", choices=("exact", "drake"), default="exact",
+                   help="exact: IPOPT with exact Hessians (default); drake: Drake's IpoptSolver")
+    g.add_argument("--quiet", action="store_true", help="no progress bar")
     g.set_defaults(func=cmd_generate)
 
     d = sub.add_parser("dataset", help="inspect a dataset folder")

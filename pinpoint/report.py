@@ -262,7 +262,10 @@ def write_report(run_dir: Path) -> Path:
                 L += ["", "Training and validation pairs are used with their symmetry images (point mass x8, rigid body x2); "
                           "the test split is used as solved."]
             unknown = ds.get("iterations_unknown")
-            L += ["", f"Median expert solve {_f(ds.get('median_solve_seconds'), '{:.3f}')} s, median IPOPT iterations "
+            backend = {"exact": "IPOPT with exact Hessians", "drake/ipopt": "Drake's IpoptSolver, limited-memory Hessian",
+                       "drake/snopt": "Drake's SnoptSolver"}.get(ds.get("backend"), ds.get("backend", "backend not recorded"))
+            L += ["", f"Expert backend: {backend}. Median expert solve {_f(ds.get('median_solve_seconds'), '{:.3f}')} s, "
+                      "median iterations "
                       f"{_f(ds.get('median_iterations'), '{:.0f}')}"
                       + (f" ({unknown} solves with an unreadable IPOPT log are not counted)" if unknown else "")
                       + f"; {ds.get('failures', 0)} trajectories without a validated expert solution.", ""]

@@ -109,7 +109,7 @@ def _campaign_stage(run: Run, lander: str, stage: str, section: str, campaign: C
     def fn():
         with open_executor(workers, scheduler) as executor:
             info = run_campaign(data, campaign, executor=executor)
-        return {"data_dir": folder, "dataset": {k: info[k] for k in ("splits", "median_solve_seconds",
+        return {"data_dir": folder, "dataset": {k: info[k] for k in ("splits", "backend", "median_solve_seconds",
                                                                       "median_iterations", "iterations_unknown",
                                                                       "completed")},
                 "failures": len(info["failures"]), "damaged_resolved": info["damaged_resolved"]}

@@ -62,7 +62,60 @@ def test_bad_settings_name_the_field():
     with pytest.raises(InputError, match="tilt"):
         FuelOptimalExpert("rigid-body").solve([0, 10, 1.2, 0, 0, 0])
     with pytest.raises(InputError, match="expert.solver must be one of ipopt, snopt"):
-        FuelOptimalExpert("point-mass", ExpertSettings(solver="mosek"))
+        FuelOptimalExpert("point-mass", ExpertSettings(backend="drake", solver="mosek"))
+    with pytest.raises(InputError, match=r"expert.solver .*snopt only with backend: drake"):
+        FuelOptimalExpert("point-mass", ExpertSettings(solver="snopt"))
+    with pytest.raises(InputError, match="expert.backend must be one of exact, drake"):
+        FuelOptimalExpert("point-mass", ExpertSettings(backend="casadi"))
+    with pytest.raises(InputError, match="expert.initial_guess must be one of"):
+        FuelOptimalExpert("point-mass", ExpertSettings(initial_guess="zero"))
+
+
+def test_exact_backend_without_casadi_says_how_to_install_it(monkeypatch):
+    import sys
+
+    from landers.errors import InputError
+
+    monkeypatch.setitem(sys.modules, "casadi", None)  # import casadi now raises ImportError
+    with pytest.raises(InputError, match="expert.backend 'exact' needs the casadi package"):
+        FuelOptimalExpert("point-mass", ExpertSettings(nodes=10)).solve(X0["point-mass"])
+
+
+@pytest.mark.parametrize("name", list(X0))
+def test_exact_nlp_evaluates_the_program_itself(name):
+    """The NLP handed to IPOPT is the MathematicalProgram: at random points its cost and
+    every constraint row equal what Drake's own bindings evaluate to (1e-12 relative)."""
+    from controllers.program_nlp import ProgramNlp
+
+    prog = FuelOptimalExpert(name, ExpertSettings(nodes=12)).prog
+    nlp = ProgramNlp(prog)
+    rng = np.random.default_rng(3)
+
+    def drake_eval(binding, z):
+        return binding.evaluator().Eval(z[prog.FindDecisionVariableIndices(binding.variables())])
+
+    for _ in range(3):
+        z = rng.normal(size=prog.num_vars())
+        cost, rows = nlp.evaluate(z)
+        np.testing.assert_allclose(cost, sum(float(drake_eval(b, z)[0]) for b in prog.GetAllCosts()), rtol=1e-12)
+        np.testing.assert_allclose(rows, np.concatenate([drake_eval(b, z) for b in nlp.row_bindings]),
+                                   rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", list(X0))
+def test_both_backends_solve_to_the_same_optimum(solutions, name):
+    """Drake's IpoptSolver (limited-memory Hessian, SOCP guess) and the exact-Hessian
+    backend (linear guess): the same program, so the same cost to 1e-6, the same final
+    time, and the same validation passed."""
+    drake = FuelOptimalExpert(name, ExpertSettings(backend="drake")).solve(X0[name])
+    exact = solutions[name]
+    assert drake.success and exact.success, (drake.reason, exact.reason)
+    assert drake.guess == "socp" and exact.guess.startswith("linear")
+    assert abs(drake.cost - exact.cost) / exact.cost < 1e-6
+    assert abs(drake.t_final - exact.t_final) < 1e-3
+    for sol in (drake, exact):
+        assert sol.max_defect < 1e-6 and sol.terminal_error < 1e-6 and sol.max_bound_violation < 1e-6
+    assert exact.iterations < drake.iterations
 
 
 def test_symmetry_image_of_expert_solution_is_the_expert_solution(solutions):
@@ -84,7 +137,7 @@ def test_symmetry_image_of_expert_solution_is_the_expert_solution(solutions):
 @pytest.mark.parametrize("name", list(X0))
 def test_snopt_solves_the_same_program_to_the_same_optimum(solutions, name):
     """The same program, guesses and validation with SNOPT: the same optimum as IPOPT's."""
-    sol = FuelOptimalExpert(name, ExpertSettings(solver="snopt")).solve(X0[name])
+    sol = FuelOptimalExpert(name, ExpertSettings(backend="drake", solver="snopt")).solve(X0[name])
     assert sol.success, sol.reason
     assert sol.iterations == -1  # Drake reports no SNOPT iteration count
     assert sol.max_defect < 1e-6 and sol.terminal_error < 1e-6 and sol.max_bound_violation < 1e-6

@@ -1,0 +1,80 @@
+"""Benchmark result files: every benchmark prints its table and writes it, with the
+machine, commit and date it was measured on, to ``benchmarks/results/<name>.json``.
+
+The docs' measured tables are generated from these files (``python -m pinpoint.docs``),
+never typed by hand, so a table always names the run that produced it.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import platform
+import subprocess
+import sys
+from pathlib import Path
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def machine() -> dict:
+    """What the numbers were measured on."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(), "system": platform.system()}
+
+
+def commit() -> str:
+    """The checkout's commit, with "+changes" when its tracked files differ from it."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True,
+                              check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                               capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head + ("+changes" if dirty else "")
+
+
+def print_table(columns: list, rows: list) -> None:
+    """The table as aligned text."""
+    cells = [[str(c) for c in columns]] + [[_cell(v) for v in r] for r in rows]
+    widths = [max(len(r[i]) for r in cells) for i in range(len(columns))]
+    for k, r in enumerate(cells):
+        print("  ".join(v.ljust(w) if i == 0 else v.rjust(w) for i, (v, w) in enumerate(zip(r, widths))))
+        if k == 0:
+            print("  ".join("-" * w for w in widths))
+
+
+def _cell(v) -> str:
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+def save(name: str, title: str, columns: list, rows: list, notes: list | None = None, extra: dict | None = None,
+         out: Path | None = None) -> Path:
+    """Prints the table and writes it to benchmarks/results/<name>.json (or ``out``)."""
+    print_table(columns, rows)
+    for n in notes or []:
+        print(f"  {n}")
+    record = {"benchmark": name, "title": title, "command": " ".join([Path(sys.argv[0]).name] + sys.argv[1:]),
+              "machine": machine(), "commit": commit(),
+              "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d"),
+              "columns": list(columns), "rows": [list(r) for r in rows], "notes": list(notes or []),
+              **(extra or {})}
+    path = Path(out) if out else RESULTS / f"{name}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(record, indent=1) + "\n")
+    os.replace(tmp, path)
+    print(f"written: {path}")
+    return path
