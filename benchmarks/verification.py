@@ -21,10 +21,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from certification import verification
+from certification.verification import search as verification_search
 from certification.lyapunov import NeuralLyapunov, default_input_scale
 from certification.verification import (CandidateGraph, CandidateProblem, ClosedLoopBounds, VerificationSettings,
-                                        _branching_map, verify_candidate)
+                                        verify_candidate)
+from certification.verification.search import _branching_map
 from controllers.policy import PolicyNetwork
 from landers import LandingTolerances, get_spec
 from throughput import timeit  # benchmarks/throughput.py: median of reps after a warm-up
@@ -46,7 +47,7 @@ def main():
         V, source = NeuralLyapunov(input_scale=default_input_scale(spec)), "untrained stand-ins"
     problem = CandidateProblem("nnlf", V, policy, spec, spec.domain_lower, spec.domain_upper, LandingTolerances())
     if MALLOC_DEFAULT in sys.argv:
-        verification.retain_freed_memory = lambda: False
+        verification_search.retain_freed_memory = lambda: False
         search_line(problem, 1, "glibc's default malloc")
         return
     graph = CandidateGraph(V)

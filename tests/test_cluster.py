@@ -105,8 +105,9 @@ def test_no_scheduler_is_one_line_and_exit_2(tmp_path, root):
 def test_verifier_bounds_on_dask_equal_the_serial_ones_and_a_search_proves_the_same(cluster):
     """The verifier's boxes bounded on the cluster's workers: the same bounds to float64
     rounding, and a whole candidate search (planted PD loop) proves a set as it does here."""
-    from certification.verification import (CandidateGraph, ClosedLoopBounds, VerificationSettings, _branching_map,
-                                            _evaluate_np, verify_candidate)
+    from certification.verification import CandidateGraph, ClosedLoopBounds, VerificationSettings, verify_candidate
+    from certification.verification.graph import _evaluate_np
+    from certification.verification.search import _branching_map
 
     policy = _pd_policy(bump=6.0)
     problem = _problem(policy)

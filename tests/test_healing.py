@@ -1,7 +1,6 @@
 """Files that heal: damaged trajectories are named and solved again, damaged model files
 are named, a damaged checkpoint restarts its stage, and one writer at a time per folder."""
 
-import json
 import os
 import signal
 import subprocess
@@ -83,8 +82,10 @@ def test_second_writer_is_refused_and_a_dead_holder_keeps_nothing(tmp_path, root
 def test_two_campaigns_on_one_folder(tmp_path, root):
     out = tmp_path / "d"
     env = dict(os.environ, PYTHONPATH=str(root))
+    # Enough trajectories that the first campaign still holds the folder when the second
+    # starts (the exact-Hessian expert solves 30 in under a second); it is killed after.
     first = subprocess.Popen([sys.executable, "-m", "pinpoint", "generate", "--lander", "point-mass", "--trajectories",
-                              "30", "--nodes", "30", "--out", str(out), "--quiet"], env=env,
+                              "5000", "--nodes", "30", "--out", str(out), "--quiet"], env=env,
                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         deadline = time.time() + 60

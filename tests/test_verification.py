@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from certification.enclosures import AffineForm, TaylorForm, box_qp_upper, sum_of_products
+from certification.verification.enclosures import AffineForm, TaylorForm, box_qp_upper, sum_of_products
 from certification.lyapunov import QuadraticLyapunov, closed_loop_jacobian
 from certification.verification import (CandidateProblem, VerificationSettings, lyapunov_equation_P,
                                         verify_candidate, verify_lander)
@@ -171,7 +171,8 @@ def test_planted_violation_is_never_verified(planted):
 
 
 def test_proved_set_survives_a_dense_independent_sample(planted):
-    from certification.verification import CandidateGraph, ClosedLoopBounds, _branching_map, sampled_check
+    from certification.verification import CandidateGraph, ClosedLoopBounds, sampled_check
+    from certification.verification.search import _branching_map
 
     policy, rec = planted
     problem = _problem(policy)
@@ -269,7 +270,7 @@ def test_the_parts_beyond_a_box_cover_what_lies_outside_it_and_nothing_inside():
     """A later round bounds only the parts of its tiles beyond the last round's box
     (_beyond): every point of a tile outside that box must lie in a part, no part may
     reach inside, and the parts with the tile's inside make up its volume exactly."""
-    from certification.verification import _beyond
+    from certification.verification.search import _beyond
 
     rng = np.random.default_rng(4)
     half = np.array([1.0, 2.0, 0.5])
@@ -293,7 +294,7 @@ def test_the_parts_beyond_a_box_cover_what_lies_outside_it_and_nothing_inside():
 
 
 def test_floors_rise_only_for_boxes_inside_the_earlier_rounds_box():
-    from certification.verification import _floors, _in_prior
+    from certification.verification.search import _floors, _in_prior
 
     prior = {"level": 0.5, "domain_lower": [-1.0] * 6, "domain_upper": [1.0] * 6}
     lo = np.array([[-0.5] * 6, [-0.5] * 6, [-1.5] + [-0.5] * 5, [2.0] * 6])
@@ -307,7 +308,7 @@ def test_floors_rise_only_for_boxes_inside_the_earlier_rounds_box():
 
 
 def test_level_bins_carried_to_a_new_round_never_get_better():
-    from certification.verification import _rebin, reach_time
+    from certification.verification.search import _rebin, reach_time
 
     rng = np.random.default_rng(3)
     old_edges = np.geomspace(1e-3, 4e-3, 65)
@@ -354,7 +355,9 @@ def test_sos_region_of_a_near_linear_loop_is_its_lyapunov_ellipsoid():
 def test_bounds_on_two_processes_equal_the_serial_ones():
     """The pool cuts a call's boxes into parts, one per process; each box's bounds are its
     own, so the two results agree to float64 rounding (BLAS blocks differently)."""
-    from certification.verification import CandidateGraph, ClosedLoopBounds, _branching_map, _evaluate_np
+    from certification.verification import CandidateGraph, ClosedLoopBounds
+    from certification.verification.graph import _evaluate_np
+    from certification.verification.search import _branching_map
 
     policy = _pd_policy(bump=6.0)
     problem = _problem(policy)
@@ -385,7 +388,8 @@ def test_closed_loop_bounds_hold_on_sampled_states(name):
     thousandth of D to D around the target, every sampled state (64 random points and the
     64 corners of each box) lies within the bounds of x, V and V_dot."""
     from certification.lyapunov import NeuralLyapunov, default_input_scale
-    from certification.verification import CandidateGraph, ClosedLoopBounds, _branching_map
+    from certification.verification import CandidateGraph, ClosedLoopBounds
+    from certification.verification.search import _branching_map
 
     policy = _pd_policy(bump=6.0)
     spec = policy.spec
@@ -516,3 +520,102 @@ print(rows)
     assert f2 - f3 >= 9 * MB and a3 == a2 and m3 == m2, "kept: the next tensor must reuse it"
     (m0, _, _), (m1, f1, _), (m2, f2, _), _ = runs["default"]
     assert m1 - m0 >= 10 * MB and m2 - m0 < MB and f2 - f1 < MB, "the default maps the block and unmaps it"
+
+
+# ----------------------------------------------------------------------------- latent defects
+@pytest.mark.parametrize("order", ["x + u", "u + x", "x - u", "u - x"])
+def test_a_sum_of_a_form_without_symbols_and_one_with_them_encloses_in_either_order(order):
+    """x carries only the box's coordinates; u = tanh(W x) with its remainders made symbols
+    of their own (as the policy's thrust is). The sum must hold the true values however the
+    operands are ordered: built with the left operand's layout, x + u read u's symbol rows
+    as second-order coefficients and broke its bounds on most boxes."""
+    x, X = _random_inputs(5, count=1, form=TaylorForm)
+    W = torch.randn(N, N, dtype=F64, generator=torch.Generator().manual_seed(5))
+    u, U = x.matmul(W).tanh().with_fresh_symbols(), torch.tanh(X @ W.T)
+    form = {"x + u": x + u, "u + x": u + x, "x - u": x - u, "u - x": u - x}[order]
+    true = {"x + u": X + U, "u + x": U + X, "x - u": X - U, "u - x": U - X}[order]
+    assert form.d == u.d
+    assert _encloses(form, true) == 0
+
+
+def test_forms_of_different_kinds_are_not_combined():
+    a, _ = _random_inputs(6, count=1, form=AffineForm)
+    t, _ = _random_inputs(6, count=1, form=TaylorForm)
+    with pytest.raises(TypeError, match="cannot combine enclosures"):
+        a + t
+
+
+def _nan_nnlf():
+    """An NNLF with one NaN weight: every bound it gives is NaN."""
+    from certification.lyapunov import NeuralLyapunov, default_input_scale
+
+    V = NeuralLyapunov(layers=(8, 8), input_scale=default_input_scale(get_spec("point-mass"))).double()
+    with torch.no_grad():
+        next(V.parameters()).view(-1)[3] = float("nan")
+    return V
+
+
+def test_a_box_whose_bounds_are_nan_proves_nothing():
+    """Fail closed: a NaN lower bound of V is no floor, a NaN upper bound no proof, and a
+    minimum over a NaN box is unknown (-inf), never the other boxes' minimum."""
+    from certification.verification import CandidateGraph, ClosedLoopBounds, minimum_of_v, v_at_most
+    from certification.verification.search import _floors
+
+    floors = _floors(np.array([np.nan, 2.0]), np.array([False, False]), None)
+    assert floors[0] == -np.inf and floors[1] == 2.0
+    policy = _pd_policy()
+    graph = CandidateGraph(_nan_nnlf())
+    bounds = ClosedLoopBounds(graph, policy, policy.spec, torch.eye(6, dtype=F64))
+    lo, hi = -0.1 * np.ones(6), 0.1 * np.ones(6)
+    assert v_at_most(bounds, lo, hi, 1.0, seconds=2.0) is not True
+    assert minimum_of_v(bounds, lo[None], hi[None], seconds=1.0)["lower"] == -np.inf
+
+
+def test_split_halves_cover_their_box_exactly():
+    """The two halves of a split, as exact real intervals [c - r, c + r], hold the whole
+    box: rounded centres with unwidened half-widths left ulp-wide gaps at the cut."""
+    from fractions import Fraction
+
+    from certification.verification.search import _split, box_from_bounds
+
+    rng = np.random.default_rng(0)
+    zc = rng.uniform(-3, 3, (2000, 1)) * 10.0 ** rng.integers(-6, 3, (2000, 1))
+    zr = np.abs(zc) * rng.uniform(1e-9, 1.0, (2000, 1))
+    cc, cr = _split(zc, zr, np.zeros(2000, int))
+    gaps = 0
+    for k in range(2000):
+        c, r = Fraction(zc[k, 0]), Fraction(zr[k, 0])
+        c1, r1, c2, r2 = (Fraction(v) for v in (cc[k, 0], cr[k, 0], cc[2000 + k, 0], cr[2000 + k, 0]))
+        covered = c1 - r1 <= c - r and c2 + r2 >= c + r and c1 + r1 >= c2 - r2
+        gaps += not covered
+    assert gaps == 0
+    lo, hi = zc[:, 0] - zr[:, 0], zc[:, 0] + zr[:, 0]
+    c, r = box_from_bounds(lo, hi)
+    assert all(Fraction(c[k]) - Fraction(r[k]) <= Fraction(lo[k]) and Fraction(c[k]) + Fraction(r[k]) >= Fraction(hi[k])
+               for k in range(2000))
+
+
+def test_the_state_form_holds_the_exact_image_of_its_box():
+    """x = T z over a box: the form's centre and columns are rounded, so its radius must
+    cover the difference from the exact T z at every corner (it was 0)."""
+    from fractions import Fraction
+
+    from certification.verification import CandidateGraph, ClosedLoopBounds
+
+    policy = _pd_policy()
+    g = torch.Generator().manual_seed(2)
+    T = torch.randn(6, 6, dtype=F64, generator=g) * 10.0 ** torch.randint(-3, 3, (6, 1), generator=g)
+    bounds = ClosedLoopBounds(CandidateGraph(QuadraticLyapunov(num_states=6)), policy, policy.spec, T)
+    zc = torch.randn(200, 6, dtype=F64, generator=g) * 3
+    zr = zc.abs() * torch.rand(200, 6, dtype=F64, generator=g)
+    form, _, _ = bounds._state(zc, zr, T, 1)
+    Tq = [[Fraction(float(v)) for v in row] for row in T]
+    misses = 0
+    for b in range(0, 200, 10):
+        for s in itertools.product([-1, 1], repeat=6):
+            z = [Fraction(float(zc[b, j])) + s[j] * Fraction(float(zr[b, j])) for j in range(6)]
+            for i in range(6):
+                exact = sum(Tq[i][j] * z[j] for j in range(6))
+                value = Fraction(float(form.c[b, i])) + sum(s[j] * Fraction(float(form.g[b, j, i])) for j in range(6))
+                misses += abs(exact - value) > Fraction(float(form.r[b, i]))
+    assert misses == 0

@@ -68,10 +68,10 @@ class AffineForm:
 
     # ------------------------------------------------------------------ construction
     @staticmethod
-    def affine_input(center: torch.Tensor, matrix: torch.Tensor) -> "AffineForm":
-        """x = center + matrix s, exactly: center [B, n], matrix [B, n, d]."""
+    def affine_input(center: torch.Tensor, matrix: torch.Tensor, radius: torch.Tensor | None = None) -> "AffineForm":
+        """x = center + matrix s (+ [-radius, radius]): center [B, n], matrix [B, n, d]."""
         coef = torch.cat([center[:, None, :], matrix.transpose(1, 2)], 1)
-        return AffineForm(coef.contiguous(), torch.zeros_like(center))
+        return AffineForm(coef.contiguous(), torch.zeros_like(center) if radius is None else radius)
 
     @staticmethod
     def constant(value: torch.Tensor, d: int, radius: torch.Tensor | None = None) -> "AffineForm":
@@ -181,7 +181,10 @@ class AffineForm:
         if isinstance(other, AffineForm):
             a, b = _aligned(self, other)
             err = ELEMENTWISE_MARGIN * (a.magnitude() + b.magnitude())
-            return self._new(a.coef + b.coef, a.r + b.r + err)
+            # The aligned operand's kind: over its (padded) coordinates, whichever side
+            # had fewer symbols (self's own _new would read the new symbol rows as
+            # second-order coefficients).
+            return a._new(a.coef + b.coef, a.r + b.r + err)
         return self.add_constant(other)
 
     __radd__ = __add__
@@ -413,13 +416,13 @@ class TaylorForm(AffineForm):
         return TaylorForm.constant(value, self._d, radius, self._b)
 
     @staticmethod
-    def affine_input(center: torch.Tensor, matrix: torch.Tensor) -> "TaylorForm":
+    def affine_input(center: torch.Tensor, matrix: torch.Tensor, radius: torch.Tensor | None = None) -> "TaylorForm":
         B, n = center.shape
         d = matrix.shape[-1]
         coef = torch.zeros(B, 1 + d + d * (d + 1) // 2, n, dtype=DTYPE)
         coef[:, 0] = center
         coef[:, 1:1 + d] = matrix.transpose(1, 2)
-        return TaylorForm(coef, torch.zeros_like(center), d)
+        return TaylorForm(coef, torch.zeros_like(center) if radius is None else radius, d)
 
     @staticmethod
     def constant(value: torch.Tensor, d: int, radius: torch.Tensor | None = None,
@@ -829,9 +832,14 @@ def tighten_many(requests: list) -> list:
     row stopping early once its bound is below ``goal`` or provably cannot get there (a
     decision's threshold: the bound stays sound, only less tight where it was already
     decided; None: never). Returns the new bounds, in order."""
-    gs, Hs, cs, rs, goals, rows = [], [], [], [], [], []
+    gs, Hs, cs, goals, rows = [], [], [], [], []
     for q, bound, where, goal, side in requests:
         idx = torch.arange(len(bound)) if where is None else torch.nonzero(where)[:, 0]
+        # A form with a non-finite coefficient (an enclosure that failed) is not searched:
+        # its interval bound, NaN or infinite, stands and decides nothing.
+        finite = (torch.isfinite(q.c[idx]) & torch.isfinite(q.r[idx]) & torch.isfinite(q.g[idx]).all(-1)
+                  & torch.isfinite(q.H[idx]).flatten(1).all(-1))
+        idx = idx[finite]
         rows.append(idx)
         if len(idx) == 0 or q.g.shape[-1] == 0:
             continue
@@ -864,7 +872,11 @@ def tighten_many(requests: list) -> list:
 
 def _aligned(*forms: AffineForm) -> list:
     """The forms over the same number of coordinates (fresh symbols are appended in order,
-    so a form with fewer coordinates has zero weight on the later ones)."""
+    so a form with fewer coordinates has zero weight on the later ones). Forms of
+    different kinds (affine and second-order) lay out their coefficients differently and
+    are refused."""
+    if len({type(f) for f in forms}) > 1:
+        raise TypeError(f"cannot combine enclosures of kinds {sorted({type(f).__name__ for f in forms})}")
     d = max(f.d for f in forms)
     return [f.padded(d) for f in forms]
 

@@ -1,0 +1,230 @@
+"""Every candidate of one lander: shares of the budget, the proved sets' sizes and their
+sampled cross-check."""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+from typing import Callable, Optional
+
+import numpy as np
+
+from certification.lyapunov import NeuralLyapunov, QuadraticLyapunov
+from certification.verification.candidates import lyapunov_equation_P, sdp_candidate
+from certification.verification.graph import CandidateGraph, ClosedLoopBounds
+from certification.verification.search import (CandidateProblem, _branching_map, _scaled, v_at_most,
+                                               verify_candidate)
+from certification.verification.settings import VerificationSettings
+from controllers.policy import PolicyNetwork
+from landers.spec import LandingTolerances
+
+
+def describe_verified_set(bounds: ClosedLoopBounds, problem: CandidateProblem, level: float,
+                          settings: VerificationSettings, seconds: float) -> dict:
+    """Sizes of {x in D : V(x) <= level} a reader can picture.
+
+    ``box_fraction`` and ``xmc_mass`` are shares of independent samples (of the
+    initial-condition box and of X_MC) that fall inside; they measure the set, they do
+    not certify anything. ``inner_box_half_widths`` is proved: the largest box around
+    the target, shaped like the initial-condition box, on which the bounds show V <= level."""
+    spec = problem.spec
+    D_lo, D_hi = problem.domain_lower, problem.domain_upper
+    rng = np.random.default_rng(settings.seed)
+    n = settings.sample_states
+    out = {"size_samples": int(n)}
+    for name, X in (("box_fraction", spec.sample_initial_states(rng, n)), ("xmc_mass", spec.sample_xmc(rng, n))):
+        in_d = np.all((X >= D_lo) & (X <= D_hi), 1)
+        v = np.concatenate([bounds.true_value(X[i:i + 65536]) for i in range(0, n, 65536)])
+        out[name] = float(np.mean(in_d & (v <= level)))
+    w = np.maximum(np.abs(spec.box_lower), np.abs(spec.box_upper))
+    t_max = float(np.min(np.minimum(np.abs(D_lo), D_hi) / w))
+    corners = np.array(np.meshgrid(*[[-1.0, 1.0]] * spec.num_states)).reshape(spec.num_states, -1).T
+    probe = np.concatenate([corners, rng.uniform(-1, 1, (4000, spec.num_states))])
+    lo, hi = 0.0, t_max
+    for _ in range(40):  # the largest factor whose probes stay below the level
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if bounds.true_value(probe * (mid * w)).max() <= level else (lo, mid)
+    out["inner_box_half_widths"], out["inner_box_proved"] = None, False
+    deadline = time.perf_counter() + seconds
+    for f in (1.0, 0.95, 0.9, 0.8, 0.65, 0.5, 0.35, 0.2, 0.1, 0.05):
+        t = f * lo
+        if t <= 0:
+            break
+        left = deadline - time.perf_counter()
+        if left <= 0:
+            break
+        # A third of what is left: an undecided large box must not take the time of the
+        # smaller ones after it, which are easier to prove.
+        if v_at_most(bounds, -t * w, t * w, level, left / 3) is True:
+            out["inner_box_half_widths"], out["inner_box_proved"] = (t * w).tolist(), True
+            break
+    return out
+
+
+
+def verify_lander(policy: PolicyNetwork, nnlf: NeuralLyapunov, settings: VerificationSettings,
+                  tolerances: LandingTolerances, domain_lower: np.ndarray, domain_upper: np.ndarray,
+                  sdp_P: Optional[np.ndarray] = None, checkpoint_dir: Optional[Path] = None,
+                  progress: bool = True, log: Callable[[str], None] = print,
+                  scheduler: Optional[str] = None, device=None) -> dict:
+    """{candidate: record} for the candidates in ``settings.candidates``.
+
+    The candidates share ``settings.budget_minutes``: each, in the order quadratic_half,
+    quadratic_sdp, quadratic_lyapunov, nnlf (cheapest first), gets an equal share of the
+    time still left, so what a candidate does not need (one that grows near the target is
+    refused in milliseconds) goes to those after it. Of a share, 10 % describes a proved
+    set (describe_verified_set), the cross-check's expected time (check_seconds) is kept
+    for sampled_check when it is at most CHECK_SHARE of the share (else the check runs
+    past the budget), and the branch and bound gets the rest.
+    Each record's ``sampled_check`` gives the check's seconds, the pilot's estimate of
+    them and the seconds kept.
+
+    Args:
+        policy, nnlf: the trained policy and NNLF.
+        tolerances: the landing tolerances the inner set must lie in.
+        domain_lower, domain_upper: the box D [state units].
+        sdp_P: the SOS stage's best quadratic on expert pairs (None: not available).
+        checkpoint_dir: where each candidate's queue is checkpointed (None: nowhere).
+        scheduler: a Dask scheduler's address to bound boxes on (None: local processes).
+        device: where the sampled values run ("cpu", the default, or "cuda"): the
+            search's refutation samples and the cross-check of each proved set; the
+            bounds are computed on the CPU.
+    """
+    settings.validate()
+    spec = policy.spec
+    total = 60.0 * settings.budget_minutes
+    clock = time.perf_counter()
+    P_lyap = lyapunov_equation_P(policy)
+    made = {
+        "nnlf": (nnlf, None),
+        "quadratic_half": (QuadraticLyapunov(num_states=spec.num_states), None),
+        "quadratic_lyapunov": (QuadraticLyapunov(P_lyap, spec.num_states) if P_lyap is not None else None,
+                               "the closed loop's linearisation at hover is not Hurwitz"),
+        "quadratic_sdp": (sdp_candidate(sdp_P, spec), "the SOS stage found no best quadratic (its SDP failed "
+                                                       "or the stage did not run)"),
+    }
+    out = {}
+    order = [c for c in ("quadratic_half", "quadratic_sdp", "quadratic_lyapunov", "nnlf") if c in settings.candidates]
+    for i, name in enumerate(order):
+        per = max(total - (time.perf_counter() - clock), 0.0) / (len(order) - i)
+        candidate, why_not = made[name]
+        if candidate is None:
+            out[name] = {"candidate": name, "sound": False, "level": 0.0, "reason": why_not, "boxes": 0,
+                         "seconds": 0.0, "budget_seconds": per, "domain_lower": list(map(float, domain_lower)),
+                         "domain_upper": list(map(float, domain_upper))}
+            continue
+        problem = CandidateProblem(name, candidate, policy, spec, np.asarray(domain_lower, float),
+                                   np.asarray(domain_upper, float), tolerances)
+        ck = Path(checkpoint_dir) / f"verify_{name}.ckpt" if checkpoint_dir is not None else None
+        size_share = 0.1
+        graph = CandidateGraph(candidate)
+        bounds = ClosedLoopBounds(graph, policy, spec, _branching_map(graph, policy, spec)[0], sample_device=device)
+        # The cross-check of a proved set comes out of the candidate's share too, at the
+        # time a pilot batch says it will take, when that is at most CHECK_SHARE of it.
+        # When it is more (one torch thread, as beside another lander; a slow machine),
+        # the search keeps the whole share, which it then needs, and the check runs past
+        # the budget.
+        expected = check_seconds(bounds, problem, settings.check_samples)
+        reserve = expected if expected <= CHECK_SHARE * per else 0.0
+        rec = verify_candidate(problem, settings, per * (1 - size_share) - reserve, ck, progress, log, scheduler,
+                               device)
+        if rec["sound"]:
+            proved_in = _scaled(problem, rec["scale"])  # the box the set was proved in
+            rec.update(describe_verified_set(bounds, proved_in, rec["level"], settings, per * size_share))
+            t = time.perf_counter()
+            rec["sampled_check"] = sampled_check(bounds, proved_in, rec["level"], rec["inner_level"],
+                                                 settings.check_samples, settings.seed + 1)
+            rec["sampled_check"].update({"seconds": time.perf_counter() - t, "seconds_expected": expected,
+                                         "seconds_reserved": reserve})
+        else:
+            rec.update({"box_fraction": 0.0, "xmc_mass": 0.0, "inner_box_half_widths": None, "inner_box_proved": False})
+        if isinstance(candidate, QuadraticLyapunov):
+            rec["P"] = candidate.P.numpy().tolist()
+        rec["budget_seconds"] = per
+        out[name] = rec
+        log(f"[{spec.name}] verify {name}: {'sound' if rec['sound'] else 'not sound'}, level {rec['level']:.4g}, "
+            f"inner {rec.get('inner_level', float('nan')):.3g}, {rec['boxes']} boxes in {rec['seconds']:.0f} s")
+    return {name: out[name] for name in settings.candidates}
+
+
+
+CHECK_SHARE = 0.1
+"""The most of a candidate's share that is kept for the cross-check of its proved set
+[-]; a check expected to take longer is not kept for and runs past the budget. Small,
+because the time kept is taken from the search: at one torch thread (each lander of
+``--lander both``) the quick preset's NNLFs need their whole share, and the point mass's
+does not close its first shell in it (README, "`--lander both` on two cores")."""
+CHECK_PER_RAY = 20
+"""States drawn along each direction by sampled_check."""
+CHECK_SCAN_POINTS = 16
+"""Radii of sampled_check's geometric scan along a ray, from 10^-4 of D's reach to all of it."""
+CHECK_BISECTIONS = 12
+"""Bisection steps after the scan: the boundary's radius to 2^-12 of a scan step (a
+factor 1.85), so to 0.02 %; a state drawn beyond it has V > level and is left out."""
+
+
+def sampled_check(bounds: ClosedLoopBounds, problem: CandidateProblem, level: float, rho: float, count: int,
+                  seed: int = 11, per_ray: int = CHECK_PER_RAY, chunk: int = 4096) -> dict:
+    """An independent sampled cross-check of a proved set {rho <= V <= level}: directions
+    uniform on the sphere of the branching coordinates, and along each, ``per_ray``
+    independent radii R U^(1/n) with R where the ray first leaves {V <= level} (or D);
+    ``count`` states in all. Returns how many fell in the set and how many of those have
+    V_dot >= 0, which a proof admits none of. ``chunk`` rays are scanned at a time: for
+    the NNLF a chunk of 65,536 rays made [2 M, 300] float64 layers that spent the time on
+    memory traffic (69 s for 10^6 states against 3.8 s for 10^5)."""
+    spec = problem.spec
+    n = spec.num_states
+    rng = np.random.default_rng(seed)
+    T = bounds.T.numpy()
+    D_lo, D_hi = problem.domain_lower, problem.domain_upper
+    inside = violations = 0
+    worst = -math.inf
+    rays = max(1, count // per_ray)
+    for start in range(0, rays, chunk):
+        m = min(chunk, rays - start)
+        u = rng.normal(size=(m, n))
+        u /= np.linalg.norm(u, axis=1, keepdims=True)
+        step = u @ T.T  # x per unit of z along each ray
+        with np.errstate(divide="ignore", invalid="ignore"):
+            reach = np.where(step > 0, D_hi / step, np.where(step < 0, D_lo / step, np.inf)).min(1)
+        # The first radius where V exceeds the level: a geometric scan, then bisection.
+        grid = reach[:, None] * np.geomspace(1e-4, 1.0, CHECK_SCAN_POINTS)[None]
+        v = bounds.true_value((step[:, None, :] * grid[..., None]).reshape(-1, n)).reshape(m, -1)
+        above = v > level
+        k = np.where(above.any(1), above.argmax(1), grid.shape[1] - 1)
+        lo = np.where(k > 0, grid[np.arange(m), np.maximum(k - 1, 0)], 0.0)
+        hi = np.where(above.any(1), grid[np.arange(m), k], reach)
+        for _ in range(CHECK_BISECTIONS):
+            mid = 0.5 * (lo + hi)
+            up = bounds.true_value(step * mid[:, None]) > level
+            lo, hi = np.where(up, lo, mid), np.where(up, mid, hi)
+        radius = hi[:, None] * rng.uniform(size=(m, per_ray)) ** (1 / n)
+        x = (step[:, None, :] * radius[..., None]).reshape(-1, n)
+        v, vd = bounds.true_values(x)
+        keep = (v >= rho) & (v <= level) & np.all((x >= D_lo) & (x <= D_hi), 1)
+        inside += int(keep.sum())
+        violations += int((keep & (vd >= 0)).sum())
+        if keep.any():
+            worst = max(worst, float(vd[keep].max()))
+    return {"samples": int(rays * per_ray), "directions": int(rays), "inside": inside, "violations": violations,
+            "worst_vdot": worst}
+
+
+def check_seconds(bounds: ClosedLoopBounds, problem: CandidateProblem, count: int,
+                  pilot: int = ClosedLoopBounds.SAMPLE_ROWS) -> float:
+    """The expected wall time of ``sampled_check(..., count)`` [s], from one timed batch of
+    ``pilot`` states: V at (scan points + bisections) radii per ray, then V and V_dot at
+    every state drawn."""
+    if count <= 0:
+        return 0.0
+    x = np.random.default_rng(0).uniform(problem.domain_lower, problem.domain_upper, (pilot, problem.spec.num_states))
+    bounds.true_value(x[:8]), bounds.true_values(x[:8])  # first calls build what later calls reuse
+    t = time.perf_counter()
+    bounds.true_value(x)
+    per_v = (time.perf_counter() - t) / pilot
+    t = time.perf_counter()
+    bounds.true_values(x)
+    per_vd = (time.perf_counter() - t) / pilot
+    rays = max(1, count // CHECK_PER_RAY)
+    return rays * (CHECK_SCAN_POINTS + CHECK_BISECTIONS) * per_v + rays * CHECK_PER_RAY * per_vd

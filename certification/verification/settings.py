@@ -1,0 +1,85 @@
+"""The verification stage's typed settings (YAML section ``verification``)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from landers.errors import raise_first_bad
+
+CANDIDATES = ("nnlf", "quadratic_lyapunov", "quadratic_sdp", "quadratic_half")
+CHECKPOINT_FORMAT = "pinpoint-verification-checkpoint-v2"  # v2: floors and the boxes set aside
+
+
+@dataclasses.dataclass
+class VerificationSettings:
+    """The sound verification stage (YAML section ``verification``)."""
+
+    budget_minutes: float = 3.0
+    """Wall-clock budget per lander [min], shared by the candidates, the cross-checks of
+    their proved sets included (see verify_lander)."""
+    candidates: tuple = CANDIDATES
+    """Which candidates to verify: nnlf, quadratic_lyapunov (A^T P + P A = -I at hover),
+    quadratic_sdp (the SOS stage's best P on expert pairs), quadratic_half (V = x^T x / 2)."""
+    batch_boxes: int = 512
+    """Boxes split per step (each gives two children, bounded in one batch)."""
+    processes: int = 0
+    """Local processes that bound boxes side by side, this one included; 0: one per torch
+    thread this process may use (torch.get_num_threads(): the cores, or 1 for a lander run
+    side by side with another)."""
+    bound_chunk: int = 128
+    """Boxes bounded per call of the enclosures. The second-order forms are
+    [chunk, 28, width] float64 tensors; small chunks keep them in cache, where a chunk of
+    1,024 spends its time on memory traffic and page faults (benchmarks/verification.py
+    measures the rates). Bounds differ between chunk sizes by float64 rounding only (BLAS
+    blocks a product differently); each is sound."""
+    delta_fraction: float = 0.01
+    """delta = delta_fraction * |gamma| * rho, gamma < 0 the candidate's local growth
+    rate [1/s]: the margin (b) asks for, as a small share of the decay at the inner level."""
+    inner_search_share: float = 0.05
+    """Share of a candidate's budget for the bound behind (c) [-]."""
+    inner_level_fraction: float = 1.0 / 16.0
+    """The NNLF's rho as a share of the largest inner level the tolerances allow (the
+    proved lower bound of V on the tolerance box's faces) [-]. Any share in (0, 1] keeps
+    (c). The NNLF's layers are nonlinear at the tolerances' scale, and its enclosures over
+    a box tighten relative to V_dot towards the target, so a small rho lets the first
+    rounds prove their shells quickly; each round then grows the level 4-fold outwards
+    from the last (see verify_candidate)."""
+    quadratic_inner_level_fraction: float = 1.0
+    """The same share for the quadratic candidates [-]. Their V is exact at every scale
+    and the loop is nearly linear at the tolerances', so a smaller rho only adds rounds."""
+    face_search_share: float = 0.02
+    """Share of a candidate's budget for each branch and bound on V over a round box's
+    faces while choosing the box (see _domain_scale) [-]."""
+    boundary_search_share: float = 0.15
+    """Share of a candidate's budget kept for proving (a) at the level reached [-]."""
+    checkpoint_seconds: float = 30.0
+    """How often the branch-and-bound queue is written to disk [s]."""
+    sample_states: int = 100000
+    """States sampled to report a verified set's size (box_fraction, xmc_mass) [-]."""
+    check_samples: int = 1000000
+    """States drawn to cross-check every proved set by sampling (a proof admits no state
+    with V_dot >= 0 there) [-]."""
+    seed: int = 7
+
+    def validate(self) -> None:
+        bad = [c for c in self.candidates if c not in CANDIDATES]
+        raise_first_bad("verification", self, [
+            ("budget_minutes", self.budget_minutes > 0, "must be > 0 (the --budget-minutes of 'pinpoint verify')"),
+            ("candidates", len(self.candidates) >= 1 and not bad, f"must be some of {', '.join(CANDIDATES)}"),
+            ("batch_boxes", self.batch_boxes >= 1, "must be >= 1"),
+            ("bound_chunk", self.bound_chunk >= 1, "must be >= 1"),
+            ("processes", int(self.processes) == self.processes and self.processes >= 0,
+             "must be an integer >= 0 (0: one per torch thread)"),
+            ("delta_fraction", 0 < self.delta_fraction < 1, "must be in (0, 1)"),
+            ("inner_search_share", 0 < self.inner_search_share < 1, "must be in (0, 1)"),
+            ("inner_level_fraction", 0 < self.inner_level_fraction <= 1, "must be in (0, 1]"),
+            ("quadratic_inner_level_fraction", 0 < self.quadratic_inner_level_fraction <= 1, "must be in (0, 1]"),
+            ("face_search_share", 0 < self.face_search_share < 0.2, "must be in (0, 0.2)"),
+            ("boundary_search_share", 0 < self.boundary_search_share < 1 - self.inner_search_share,
+             "must be in (0, 1 - inner_search_share)"),
+            ("checkpoint_seconds", self.checkpoint_seconds > 0, "must be > 0"),
+            ("sample_states", self.sample_states >= 1, "must be >= 1"),
+            ("check_samples", self.check_samples >= 0, "must be >= 0"),
+        ])
+
+
