@@ -63,6 +63,8 @@ def _proved_phrase(name: str, v: dict) -> str:
     hw = v.get("inner_box_half_widths")
     if hw:
         bits.append("largest box inside ±(" + ", ".join(f"{h:.2g}" for h in hw) + ")")
+    if v.get("tolerance_box_multiple"):
+        bits.append(f"{v['tolerance_box_multiple']:.3g} × the tolerances' box inside")
     mass, n = v.get("xmc_mass"), v.get("size_samples")
     if mass == 0 and n:
         bits.append(f"X_MC mass 0 of {n:,} samples")
@@ -81,6 +83,12 @@ def summary_lines(rep: dict) -> list:
         proved = [_proved_phrase(CANDIDATE_NAMES.get(n, n), v) for n, v in ver.items() if v.get("sound")]
         if proved:
             certified.append(f"{lander}: " + "; ".join(proved))
+        for n, v in ver.items():
+            if inside_tolerances(v):
+                failed.append(f"{lander}: {CANDIDATE_NAMES.get(n, n)}'s proved set lies inside the landing tolerances: "
+                              "it proves nothing about landing")
+        if "reach" in r:
+            certified.append(reach_sentence(lander, r["reach"]))
         not_proved = [n for n, v in ver.items() if not v.get("sound")]
         if not_proved:
             failed.append(f"{lander}: not proved: {', '.join(not_proved)}")
@@ -248,6 +256,8 @@ def write_report(run_dir: Path) -> Path:
         ver = r.get("verification")
         if ver:
             L += verified_section(lander, ver)
+        if r.get("reach"):
+            L += reach_section(lander, r["reach"])
         ds = r.get("dataset")
         if ds:
             L += ["### Dataset", "", "| split | trajectories | pairs |", "|---|---|---|"]
@@ -300,26 +310,28 @@ def verified_section(lander: str, ver: dict) -> list:
          "refute. `box_fraction` and `xmc_mass` are sampled shares of the initial-condition box and of X_MC "
          "inside the proved set: sizes, not certificates.", "",
          "| candidate | sound | level c | inner level ρ | δ [1/s·V] | reach time bound [s] | boxes | seconds / budget "
-         "| box_fraction | xmc_mass | proved box around the target (half-widths) |",
-         "|---|---|---|---|---|---|---|---|---|---|---|"]
+         "| box_fraction | xmc_mass | proved box around the target (half-widths) | tolerance box × k proved inside |",
+         "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, rec in ver.items():
         L.append(f"| {CANDIDATE_NAMES.get(name, name)} | {'**yes**' if rec.get('sound') else 'no'} "
                  f"| {_f(rec.get('level'))} | {_f(rec.get('inner_level'))} | {_f(rec.get('delta'))} "
                  f"| {_f(rec.get('reach_time_bound'))} | {rec.get('boxes', '—')} "
                  f"| {_f(rec.get('seconds'), '{:.0f}')} / {_f(rec.get('budget_seconds'), '{:.0f}')} "
                  f"| {_pct(rec.get('box_fraction'))} | {_pct(rec.get('xmc_mass'))} "
-                 f"| {_widths(rec.get('inner_box_half_widths'))} |")
+                 f"| {_widths(rec.get('inner_box_half_widths'))} | {_f(rec.get('tolerance_box_multiple'), '{:.3g}')} |")
     L.append("")
     for name, rec in ver.items():
         label = CANDIDATE_NAMES.get(name, name)
         if rec.get("sound"):
             tol = rec.get("tolerances", {})
-            L.append(f"- **{label}**: every trajectory that starts in {{V ≤ {rec['level']:.4g}}} stays in it and "
-                     f"reaches {{V ≤ {rec['inner_level']:.3g}}}, which lies inside the landing tolerances (position "
-                     f"< {tol.get('position')} m, velocity < {tol.get('velocity')} m/s"
+            L.append(f"- **{label}**: every trajectory that starts in {{V ≤ {rec['level']:.4g}}} ∩ D_c (D_c: the box "
+                     f"±{_widths(rec.get('domain_upper'))}) stays in it and reaches {{V ≤ {rec['inner_level']:.3g}}} "
+                     f"within (c − ρ)/δ = {rec['reach_time_simple']:.3g} s, by the level-wise bound on V̇ within "
+                     f"{rec['reach_time_bound']:.3g} s. V > ρ is proved on the faces of the box inscribed in the "
+                     f"landing tolerances (position < {tol.get('position')} m, velocity < {tol.get('velocity')} m/s"
                      + (f", tilt < {tol.get('tilt')} rad" if lander == "rigid-body" else "")
-                     + f"), within (c − ρ)/δ = {rec['reach_time_simple']:.3g} s, and by the level-wise bound on "
-                       f"V̇ within {rec['reach_time_bound']:.3g} s; it never leaves it again.")
+                     + "), so the part of {V ≤ ρ} around the target lies inside them.")
+            L.append("  " + funnel_sentence(rec))
         else:
             why = rec.get("reason") or "not proved"
             cex = rec.get("counterexample")
@@ -327,3 +339,62 @@ def verified_section(lander: str, ver: dict) -> list:
             L.append(f"- **{label}**: not proved: {why}.{extra}")
     L.append("")
     return L
+
+
+def inside_tolerances(rec: dict) -> bool:
+    """Whether a sound record's whole proved set lies inside the landing tolerances: its
+    level is below the proved lower bound of V on the faces of the tolerances' box."""
+    floor = (rec.get("inner_search") or {}).get("lower")
+    return bool(rec.get("sound") and not rec.get("contains_tolerance_box") and floor is not None
+                and rec["level"] < floor)
+
+
+def funnel_sentence(rec: dict) -> str:
+    """One sentence on what a sound record says about landing."""
+    k = rec.get("tolerance_box_multiple") or 0.0
+    hw = _widths(rec.get("tolerance_box_half_widths"))
+    if rec.get("contains_tolerance_box"):
+        return (f"The proved set contains {k:.3g} × the tolerances' box ±{hw}: states that reach it stay in it, and "
+                "with it the landing tolerances' box is a proved funnel.")
+    if inside_tolerances(rec):
+        return ("The whole proved set lies inside the landing tolerances (its level is below V's proved minimum on "
+                "their box's faces): this proof says nothing about landing, only that a lander already landed stays "
+                "near the target.")
+    return f"The proved set does not contain the tolerances' box ±{hw} (no multiple of it was proved inside)."
+
+
+def reach_sentence(lander: str, reach: dict) -> str:
+    """The report's one sentence per lander on the reach certificate."""
+    if not reach:
+        return f"{lander}: no reach certificate was run."
+    if not reach.get("sound") or not reach.get("proved_boxes"):
+        return (f"{lander}: no share of the initial-condition box is proved to land (reach level "
+                f"w = {_f(reach.get('level'), '{:.3g}')}, {reach.get('proved_boxes', 0)} sub-boxes proved; sampled, "
+                f"{_pct(reach.get('sampled_fraction'))} of {reach.get('sampled_states', '?'):,} uniform draws of the box "
+                "lie in {W ≤ w}).")
+    return (f"{lander}: {_pct(reach['proved_volume_fraction'])} of the initial-condition box (by volume, "
+            f"{reach['proved_boxes']} proved sub-boxes) is proved to reach the landing tolerances' box within "
+            f"{reach['time_bound']:.3g} s (sampled: {_pct(reach.get('sampled_fraction'))} of "
+            f"{reach.get('sampled_states', 0):,} uniform draws lie in {{W ≤ {reach['level']:.3g}}}).")
+
+
+def reach_section(lander: str, reach: dict) -> list:
+    """The report's "Reach certificate" subsection."""
+    rows = [("sound (some level w > 0 proved)", "**yes**" if reach.get("sound") else "no"),
+            ("level w of W proved [W units: time to go / time scale]", _f(reach.get("level"))),
+            ("ε, the proved decrease of W outside the target box [W/s]", _f(reach.get("epsilon"))),
+            ("proved sub-boxes of the initial-condition box", reach.get("proved_boxes")),
+            ("their share of the box's volume (sound)", _pct(reach.get("proved_volume_fraction"))),
+            ("share of uniform draws of the box in {W ≤ w} (sampled)",
+             f"{_pct(reach.get('sampled_fraction'))} of {reach.get('sampled_states', 0):,}"),
+            ("landing-time bound from the proved sub-boxes, max W / ε [s]", _f(reach.get("time_bound"))),
+            ("seconds", _f(reach.get("seconds"), "{:.0f}")),
+            ("proved sub-boxes file", reach.get("boxes_file") or "—")]
+    for rd in reach.get("rounds", []):
+        rows.append((f"round {rd['round']}: level, boxes bounded, boxes left open",
+                     f"{_f(rd['level'])}, {rd['boxes']}, {rd['open']}"))
+    return [*_value_table("Reach certificate (sound bounds on the true closed loop)", rows)[:-1],
+            "", "W is a learned time to go; proved: Ẇ ≤ −ε on {W ≤ w} ∩ D outside the target box G (the landing "
+            "tolerances' inscribed box), W > w on D's boundary boxes, and W ≤ w on each proved sub-box, so every "
+            "trajectory from those sub-boxes enters G within max W / ε seconds.", "",
+            reach_sentence(lander, reach), ""]

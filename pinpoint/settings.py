@@ -17,7 +17,7 @@ from certification.certificates import CertificateSettings
 from certification.monte_carlo import MonteCarloSettings
 from certification.nnlf_training import ConstrainedSettings, LocalDecaySettings, NnlfSettings, PolishSettings
 from certification.sos import SosSettings
-from certification.verification import VerificationSettings
+from certification.verification import ReachSettings, VerificationSettings
 from controllers.cloning import ImitationSettings
 from controllers.expert import ExpertSettings
 from controllers.refinement import RefinementSettings
@@ -90,6 +90,7 @@ class StudySettings:
     monte_carlo: MonteCarloSettings = dataclasses.field(default_factory=MonteCarloSettings)
     sos: SosSettings = dataclasses.field(default_factory=SosSettings)
     verification: VerificationSettings = dataclasses.field(default_factory=VerificationSettings)
+    reach: ReachSettings = dataclasses.field(default_factory=ReachSettings)
     by_lander: dict = dataclasses.field(default_factory=dict)
     """Per-lander overrides, in the same shape as the settings, e.g.
     {"rigid-body": {"local_decay": {"learning_rate": 1e-4}}}; stages see
@@ -235,6 +236,9 @@ def preset(name: str) -> StudySettings:
         s.certificates.p_satisfy = 0.99999
         s.monte_carlo.landings = 1000
         s.verification.budget_minutes = 240.0
+        s.reach.max_boxes = 2_000_000
+        s.reach.rounds = 4
+        s.reach.epochs = 4000
         return s
     raise InputError(f"unknown preset {name!r}: choose one of {', '.join(PRESETS)}")
 

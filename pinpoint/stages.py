@@ -672,6 +672,33 @@ def stage_verify(run: Run, lander: str, s: StudySettings, log: Log = print,
     run.update_report(lander, "verification", read_json(d / "verification.json"))
 
 
+def stage_reach(run: Run, lander: str, s: StudySettings, log: Log = print, scheduler: Optional[str] = None,
+                max_boxes: Optional[int] = None) -> None:
+    """The reach certificate (certification.verification.reach): W, a learned time to go,
+    trained and proved over D in ``reach.rounds`` counterexample-guided rounds, then the
+    proved sub-boxes of the initial-condition box -> reach.json, reach_W.pt and
+    reach_boxes.json. Its budget is a count of boxes (``max_boxes`` overrides
+    reach.max_boxes), so a rerun repeats it."""
+    from certification.verification import certify_reach
+
+    d = run.lander_dir(lander)
+    _require_policy(d)
+    rs = dataclasses.replace(s.reach, max_boxes=int(max_boxes or s.reach.max_boxes))
+    rs.validate()
+    tolerances = s.monte_carlo.tolerances()
+
+    def fn():
+        policy = PolicyNetwork.load(d / "policy.pt")
+        rec = certify_reach(policy, rs, tolerances, folder=d, log=log, scheduler=scheduler)
+        write_json_atomic(d / "reach.json", rec)
+        return {}
+
+    key = {"train": _final_key(run, lander), "reach": dataclasses.asdict(rs),
+           "tolerances": dataclasses.asdict(tolerances)}
+    run.stage(lander, "reach", key, ["reach.json", "reach_boxes.json", "reach_W.pt"], fn, log)
+    run.update_report(lander, "reach", read_json(d / "reach.json"))
+
+
 def lander_pipeline(run: Run, lander: str, s: StudySettings, workers: int, log: Log = print,
                     scheduler: Optional[str] = None) -> None:
     """Every stage of 'pinpoint run' for one lander, in order (cached stages are skipped).
@@ -700,3 +727,5 @@ def lander_pipeline(run: Run, lander: str, s: StudySettings, workers: int, log: 
     stage_simulate(run, lander, s, workers, log, scheduler=scheduler)
     stage_sos(run, lander, s, data, log)
     stage_verify(run, lander, s, log, scheduler=scheduler)
+    if s.reach.enabled:
+        stage_reach(run, lander, s, log, scheduler=scheduler)

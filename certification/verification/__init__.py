@@ -45,6 +45,7 @@ from certification.verification.settings import CANDIDATES, VerificationSettings
 from certification.verification.graph import CandidateGraph, ClosedLoopBounds
 from certification.verification.candidates import lyapunov_equation_P
 from certification.verification.search import CandidateProblem, minimum_of_v, reach_time, v_at_most, verify_candidate
+from certification.verification.reach import ReachSettings, certify_reach
 from certification.verification.lander import CHECK_SHARE, describe_verified_set, sampled_check, verify_lander
 
 __all__ = ["CANDIDATES", "CHECK_SHARE", "CandidateGraph", "CandidateProblem", "ClosedLoopBounds",

@@ -46,7 +46,7 @@ def describe_verified_set(bounds: ClosedLoopBounds, problem: CandidateProblem, l
         mid = 0.5 * (lo + hi)
         lo, hi = (mid, hi) if bounds.true_value(probe * (mid * w)).max() <= level else (lo, mid)
     out["inner_box_half_widths"], out["inner_box_proved"] = None, False
-    deadline = time.perf_counter() + seconds
+    deadline = time.perf_counter() + seconds / 2
     for f in (1.0, 0.95, 0.9, 0.8, 0.65, 0.5, 0.35, 0.2, 0.1, 0.05):
         t = f * lo
         if t <= 0:
@@ -59,6 +59,49 @@ def describe_verified_set(bounds: ClosedLoopBounds, problem: CandidateProblem, l
         if v_at_most(bounds, -t * w, t * w, level, left / 3) is True:
             out["inner_box_half_widths"], out["inner_box_proved"] = (t * w).tolist(), True
             break
+    out.update(tolerance_box_multiple(bounds, problem, level, seconds / 2, probe))
+    return out
+
+
+def tolerance_half_widths(spec, tolerances: LandingTolerances) -> np.ndarray:
+    """The landing tolerances' inscribed box (half-widths, state units), with the tilt
+    rate, which the tolerances leave free, bounded by the tilt tolerance's number in rad/s
+    (our choice, stated in the report)."""
+    _, hi = tolerances.inscribed_box(spec)
+    hi = np.asarray(hi, float).copy()
+    hi[~np.isfinite(hi)] = tolerances.tilt
+    return hi
+
+
+def tolerance_box_multiple(bounds: ClosedLoopBounds, problem: CandidateProblem, level: float, seconds: float,
+                           probe: np.ndarray) -> dict:
+    """The largest k tried with k x the tolerances' box proved inside {V <= level} (by
+    an upper bound of V over the box, v_at_most): ``tolerance_box_multiple`` (0.0 when
+    none is proved) and ``contains_tolerance_box`` (k >= 1 proved). The factors tried
+    are the sampled estimate's (probes at the box's corners and inside) and fractions of
+    it, largest first, and 1 itself."""
+    h = tolerance_half_widths(problem.spec, problem.tolerances)
+    D_lo, D_hi = problem.domain_lower, problem.domain_upper
+    k_max = float(np.min(np.minimum(np.abs(D_lo), D_hi) / h))
+    lo, hi = 0.0, k_max
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if bounds.true_value(probe * (mid * h)).max() <= level else (lo, mid)
+    tried = sorted({f * lo for f in (1.0, 0.9, 0.75, 0.5, 0.25, 0.1)} | ({1.0} if lo >= 1.0 else set()), reverse=True)
+    out = {"tolerance_box_half_widths": h.tolist(), "tolerance_box_multiple": 0.0, "contains_tolerance_box": False,
+           "tolerance_box_sampled_multiple": lo}
+    deadline = time.perf_counter() + seconds
+    for k in tried:
+        left = deadline - time.perf_counter()
+        if k <= 0 or left <= 0:
+            break
+        if v_at_most(bounds, -k * h, k * h, level, left / 3) is True:
+            out["tolerance_box_multiple"] = float(k)
+            break
+    if out["tolerance_box_multiple"] < 1.0 and lo >= 1.0 and deadline > time.perf_counter():
+        out["contains_tolerance_box"] = v_at_most(bounds, -h, h, level, deadline - time.perf_counter()) is True
+    else:
+        out["contains_tolerance_box"] = out["tolerance_box_multiple"] >= 1.0
     return out
 
 
@@ -111,6 +154,7 @@ def verify_lander(policy: PolicyNetwork, nnlf: NeuralLyapunov, settings: Verific
         candidate, why_not = made[name]
         if candidate is None:
             out[name] = {"candidate": name, "sound": False, "level": 0.0, "reason": why_not, "boxes": 0,
+                         "contains_tolerance_box": False, "tolerance_box_multiple": 0.0,
                          "seconds": 0.0, "budget_seconds": per, "domain_lower": list(map(float, domain_lower)),
                          "domain_upper": list(map(float, domain_upper))}
             continue
@@ -138,7 +182,9 @@ def verify_lander(policy: PolicyNetwork, nnlf: NeuralLyapunov, settings: Verific
             rec["sampled_check"].update({"seconds": time.perf_counter() - t, "seconds_expected": expected,
                                          "seconds_reserved": reserve})
         else:
-            rec.update({"box_fraction": 0.0, "xmc_mass": 0.0, "inner_box_half_widths": None, "inner_box_proved": False})
+            rec.update({"box_fraction": 0.0, "xmc_mass": 0.0, "inner_box_half_widths": None, "inner_box_proved": False,
+                        "tolerance_box_multiple": 0.0, "contains_tolerance_box": False,
+                        "tolerance_box_half_widths": tolerance_half_widths(spec, tolerances).tolist()})
         if isinstance(candidate, QuadraticLyapunov):
             rec["P"] = candidate.P.numpy().tolist()
         rec["budget_seconds"] = per

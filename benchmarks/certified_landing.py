@@ -1,0 +1,95 @@
+"""Certified landings against the budget: for each budget, the proved funnel of every
+Lyapunov candidate (its level and the multiple of the landing tolerances' box proved
+inside it) and the reach certificate (its proved share of the initial-condition box and
+its landing-time bound), for the trained policy of a run folder.
+
+    python benchmarks/certified_landing.py RUN [--lander point-mass] [--minutes 5 15 60]
+                                            [--scheduler tcp://HOST:PORT]
+
+Each budget is split in half: the Lyapunov candidates share one half
+(verify_lander, wall-clock), the reach certificate gets the other as a count of boxes,
+converted from the rate of a timed pilot search on this machine (so the count, not the
+clock, ends it). Each budget starts from scratch (no checkpoint carried over). Writes
+benchmarks/results/certified_landing.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from benchmarks.record import save  # noqa: E402
+from certification.lyapunov import NeuralLyapunov  # noqa: E402
+from certification.verification import VerificationSettings, verify_lander  # noqa: E402
+from certification.verification.graph import CandidateGraph, ClosedLoopBounds  # noqa: E402
+from certification.verification.reach import (ReachSettings, certify_reach, prove_reach, target_box,  # noqa: E402
+                                              train_time_to_go, time_to_target)
+from controllers.policy import PolicyNetwork  # noqa: E402
+from landers.spec import LandingTolerances  # noqa: E402
+
+
+def pilot_rate(policy, settings: ReachSettings, tolerances) -> float:
+    """Boxes per second of the reach search on this machine (a W trained briefly)."""
+    spec = policy.spec
+    G = target_box(spec, tolerances)
+    domain = (spec.domain_lower, spec.domain_upper)
+    X0 = np.random.default_rng(0).uniform(*domain, (64, spec.num_states))
+    X, y = time_to_target(policy, X0, G, settings.horizon, settings.step)
+    W, _ = train_time_to_go(policy, dataclasses.replace(settings, epochs=20), X, y, G, domain)
+    bounds = ClosedLoopBounds(CandidateGraph(W), policy, spec, torch.eye(spec.num_states, dtype=torch.float64))
+    bounds.start_pool(settings.processes or torch.get_num_threads())
+    try:
+        t = time.perf_counter()
+        r = prove_reach(bounds, domain, G, settings.epsilon, 4000, settings.batch_boxes, settings.bound_chunk, False)
+        return r["boxes"] / (time.perf_counter() - t)
+    finally:
+        bounds.close_pool()
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("run", help="a run folder with policy.pt and nnlf.pt")
+    ap.add_argument("--lander", default="point-mass", help="point-mass or rigid-body")
+    ap.add_argument("--minutes", type=float, nargs="+", default=[5.0, 15.0, 60.0], help="budgets [min]")
+    ap.add_argument("--scheduler", help="a Dask scheduler's address for the boxes (default: local processes)")
+    args = ap.parse_args()
+    d = Path(args.run) / args.lander
+    policy = PolicyNetwork.load(d / "policy.pt")
+    V = NeuralLyapunov.load(d / "nnlf.pt")
+    spec = policy.spec
+    tol = LandingTolerances()
+    reach = ReachSettings()
+    rate = pilot_rate(policy, reach, tol)
+    print(f"reach search: {rate:.0f} boxes/s on this machine")
+    rows = []
+    for minutes in args.minutes:
+        with tempfile.TemporaryDirectory() as tmp:
+            ver = verify_lander(policy, V, VerificationSettings(budget_minutes=minutes / 2), tol, spec.domain_lower,
+                                spec.domain_upper, checkpoint_dir=Path(tmp), progress=False, scheduler=args.scheduler)
+            boxes = int(rate * 60 * minutes / 2 / reach.rounds)
+            rec = certify_reach(policy, dataclasses.replace(reach, max_boxes=max(boxes, 100)), tol, progress=False,
+                                scheduler=args.scheduler)
+        for name, v in ver.items():
+            rows.append([args.lander, minutes, name, v["sound"], v["level"], v.get("tolerance_box_multiple", 0.0),
+                         rec["level"], rec["proved_volume_fraction"], rec["sampled_fraction"], rec["time_bound"],
+                         boxes])
+    save("certified_landing", "Certified landings against the budget", ["lander", "budget [min]", "candidate",
+         "sound", "level c", "tolerance box ×k proved inside", "reach level w", "reach proved share (volume)",
+         "reach sampled share", "reach time bound [s]", "reach boxes per round"], rows,
+         notes=[f"Run folder {args.run}; reach search rate {rate:.0f} boxes/s (pilot). The reach columns repeat per "
+                "candidate: one reach certificate per budget."])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
