@@ -95,7 +95,8 @@ def best_quadratic_on_pairs(spec, X: np.ndarray, F: np.ndarray, solver: str = "c
     def program(with_slack: bool):
         prog = MathematicalProgram()
         P = prog.NewSymmetricContinuousVariables(n, "P")
-        prog.AddPositiveSemidefiniteConstraint(P - np.eye(n))
+        with np.errstate(invalid="ignore"):  # symbolic object arrays: see controllers/expert.py's _build
+            prog.AddPositiveSemidefiniteConstraint(P - np.eye(n))
         prog.AddLinearConstraint(sum(P[i, i] for i in range(n)) <= 100.0 * n)
         # 2 x^T P f = sum_jk P_jk (x_j f_k + x_k f_j): linear in P.
         idx = [(j, k) for j in range(n) for k in range(j, n)]

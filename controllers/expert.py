@@ -435,13 +435,17 @@ class FuelOptimalExpert:
             prog.AddBoundingBoxConstraint(
                 -spec.tilt_limit * np.ones(n), spec.tilt_limit * np.ones(n), X[:, spec.tilt_index]
             )
-        F = [self._f_at(X[k], U[k]) for k in range(n)]
-        for k in range(n - 1):
-            defect = X[k + 1] - X[k] - 0.5 * H[k] * (F[k] + F[k + 1])
+        # numpy checks the floating-point flags after each operation on these object
+        # arrays of symbolic Expressions, and Drake's symbolic arithmetic leaves the
+        # "invalid" flag set: the warnings name no number of ours (nothing is evaluated).
+        with np.errstate(invalid="ignore"):
+            F = [self._f_at(X[k], U[k]) for k in range(n)]
+            defects = [X[k + 1] - X[k] - 0.5 * H[k] * (F[k] + F[k + 1]) for k in range(n - 1)]
+            # Trapezoid cost: sum_k h_k (c_k + c_{k+1}) / 2, c_k = sqrt(u_k.u_k + eps).
+            c = [sym.sqrt(U[k].dot(U[k]) + s.smoothing) for k in range(n)]
+        for defect in defects:
             binding = prog.AddConstraint(eq(defect, 0))
             binding.evaluator().SetGradientSparsityPattern(expression_sparsity(binding))
-        # Trapezoid cost: sum_k h_k (c_k + c_{k+1}) / 2, c_k = sqrt(u_k.u_k + eps).
-        c = [sym.sqrt(U[k].dot(U[k]) + s.smoothing) for k in range(n)]
         for k in range(n - 1):
             binding = prog.AddCost(0.5 * H[k] * (c[k] + c[k + 1]))
             binding.evaluator().SetGradientSparsityPattern(expression_sparsity(binding))

@@ -222,6 +222,19 @@ def cmd_verify(args) -> int:
         run, lander, s, _log, budget_minutes=args.budget_minutes, scheduler=args.scheduler))
 
 
+def cmd_reach(args) -> int:
+    from pinpoint import stages
+
+    if args.max_boxes is not None:
+        _positive("--max-boxes", args.max_boxes)
+    if args.scheduler:
+        from controllers.parallel import DaskExecutor
+
+        DaskExecutor(args.scheduler).close()
+    return _per_lander(args, lambda run, lander, s: stages.stage_reach(
+        run, lander, s, _log, scheduler=args.scheduler, max_boxes=args.max_boxes))
+
+
 def cmd_report(args) -> int:
     from pinpoint.report import write_report
 
@@ -358,12 +371,13 @@ def build_parser() -> argparse.ArgumentParser:
     e.set_defaults(func=cmd_expert)
 
     g = sub.add_parser("generate", help="run a resumable expert campaign")
-    g.add_argument("--lander", required=True)
-    g.add_argument("--trajectories", type=int, required=True)
-    g.add_argument("--workers", type=int, default=1)
+    g.add_argument("--lander", required=True, help="point-mass or rigid-body")
+    g.add_argument("--trajectories", type=int, required=True, help="trajectories to solve (train/validation/test split "
+                                                                   "80/10/10); a rerun with more adds to the folder")
+    g.add_argument("--workers", type=int, default=1, help="local solver processes (default: 1)")
     g.add_argument("--scheduler", help="a Dask scheduler's address (tcp://HOST:PORT) to run on instead of local processes")
-    g.add_argument("--out", required=True)
-    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--out", required=True, help="dataset folder (created; an existing one is resumed)")
+    g.add_argument("--seed", type=int, default=0, help="seed of the initial states drawn from the box (default: 0)")
     g.add_argument("--nodes", type=int, default=100, help="collocation nodes N (>= 5)")
     g.add_argument("--smoothing", type=float, default=0.1, help="eps in sqrt(u.u + eps) [N^2]")
     g.add_argument("--backend", choices=("exact", "drake"), default="exact",
@@ -372,16 +386,17 @@ def build_parser() -> argparse.ArgumentParser:
     g.set_defaults(func=cmd_generate)
 
     d = sub.add_parser("dataset", help="inspect a dataset folder")
-    dsub = d.add_subparsers(dest="dataset_command", required=True)
+    dsub = d.add_subparsers(dest="dataset_command", required=True, help="info")
     di = dsub.add_parser("info", help="trajectories, pairs and failures per split; names damaged files")
-    di.add_argument("dir")
-    di.add_argument("--json", action="store_true")
+    di.add_argument("dir", help="a dataset folder made by 'pinpoint generate'")
+    di.add_argument("--json", action="store_true", help="print the summary as JSON")
     di.set_defaults(func=cmd_dataset_info)
 
     t = sub.add_parser("train", help="imitation learning, NNLF pretraining and constrained training")
     t.add_argument("--data", required=True, help="dataset folder made by 'pinpoint generate'")
     t.add_argument("--out", required=True, help="run folder")
-    t.add_argument("--preset", default="quick", choices=["quick", "paper"])
+    t.add_argument("--preset", default="quick", choices=["quick", "paper"],
+                   help="quick: the embedded default (minutes on 2 cores); paper: the paper's sizes")
     t.add_argument("--config", help="YAML file overriding preset settings")
     t.add_argument("--terminal-data", help="terminal-phase dataset folder (default: solve data.terminal_trajectories "
                                            "into RUN/<lander>/data_terminal; 0 of them: none)")
@@ -392,23 +407,24 @@ def build_parser() -> argparse.ArgumentParser:
     for name, func, helptext in (("certify", cmd_certify, "sampled certificates and V_dot phase plots"),
                                  ("sos", cmd_sos, "quadratic SDP/SOS baselines (surrogate only) and the comparison")):
         c = sub.add_parser(name, help=helptext)
-        c.add_argument("run")
-        c.add_argument("--lander")
+        c.add_argument("run", help="a run folder written by 'pinpoint run' or 'pinpoint train'")
+        c.add_argument("--lander", help="point-mass or rigid-body (default: every lander of the run)")
         _device_option(c, "the run's")
         c.set_defaults(func=func)
 
     m = sub.add_parser("simulate", help="closed-loop Monte Carlo landings in Drake's Simulator")
-    m.add_argument("run")
-    m.add_argument("--landings", type=int)
-    m.add_argument("--workers", type=int, default=2)
+    m.add_argument("run", help="a run folder with a trained policy")
+    m.add_argument("--landings", type=int, help="landings to simulate (default: monte_carlo.landings)")
+    m.add_argument("--workers", type=int, default=2, help="local simulation processes (default: 2)")
     m.add_argument("--scheduler", help="a Dask scheduler's address (tcp://HOST:PORT) to run on instead of local processes")
-    m.add_argument("--lander")
+    m.add_argument("--lander", help="point-mass or rigid-body (default: every lander of the run)")
     _device_option(m, "the run's")
     m.set_defaults(func=cmd_simulate)
 
     v = sub.add_parser("verify", help="sound certificates of the true closed loop (branch and bound, resumable)")
-    v.add_argument("run")
-    v.add_argument("--lander")
+    v.add_argument("run", help="a run folder with a trained policy and NNLF (its verification/ checkpoints "
+                               "are continued)")
+    v.add_argument("--lander", help="point-mass or rigid-body (default: every lander of the run)")
     v.add_argument("--budget-minutes", type=float, help="per lander, shared by the candidates "
                                                          "(default: verification.budget_minutes)")
     v.add_argument("--scheduler", help="a Dask scheduler's address (tcp://HOST:PORT) whose workers bound boxes "
@@ -416,23 +432,41 @@ def build_parser() -> argparse.ArgumentParser:
     _device_option(v, "the run's")
     v.set_defaults(func=cmd_verify)
 
+    w = sub.add_parser("reach", help="the reach certificate: a learned time to go W, trained and proved in "
+                                     "counterexample-guided rounds, and the proved share of the initial-condition box")
+    w.add_argument("run", help="a run folder written by 'pinpoint run' (needs its policy.pt)")
+    w.add_argument("--lander", help="point-mass or rigid-body (default: every lander of the run)")
+    w.add_argument("--max-boxes", type=int, help="boxes bounded per round's search of D (default: reach.max_boxes); "
+                                                 "a count, so a rerun repeats the result")
+    w.add_argument("--scheduler", help="a Dask scheduler's address (tcp://HOST:PORT) whose workers bound boxes "
+                                       "beside this process (default: reach.processes local processes)")
+    _device_option(w, "the run's")
+    w.set_defaults(func=cmd_reach)
+
     r = sub.add_parser("run", help="the whole study: data, training, certificates, Monte Carlo, SOS, "
-                                   "verification, report")
+                                   "verification, reach certificate, report",
+                       formatter_class=argparse.RawDescriptionHelpFormatter,
+                       epilog="example:\n  pinpoint run --lander point-mass --out runs/quick\n"
+                              "  (then read runs/quick/report.md; a rerun continues where it stopped)")
     r.add_argument("--lander", required=True, help="point-mass, rigid-body or both")
-    r.add_argument("--preset", default="quick", choices=["quick", "paper"])
-    r.add_argument("--out", default="runs/quick")
-    r.add_argument("--workers", type=int, default=2)
+    r.add_argument("--preset", default="quick", choices=["quick", "paper"],
+                   help="quick: the embedded default (minutes on 2 cores); paper: the paper's sizes (a cluster)")
+    r.add_argument("--out", default="runs/quick", help="run folder (default: runs/quick); a rerun skips the "
+                                                       "stages already done")
+    r.add_argument("--workers", type=int, default=2, help="local processes for the campaigns and landings "
+                                                          "(default: 2)")
     r.add_argument("--scheduler", help="a Dask scheduler's address (tcp://HOST:PORT) for the expert campaigns, "
                                        "the landings and the verifier's boxes (default: local processes)")
     r.add_argument("--one-lander-at-a-time", action="store_true",
                    help="with --lander both: run the landers one after the other (default: side by side "
                         "after the expert campaigns)")
     _device_option(r)
-    r.add_argument("--config")
+    r.add_argument("--config", help="YAML file overriding the preset's settings, section by section "
+                                    "(e.g. 'verification: {budget_minutes: 10}')")
     r.set_defaults(func=cmd_run)
 
     p_ = sub.add_parser("report", help="rebuild RUN/report.md from the stored results")
-    p_.add_argument("run")
+    p_.add_argument("run", help="a run folder with a report.json")
     p_.set_defaults(func=cmd_report)
     return p
 
