@@ -55,9 +55,69 @@ def table(record: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _field_docs(cls) -> dict:
+    """{field: its docstring} of a dataclass, read from its source (the string literal
+    after each field)."""
+    import ast
+    import inspect
+    import textwrap
+
+    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    body = tree.body[0].body
+    out = {}
+    for a, b in zip(body, body[1:]):
+        if (isinstance(a, ast.AnnAssign) and isinstance(a.target, ast.Name) and isinstance(b, ast.Expr)
+                and isinstance(b.value, ast.Constant) and isinstance(b.value.value, str)):
+            out[a.target.id] = " ".join(b.value.value.split())
+    return out
+
+
+def settings_table() -> str:
+    """Every setting of the quick preset: YAML section, field, default (quick / paper) and
+    what it means, from the typed settings' own docstrings."""
+    import dataclasses
+
+    from pinpoint.settings import preset
+
+    quick, paper = preset("quick"), preset("paper")
+    lines = ["| setting | quick | paper | meaning |", "|---|---|---|---|"]
+    for f in dataclasses.fields(quick):
+        section = getattr(quick, f.name)
+        if not dataclasses.is_dataclass(section):
+            continue
+        lines += _rows(f.name, section, getattr(paper, f.name))
+    lines += ["", "Per-lander overrides of the quick preset (`by_lander`): "
+              + ", ".join(f"`{k}`: {v}" for k, v in quick.by_lander.items()) + "."]
+    return "\n".join(lines) + "\n"
+
+
+def _rows(prefix: str, section, paper_section) -> list:
+    import dataclasses
+
+    docs = {}
+    for cls in type(section).__mro__:
+        if dataclasses.is_dataclass(cls):
+            docs = {**_field_docs(cls), **docs}
+    rows = []
+    for g in dataclasses.fields(section):
+        q, p = getattr(section, g.name), getattr(paper_section, g.name)
+        if dataclasses.is_dataclass(q):
+            rows += _rows(f"{prefix}.{g.name}", q, p)
+            continue
+        rows.append(f"| `{prefix}.{g.name}` | {_cell(q)} | {_cell(p) if p != q else '='} "
+                    f"| {docs.get(g.name, '').replace('|', '/')} |")
+    return rows
+
+
+GENERATED_FROM_CODE = {"settings": settings_table}
+
+
 def render(text: str, results: Path = RESULTS) -> str:
-    """``text`` with every generated block rewritten from its result file."""
+    """``text`` with every generated block rewritten from its result file (or, for the
+    names in GENERATED_FROM_CODE, from the code itself)."""
     def sub(m):
+        if m.group(2) in GENERATED_FROM_CODE:
+            return m.group(1) + GENERATED_FROM_CODE[m.group(2)]() + m.group(4)
         path = results / f"{m.group(2)}.json"
         if not path.exists():
             body = f"*No result file benchmarks/results/{m.group(2)}.json yet: run its benchmark.*\n"

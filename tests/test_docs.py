@@ -16,7 +16,8 @@ def test_readme_is_short_and_names_both_commands():
     assert len(text.splitlines()) <= 250
     assert "bash .ci/setup-env && .venv/bin/pinpoint run --lander point-mass --out runs/quick" in text
     assert "bash .ci/setup-env && .venv/bin/python -m pytest -q" in text
-    for page in ("verification", "training", "scaling", "api"):
+    for page in ("pipeline", "expert", "training", "verification", "monte_carlo", "configuration", "scaling",
+                 "benchmarks", "extending", "api"):
         assert (ROOT / "docs" / f"{page}.md").exists() and f"docs/{page}.md" in text
 
 
@@ -51,3 +52,14 @@ def test_every_argument_has_help():
                                         if not isinstance(b, argparse._HelpAction) and not b.help]
     assert missing == []
     assert "pinpoint run --lander point-mass" in build_parser()._subparsers._group_actions[0].choices["run"].format_help()
+
+
+def test_readme_example_runs(tmp_path):
+    """The README's Python example, on a policy file of its own (untrained)."""
+    from controllers.policy import PolicyNetwork
+
+    text = (ROOT / "README.md").read_text()
+    code = text.split("```python\n", 1)[1].split("```", 1)[0]
+    path = tmp_path / "policy.pt"
+    PolicyNetwork("point-mass").save(path)
+    exec(compile(code.replace("runs/quick/point-mass/policy.pt", str(path)), "README.md", "exec"), {})

@@ -189,8 +189,11 @@ def test_without_the_bump_the_level_is_higher_and_a_growing_candidate_fails(plan
     # (wall time: 40 s leaves a margin for a loaded machine).
     rec = verify_candidate(_problem(clean), VerificationSettings(check_samples=0), 40.0, progress=False)
     assert rec["sound"] and rec["level"] > bumped["level"]
+    # A box budget (12 s at 1,000 boxes per second of budget), so the shares below do not
+    # depend on the machine's load.
     out = verify_lander(clean, None, VerificationSettings(candidates=("quadratic_lyapunov", "quadratic_half"),
-                                                          budget_minutes=0.2, check_samples=0, sample_states=1000),
+                                                          budget_minutes=0.2, boxes_per_minute=60000, check_samples=0,
+                                                          sample_states=1000),
                         LandingTolerances(), clean.spec.domain_lower, clean.spec.domain_upper, progress=False,
                         log=lambda m: None)
     assert list(out) == ["quadratic_lyapunov", "quadratic_half"]  # the order asked for
@@ -619,3 +622,17 @@ def test_the_state_form_holds_the_exact_image_of_its_box():
                 value = Fraction(float(form.c[b, i])) + sum(s[j] * Fraction(float(form.g[b, j, i])) for j in range(6))
                 misses += abs(exact - value) > Fraction(float(form.r[b, i]))
     assert misses == 0
+
+
+def test_a_box_budget_proves_the_same_levels_twice():
+    """With verification.boxes_per_minute the budget counts boxes: two runs of the same
+    candidates prove the same levels with the same box counts, whatever the load."""
+    policy = _pd_policy(bump=0.0)
+    s = VerificationSettings(candidates=("quadratic_lyapunov",), budget_minutes=0.1, boxes_per_minute=60000,
+                             check_samples=0, sample_states=1000, processes=1)
+    runs = [verify_lander(policy, None, s, LandingTolerances(), policy.spec.domain_lower, policy.spec.domain_upper,
+                          progress=False, log=lambda m: None)["quadratic_lyapunov"] for _ in range(2)]
+    assert runs[0]["sound"] and runs[0]["budget_kind"].startswith("boxes")
+    for key in ("level", "inner_level", "boxes", "tolerance_box_multiple", "inner_box_half_widths"):
+        assert runs[0][key] == runs[1][key], key
+    assert not runs[0]["wall_guard_fired"]

@@ -34,6 +34,7 @@ sos:
   check_samples: 2000
 verification:
   budget_minutes: 0.3
+  boxes_per_minute: 20000
   check_samples: 20000
   sample_states: 5000
 local_decay:
@@ -51,3 +52,12 @@ polish:
   hard_batch: 50
   xmc_batch: 100
   rollout_batch: 50
+reach:
+  layers: [8, 8]
+  starts: 96
+  epochs: 30
+  max_boxes: 500
+  ic_boxes: 100
+  rounds: 2
+  sampled_states: 2000
+  horizon: 10.0

@@ -238,6 +238,11 @@ class ClosedLoopBounds:
 
 
 
+BOXES_BOUNDED = [0]
+"""Every box bounded through _evaluate_np in this process, its pool's parts included:
+the work a box budget (search.BudgetClock) counts."""
+
+
 def _evaluate_np(bounds: ClosedLoopBounds, zc: np.ndarray, zr: np.ndarray, with_vdot: bool, chunk: int,
                  rho: float = 0.0, delta: float = 0.0, in_state_coordinates: bool = False) -> dict:
     """``bounds.evaluate`` over numpy boxes, ``chunk`` boxes per call. With a pool
@@ -245,6 +250,7 @@ def _evaluate_np(bounds: ClosedLoopBounds, zc: np.ndarray, zr: np.ndarray, with_
     contiguous parts, one per process: this one bounds the first while the workers bound
     the others. Each box's bounds are its own, so the result is the serial one up to
     float64 rounding."""
+    BOXES_BOUNDED[0] += len(zc)
     pool = bounds._workers() if len(zc) > chunk else None
     if pool is None:
         return _evaluate_here(bounds, zc, zr, with_vdot, chunk, rho, delta, in_state_coordinates)

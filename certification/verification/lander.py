@@ -13,7 +13,7 @@ import numpy as np
 from certification.lyapunov import NeuralLyapunov, QuadraticLyapunov
 from certification.verification.candidates import lyapunov_equation_P, sdp_candidate
 from certification.verification.graph import CandidateGraph, ClosedLoopBounds
-from certification.verification.search import (CandidateProblem, _branching_map, _scaled, v_at_most,
+from certification.verification.search import (CLOCK, CandidateProblem, _branching_map, _scaled, v_at_most,
                                                verify_candidate)
 from certification.verification.settings import VerificationSettings
 from controllers.policy import PolicyNetwork
@@ -46,12 +46,12 @@ def describe_verified_set(bounds: ClosedLoopBounds, problem: CandidateProblem, l
         mid = 0.5 * (lo + hi)
         lo, hi = (mid, hi) if bounds.true_value(probe * (mid * w)).max() <= level else (lo, mid)
     out["inner_box_half_widths"], out["inner_box_proved"] = None, False
-    deadline = time.perf_counter() + seconds / 2
+    deadline = CLOCK.now() + seconds / 2
     for f in (1.0, 0.95, 0.9, 0.8, 0.65, 0.5, 0.35, 0.2, 0.1, 0.05):
         t = f * lo
         if t <= 0:
             break
-        left = deadline - time.perf_counter()
+        left = deadline - CLOCK.now()
         if left <= 0:
             break
         # A third of what is left: an undecided large box must not take the time of the
@@ -90,16 +90,16 @@ def tolerance_box_multiple(bounds: ClosedLoopBounds, problem: CandidateProblem, 
     tried = sorted({f * lo for f in (1.0, 0.9, 0.75, 0.5, 0.25, 0.1)} | ({1.0} if lo >= 1.0 else set()), reverse=True)
     out = {"tolerance_box_half_widths": h.tolist(), "tolerance_box_multiple": 0.0, "contains_tolerance_box": False,
            "tolerance_box_sampled_multiple": lo}
-    deadline = time.perf_counter() + seconds
+    deadline = CLOCK.now() + seconds
     for k in tried:
-        left = deadline - time.perf_counter()
+        left = deadline - CLOCK.now()
         if k <= 0 or left <= 0:
             break
         if v_at_most(bounds, -k * h, k * h, level, left / 3) is True:
             out["tolerance_box_multiple"] = float(k)
             break
-    if out["tolerance_box_multiple"] < 1.0 and lo >= 1.0 and deadline > time.perf_counter():
-        out["contains_tolerance_box"] = v_at_most(bounds, -h, h, level, deadline - time.perf_counter()) is True
+    if out["tolerance_box_multiple"] < 1.0 and lo >= 1.0 and deadline > CLOCK.now():
+        out["contains_tolerance_box"] = v_at_most(bounds, -h, h, level, deadline - CLOCK.now()) is True
     else:
         out["contains_tolerance_box"] = out["tolerance_box_multiple"] >= 1.0
     return out
@@ -137,7 +137,19 @@ def verify_lander(policy: PolicyNetwork, nnlf: NeuralLyapunov, settings: Verific
     settings.validate()
     spec = policy.spec
     total = 60.0 * settings.budget_minutes
-    clock = time.perf_counter()
+    by_boxes = settings.boxes_per_minute > 0
+    CLOCK.set(settings.boxes_per_minute / 60.0 if by_boxes else 0.0, settings.wall_guard_factor * total)
+    try:
+        return _verify_lander(policy, nnlf, settings, tolerances, domain_lower, domain_upper, sdp_P, checkpoint_dir,
+                              progress, log, scheduler, device, total, by_boxes)
+    finally:
+        CLOCK.set(0.0)
+
+
+def _verify_lander(policy, nnlf, settings, tolerances, domain_lower, domain_upper, sdp_P, checkpoint_dir, progress,
+                   log, scheduler, device, total: float, by_boxes: bool) -> dict:
+    spec = policy.spec
+    clock = CLOCK.now()
     P_lyap = lyapunov_equation_P(policy)
     made = {
         "nnlf": (nnlf, None),
@@ -150,7 +162,7 @@ def verify_lander(policy: PolicyNetwork, nnlf: NeuralLyapunov, settings: Verific
     out = {}
     order = [c for c in ("quadratic_half", "quadratic_sdp", "quadratic_lyapunov", "nnlf") if c in settings.candidates]
     for i, name in enumerate(order):
-        per = max(total - (time.perf_counter() - clock), 0.0) / (len(order) - i)
+        per = max(total - (CLOCK.now() - clock), 0.0) / (len(order) - i)
         candidate, why_not = made[name]
         if candidate is None:
             out[name] = {"candidate": name, "sound": False, "level": 0.0, "reason": why_not, "boxes": 0,
@@ -170,7 +182,10 @@ def verify_lander(policy: PolicyNetwork, nnlf: NeuralLyapunov, settings: Verific
         # the search keeps the whole share, which it then needs, and the check runs past
         # the budget.
         expected = check_seconds(bounds, problem, settings.check_samples)
-        reserve = expected if expected <= CHECK_SHARE * per else 0.0
+        # A box budget keeps nothing for the check (a wall-time estimate would make the
+        # search's share depend on the machine's load): the check runs after it.
+        reserve = expected if expected <= CHECK_SHARE * per and not by_boxes else 0.0
+        wall = time.perf_counter()
         rec = verify_candidate(problem, settings, per * (1 - size_share) - reserve, ck, progress, log, scheduler,
                                device)
         if rec["sound"]:
@@ -188,6 +203,9 @@ def verify_lander(policy: PolicyNetwork, nnlf: NeuralLyapunov, settings: Verific
         if isinstance(candidate, QuadraticLyapunov):
             rec["P"] = candidate.P.numpy().tolist()
         rec["budget_seconds"] = per
+        rec["budget_kind"] = f"boxes ({settings.boxes_per_minute} per budget minute)" if by_boxes else "wall time"
+        rec["wall_seconds"] = time.perf_counter() - wall
+        rec["wall_guard_fired"] = bool(CLOCK.guard_fired)
         out[name] = rec
         log(f"[{spec.name}] verify {name}: {'sound' if rec['sound'] else 'not sound'}, level {rec['level']:.4g}, "
             f"inner {rec.get('inner_level', float('nan')):.3g}, {rec['boxes']} boxes in {rec['seconds']:.0f} s")

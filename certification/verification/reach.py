@@ -190,6 +190,7 @@ def train_time_to_go(policy: PolicyNetwork, settings: ReachSettings, X: np.ndarr
     outside = ~torch.all((x >= g_lo) & (x <= g_hi), 1)
     y = (torch.as_tensor(labels, dtype=DTYPE) + settings.offset * outside) / settings.time_scale
     lands = torch.as_tensor(labels < settings.horizon)
+    near = torch.as_tensor(labels < 1.0).to(DTYPE)
     with torch.no_grad():
         xdot = torch_dynamics(spec, x, p64.clipped(x))
     margin = 2.0 * settings.epsilon
@@ -200,7 +201,9 @@ def train_time_to_go(policy: PolicyNetwork, settings: ReachSettings, X: np.ndarr
         idx = torch.randint(len(x), (batch,), generator=gen)
         v, vd = W.value_and_derivative(x[idx], xdot[idx])
         fit = ((v - y[idx]) ** 2).mean()
-        hinge_mask = (outside[idx] & lands[idx]).to(DTYPE)
+        # The states within a second of G weigh ten times more: there W must rise across
+        # G's faces, and they are few among the long trajectories' states.
+        hinge_mask = (outside[idx] & lands[idx]).to(DTYPE) * (1.0 + 9.0 * near[idx])
         hinge = (torch.relu(vd + margin) * hinge_mask).sum() / hinge_mask.sum().clamp(min=1) * settings.time_scale
         loss = fit + hinge
         opt.zero_grad()

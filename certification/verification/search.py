@@ -14,7 +14,7 @@ import torch
 
 from certification.lyapunov import closed_loop_jacobian, growth_rates
 from certification.verification.enclosures import DTYPE
-from certification.verification.graph import CandidateGraph, ClosedLoopBounds, _evaluate_np
+from certification.verification.graph import BOXES_BOUNDED, CandidateGraph, ClosedLoopBounds, _evaluate_np
 from certification.verification.settings import CHECKPOINT_FORMAT, VerificationSettings
 from controllers.files import atomic_torch_save, safe_torch_load
 from controllers.policy import PolicyNetwork
@@ -24,6 +24,37 @@ from landers.spec import LanderSpec, LandingTolerances
 
 
 U_ROUND = 2.0 ** -53
+
+
+class BudgetClock:
+    """The clock every budget of the search reads [s]: wall time, or, with
+    ``boxes_per_second`` set (VerificationSettings.boxes_per_minute), the boxes bounded
+    so far divided by that rate, so that the same budget does the same work, and proves
+    the same levels, on a busy machine and an idle one. Wall time then only guards: past
+    ``guard_seconds`` of it the clock jumps 10^9 s ahead (every budget ends) and
+    ``guard_fired`` says so."""
+
+    def __init__(self):
+        self.boxes_per_second = 0.0
+        self.guard_seconds = math.inf
+        self.guard_fired = False
+        self._wall_start = time.perf_counter()
+
+    def set(self, boxes_per_second: float, guard_seconds: float = math.inf) -> None:
+        self.boxes_per_second, self.guard_seconds = float(boxes_per_second), float(guard_seconds)
+        self.guard_fired, self._wall_start = False, time.perf_counter()
+
+    def now(self) -> float:
+        if not self.boxes_per_second:
+            return time.perf_counter()
+        if time.perf_counter() - self._wall_start > self.guard_seconds:
+            self.guard_fired = True
+        # Once the guard fires every budget reads as spent (a finite offset: the
+        # records' seconds stay numbers, and wall_guard_fired says why).
+        return BOXES_BOUNDED[0] / self.boxes_per_second + (1e9 if self.guard_fired else 0.0)
+
+
+CLOCK = BudgetClock()
 
 
 def widened(c: np.ndarray, r: np.ndarray) -> np.ndarray:
@@ -71,8 +102,8 @@ def minimum_of_v(bounds: ClosedLoopBounds, lower: np.ndarray, upper: np.ndarray,
     c_q, r_q = box_from_bounds(lower, upper)
     lo_q = _lower_or_minus_inf(_evaluate_np(bounds, c_q, r_q, "V_lo", chunk, in_state_coordinates=True)["V_lo"])
     best = float(bounds.true_value(c_q).min())
-    start, boxes = time.perf_counter(), len(c_q)
-    while (len(lo_q) and time.perf_counter() - start < seconds and best - lo_q.min() > relative_gap * abs(best)
+    start, boxes = CLOCK.now(), len(c_q)
+    while (len(lo_q) and CLOCK.now() - start < seconds and best - lo_q.min() > relative_gap * abs(best)
            and lo_q.min() <= stop_above):
         k = min(chunk // 2, len(lo_q))
         sel = np.argpartition(lo_q, k - 1)[:k]
@@ -86,7 +117,7 @@ def minimum_of_v(bounds: ClosedLoopBounds, lower: np.ndarray, upper: np.ndarray,
         live = lo_q <= best  # a box whose lower bound exceeds a value seen cannot hold the minimum
         lo_q, c_q, r_q = lo_q[live], c_q[live], r_q[live]
     lower_bound = min(float(lo_q.min()), best) if len(lo_q) else best
-    return {"lower": lower_bound, "upper_sample": best, "boxes": boxes, "seconds": time.perf_counter() - start,
+    return {"lower": lower_bound, "upper_sample": best, "boxes": boxes, "seconds": CLOCK.now() - start,
             "converged": bool(best - lower_bound <= relative_gap * abs(best) or lower_bound > stop_above)}
 
 
@@ -102,9 +133,9 @@ def v_at_most(bounds: ClosedLoopBounds, lower: np.ndarray, upper: np.ndarray, le
     False refuted by a state, None undecided within ``seconds``."""
     scale = np.abs(torch.linalg.inv(bounds.T).numpy()).sum(0)
     c_q, r_q = box_from_bounds(lower[None], upper[None])
-    start = time.perf_counter()
+    start = CLOCK.now()
     while len(c_q):
-        if time.perf_counter() - start > seconds:
+        if CLOCK.now() - start > seconds:
             return None
         take = min(len(c_q), chunk // 2)
         cc, cr, c_q, r_q = c_q[:take], r_q[:take], c_q[take:], r_q[take:]
@@ -273,7 +304,8 @@ def _key(problem: CandidateProblem, settings: VerificationSettings) -> str:
     h.update(np.concatenate([problem.domain_lower, problem.domain_upper]).tobytes())
     h.update(repr((problem.name, problem.spec.name, dataclasses.asdict(problem.tolerances), settings.delta_fraction,
                    settings.inner_search_share, settings.batch_boxes, settings.seed,
-                   settings.inner_level_fraction, settings.quadratic_inner_level_fraction)).encode())
+                   settings.inner_level_fraction, settings.quadratic_inner_level_fraction,
+                   settings.boxes_per_minute)).encode())
     return h.hexdigest()[:20]
 
 
@@ -306,7 +338,7 @@ def verify_candidate(problem: CandidateProblem, settings: VerificationSettings, 
     (ClosedLoopBounds' ``sample_device``). Freed memory is kept in this process's heap
     from here on (controllers.training_loop.retain_freed_memory)."""
     spec, pol = problem.spec, problem.policy
-    start = time.perf_counter()
+    start = CLOCK.now()
     retain_freed_memory()
     graph = CandidateGraph(problem.candidate)
     T, gamma = _branching_map(graph, pol, spec)
@@ -332,20 +364,20 @@ def verify_candidate(problem: CandidateProblem, settings: VerificationSettings, 
             rho = share * inner["lower"] * (1 - 1e-9)
             state = {"rho": rho, "inner": inner, "prior": None, "delta": settings.delta_fraction * max(-gamma, 0.0) * max(rho, 0.0),
                      "round": 0, "best": None, "search": None, "scale": None, "target": None, "boxes": 0,
-                     "seconds": time.perf_counter() - start}
+                     "seconds": CLOCK.now() - start}
         rho, delta = state["rho"], state["delta"]
         record.update({"inner_level": float(rho), "delta": float(delta), "inner_search": state["inner"]})
         if not (rho > 0 and delta > 0):
             why = ("the candidate grows near the target (local growth rate >= 0), so no margin delta > 0 exists there"
                    if gamma >= 0 else "no positive inner level inside the landing tolerances")
-            record.update({"reason": why, "boxes": int(state["inner"]["boxes"]), "seconds": time.perf_counter() - start,
+            record.update({"reason": why, "boxes": int(state["inner"]["boxes"]), "seconds": CLOCK.now() - start,
                            "inner_within_tolerance": bool(rho > 0)})
             return record
         base = state["seconds"]
-        clock = time.perf_counter()
+        clock = CLOCK.now()
 
         def left() -> float:
-            return budget_seconds - base - (time.perf_counter() - clock)
+            return budget_seconds - base - (CLOCK.now() - clock)
 
         reserve = settings.boundary_search_share * budget_seconds
         while left() > reserve:
@@ -403,7 +435,7 @@ def verify_candidate(problem: CandidateProblem, settings: VerificationSettings, 
                 state["counterexample"] = search.counterexample
             log(f"{problem.name}: round {state['round']} aimed at {state['target']:.3g} in {state['scale']:.3g} D, "
                 f"{'covered' if done else 'not covered'} ({search.boxes} boxes), (a) holds to {boundary['lower']:.3g}; "
-                f"{base + time.perf_counter() - clock:.0f} s so far")
+                f"{base + CLOCK.now() - clock:.0f} s so far")
             if not done or search.counterexample is not None:
                 break  # the round fell short of its aim: a larger one would too
             # Every state of this round's box with rho <= V < c_cert lies in a proved box:
@@ -419,7 +451,7 @@ def verify_candidate(problem: CandidateProblem, settings: VerificationSettings, 
             state["aside"] = (np.concatenate([search.aside_zc, search.zc]), np.concatenate([search.aside_zr, search.zr]))
             state["round"] += 1
             state["search"] = None
-        state["seconds"] = base + (time.perf_counter() - clock)
+        state["seconds"] = base + (CLOCK.now() - clock)
         if checkpoint is not None and state["search"] is not None:
             _save_checkpoint(checkpoint, key, state["search"], state)
         best = state["best"]
@@ -536,13 +568,13 @@ def _branch_and_bound(bounds: ClosedLoopBounds, s: _Search, problem: CandidatePr
     # D's image in the branching coordinates lies in this box: a box beyond it misses D,
     # which the state-space interval of a rotated box cannot always tell.
     z_reach = _image_half_widths(bounds.T, D_lo, D_hi)
-    start = time.perf_counter()
+    start = CLOCK.now()
     base_seconds = s.seconds
     last_save = start
     K = settings.batch_boxes
     prior = fixed.get("prior")
     with progress_bar(max(int(seconds), 1), f"verify {problem.name}", progress, unit="s") as bar:
-        while len(s.floor) and time.perf_counter() - start < seconds:
+        while len(s.floor) and CLOCK.now() - start < seconds:
             if s.floor.min() >= s.level_cap:
                 break
             k = min(K, len(s.floor))
@@ -594,7 +626,7 @@ def _branch_and_bound(bounds: ClosedLoopBounds, s: _Search, problem: CandidatePr
             s.aside_zc = np.concatenate([s.aside_zc, cc[aside], s.zc[~below]])
             s.aside_zr = np.concatenate([s.aside_zr, cr[aside], s.zr[~below]])
             s.zc, s.zr, s.floor, s.dims = s.zc[below], s.zr[below], s.floor[below], s.dims[below]
-            now = time.perf_counter()
+            now = CLOCK.now()
             s.seconds = base_seconds + (now - start)
             level = min(s.level_cap, float(s.floor.min()) if len(s.floor) else s.level_cap)
             if int(now - start) > bar.n:  # one refresh a second
@@ -603,7 +635,7 @@ def _branch_and_bound(bounds: ClosedLoopBounds, s: _Search, problem: CandidatePr
             if checkpoint is not None and now - last_save > settings.checkpoint_seconds:
                 _save_checkpoint(checkpoint, key, s, fixed)
                 last_save = now
-    s.seconds = base_seconds + (time.perf_counter() - start)
+    s.seconds = base_seconds + (CLOCK.now() - start)
     if checkpoint is not None:
         _save_checkpoint(checkpoint, key, s, fixed)
 

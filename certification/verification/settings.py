@@ -17,6 +17,14 @@ class VerificationSettings:
     budget_minutes: float = 3.0
     """Wall-clock budget per lander [min], shared by the candidates, the cross-checks of
     their proved sets included (see verify_lander)."""
+    boxes_per_minute: int = 0
+    """0: ``budget_minutes`` is wall time. > 0: the budget counts boxes instead,
+    budget_minutes x boxes_per_minute boxes bounded in all (every share and sub-budget
+    of the search read off that count), so that two runs prove the same levels whatever
+    the machine's load; wall time then only guards (``wall_guard_factor``)."""
+    wall_guard_factor: float = 3.0
+    """With a box budget: the search stops at wall_guard_factor x budget_minutes of wall
+    time even if its boxes are not spent, and the record says the guard fired [-]."""
     candidates: tuple = CANDIDATES
     """Which candidates to verify: nnlf, quadratic_lyapunov (A^T P + P A = -I at hover),
     quadratic_sdp (the SOS stage's best P on expert pairs), quadratic_half (V = x^T x / 2)."""
@@ -66,6 +74,9 @@ class VerificationSettings:
         raise_first_bad("verification", self, [
             ("budget_minutes", self.budget_minutes > 0, "must be > 0 (the --budget-minutes of 'pinpoint verify')"),
             ("candidates", len(self.candidates) >= 1 and not bad, f"must be some of {', '.join(CANDIDATES)}"),
+            ("boxes_per_minute", int(self.boxes_per_minute) == self.boxes_per_minute and self.boxes_per_minute >= 0,
+             "must be an integer >= 0 (0: the budget is wall time)"),
+            ("wall_guard_factor", self.wall_guard_factor >= 1, "must be >= 1"),
             ("batch_boxes", self.batch_boxes >= 1, "must be >= 1"),
             ("bound_chunk", self.bound_chunk >= 1, "must be >= 1"),
             ("processes", int(self.processes) == self.processes and self.processes >= 0,

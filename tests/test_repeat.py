@@ -1,0 +1,43 @@
+"""The same command twice gives the same results: a tiny pipeline run twice in fresh
+processes at 2 threads writes byte-identical model files and equal report figures, the
+verified levels included (the verifier's budget counts boxes, tests/tiny.yaml)."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import json
+
+TIMING_KEYS = {"seconds", "wall_seconds", "timings", "simulation_seconds", "seconds_expected", "seconds_reserved",
+               "boxes_per_second", "median_solve_seconds", "solve_seconds", "background", "elapsed"}
+
+
+def _figures(x):
+    """report.json without its timings and paths."""
+    if isinstance(x, dict):
+        return {k: _figures(v) for k, v in x.items() if k not in TIMING_KEYS and "seconds" not in k
+                and k not in ("path", "folder", "dataset", "data")}
+    if isinstance(x, list):
+        return [_figures(v) for v in x]
+    return x
+
+
+def _run(root, out):
+    env = dict(os.environ, PYTHONPATH=str(root), MPLBACKEND="Agg", OMP_NUM_THREADS="2")
+    r = subprocess.run([sys.executable, "-m", "pinpoint", "run", "--lander", "point-mass", "--out", str(out),
+                        "--config", str(root / "tests" / "tiny.yaml")], capture_output=True, text=True, env=env)
+    assert r.returncode == 0, r.stderr[-3000:]
+
+
+def test_a_run_repeats_bit_for_bit(tmp_path, root):
+    a, b = tmp_path / "a", tmp_path / "b"
+    _run(root, a)
+    _run(root, b)
+    models = sorted(p.relative_to(a) for p in a.rglob("*.pt"))
+    assert len(models) >= 6
+    differ = [str(m) for m in models if (a / m).read_bytes() != (b / m).read_bytes()]
+    assert differ == []
+    ra, rb = (_figures(json.loads((p / "report.json").read_text())) for p in (a, b))
+    assert ra["point-mass"]["verification"] == rb["point-mass"]["verification"]
+    assert ra == rb
