@@ -88,7 +88,9 @@ def summary_lines(rep: dict) -> list:
                 failed.append(f"{lander}: {CANDIDATE_NAMES.get(n, n)}'s proved set lies inside the landing tolerances: "
                               "it proves nothing about landing")
         if "reach" in r:
-            certified.append(reach_sentence(lander, r["reach"]))
+            reach = r["reach"] or {}
+            (certified if reach.get("sound") and reach.get("proved_boxes") else failed).append(
+                reach_sentence(lander, reach))
         not_proved = [n for n, v in ver.items() if not v.get("sound")]
         if not_proved:
             failed.append(f"{lander}: not proved: {', '.join(not_proved)}")

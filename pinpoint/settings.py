@@ -216,6 +216,12 @@ def preset(name: str) -> StudySettings:
         # (README, "Where the quick preset's minutes go"). The rigid body keeps two
         # minutes (below): its NNLF needs them to close its first shell at one thread.
         s.verification.budget_minutes = 1.5
+        # The budget counts boxes, not seconds, so that two runs prove the same levels.
+        # The rate is chosen so that the NNLF's share takes about its minutes of wall time
+        # on this machine kind's two cores (benchmarks/verification.py measures the
+        # rates; the quadratics' boxes are cheaper and finish sooner); the guard is three
+        # times the budget of wall time.
+        s.verification.boxes_per_minute = 30000
         # The cross-check of each proved set on 250,000 states (the default: 10^6): at 10^6
         # the NNLF's check took longer than the share the budget keeps for it and ran past
         # the budget (README, "Where the quick preset's minutes go"). A sampled check of a

@@ -85,10 +85,21 @@ def test_report_has_every_section(tiny_run):
                 assert v["level"] > v["inner_level"] > 0 and v["delta"] > 0 and v["inner_within_tolerance"]
                 assert v["sampled_check"]["violations"] == 0
                 chk = v["sampled_check"]  # its pilot estimate is kept when at most CHECK_SHARE of the share
-                kept = chk["seconds_expected"] <= CHECK_SHARE * v["budget_seconds"]
+                kept = (chk["seconds_expected"] <= CHECK_SHARE * v["budget_seconds"]
+                        and not v["budget_kind"].startswith("boxes"))  # a box budget keeps nothing for it
                 assert chk["seconds_expected"] > 0 and chk["seconds_reserved"] == (chk["seconds_expected"] if kept else 0.0)
             else:
                 assert v["reason"]
+            # The funnel against the tolerances: a multiple proved inside, or none.
+            assert v["contains_tolerance_box"] == (v["tolerance_box_multiple"] >= 1.0)
+            assert v["tolerance_box_multiple"] == 0.0 or v["sound"]
+        reach = r["reach"]
+        for key in ("sound", "level", "epsilon", "time_bound", "proved_boxes", "proved_volume_fraction",
+                    "sampled_fraction", "seconds", "boxes_file"):
+            assert key in reach
+        boxes = json.loads((d / reach["boxes_file"]).read_text())
+        assert len(boxes["lower"]) == len(boxes["upper"]) == reach["proved_boxes"]
+        assert (reach["time_bound"] is None) == (reach["proved_boxes"] == 0)
     # --lander both: the rigid body (the longer study) solved its campaigns on every worker
     # before the landers' processes started; the point mass solved its own in its process,
     # after the rigid body's.
