@@ -229,8 +229,9 @@ def roa_certificate(policy, spec, degree: int = 1, radius: float = 0.5, multipli
                 "solver_failures": [], "seconds": time.perf_counter() - start}
     P = solve_continuous_lyapunov(A.T, -np.eye(n))
     P = 0.5 * (P + P.T)
-    V = x @ P @ x
-    Vdot = sum(V.Differentiate(x[i]) * f[i] for i in range(n))
+    with np.errstate(invalid="ignore"):  # symbolic object arrays: see controllers/expert.py's _build
+        V = x @ P @ x
+        Vdot = sum(V.Differentiate(x[i]) * f[i] for i in range(n))
     # {V <= rho} must stay inside the fit box: rho <= half_i^2 / (P^-1)_ii.
     Pinv = np.linalg.inv(P)
     rho_box = float(np.min(half ** 2 / np.diag(Pinv)))
@@ -242,7 +243,8 @@ def roa_certificate(policy, spec, degree: int = 1, radius: float = 0.5, multipli
         prog.AddIndeterminates(x)
         lam, _ = prog.NewSosPolynomial(sym.Variables(x), multiplier_degree)
         eps = 1e-6
-        expr = -Vdot - lam.ToExpression() * (rho - V) - eps * (x @ x)
+        with np.errstate(invalid="ignore"):  # symbolic, as above
+            expr = -Vdot - lam.ToExpression() * (rho - V) - eps * (x @ x)
         prog.AddSosConstraint(expr)
         res = _solve(solver, prog)
         status = res.get_solution_result()

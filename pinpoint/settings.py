@@ -219,8 +219,8 @@ def preset(name: str) -> StudySettings:
         # The budget counts boxes, not seconds, so that two runs prove the same levels.
         # The rate is chosen so that the NNLF's share takes about its minutes of wall time
         # on this machine kind's two cores (benchmarks/verification.py measures the
-        # rates; the quadratics' boxes are cheaper and finish sooner); the guard is three
-        # times the budget of wall time.
+        # rates; the quadratics' boxes are cheaper and finish sooner); wall time only
+        # guards (verification.wall_guard_factor).
         s.verification.boxes_per_minute = 30000
         # The cross-check of each proved set on 250,000 states (the default: 10^6): at 10^6
         # the NNLF's check took longer than the share the budget keeps for it and ran past

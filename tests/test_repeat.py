@@ -39,5 +39,17 @@ def test_a_run_repeats_bit_for_bit(tmp_path, root):
     differ = [str(m) for m in models if (a / m).read_bytes() != (b / m).read_bytes()]
     assert differ == []
     ra, rb = (_figures(json.loads((p / "report.json").read_text())) for p in (a, b))
-    assert ra["point-mass"]["verification"] == rb["point-mass"]["verification"]
-    assert ra == rb
+    assert _differences(ra["point-mass"]["verification"], rb["point-mass"]["verification"]) == []
+    assert _differences(ra, rb) == []
+
+
+def _differences(x, y, path="") -> list:
+    """The leaf paths where two JSON values differ, with both values."""
+    if isinstance(x, dict) and isinstance(y, dict):
+        out = [f"{path}.{k}: only in one" for k in set(x) ^ set(y)]
+        for k in sorted(set(x) & set(y)):
+            out += _differences(x[k], y[k], f"{path}.{k}")
+        return out
+    if isinstance(x, list) and isinstance(y, list) and len(x) == len(y):
+        return [d for i, (a, b) in enumerate(zip(x, y)) for d in _differences(a, b, f"{path}[{i}]")]
+    return [] if x == y else [f"{path}: {x!r} != {y!r}"[:300]]

@@ -260,10 +260,11 @@ def test_a_search_resumed_from_its_checkpoint_stays_sound(planted, tmp_path):
     violation, and gets at least as far as the first part alone."""
     policy, _ = planted
     ck, said = tmp_path / "verify.ckpt", []
-    first = verify_candidate(_problem(policy), VerificationSettings(check_samples=0), 4.0, ck, progress=False)
+    # Box budgets (1,000 boxes per second of budget), so a loaded machine cuts neither part.
+    s = VerificationSettings(check_samples=0, boxes_per_minute=60000)
+    first = verify_candidate(_problem(policy), s, 4.0, ck, progress=False)
     assert ck.exists()
-    resumed = verify_candidate(_problem(policy), VerificationSettings(check_samples=0), 12.0, ck, progress=False,
-                               log=said.append)
+    resumed = verify_candidate(_problem(policy), s, 12.0, ck, progress=False, log=said.append)
     assert any("resuming" in m for m in said), said
     assert resumed["sound"] and resumed["level"] >= first["level"]
     assert resumed["level"] < _planted_violation_levels(policy, resumed["delta"]).min()
@@ -454,7 +455,7 @@ def test_relaxing_only_the_wide_quantities_gives_the_bounds_of_relaxing_all(monk
     """tanh, sin, cos and tanh's slope relax only the quantities with a wide input in some
     box; each quantity's enclosure is its own, so the bounds are those of relaxing them
     all (to the last bits of the library's tanh, whose vector and scalar paths differ)."""
-    from certification import enclosures
+    from certification.verification import enclosures
 
     x, *_ = _random_inputs(5, count=1, form=TaylorForm)
     W = torch.randn(6, N, dtype=F64, generator=torch.Generator().manual_seed(5))

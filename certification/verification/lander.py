@@ -69,7 +69,7 @@ def tolerance_half_widths(spec, tolerances: LandingTolerances) -> np.ndarray:
     (our choice, stated in the report)."""
     _, hi = tolerances.inscribed_box(spec)
     hi = np.asarray(hi, float).copy()
-    hi[~np.isfinite(hi)] = tolerances.tilt
+    hi[~(np.abs(hi) < 1e300)] = tolerances.tilt  # the unbounded side is ±inf or ±DBL_MAX
     return hi
 
 
@@ -138,12 +138,9 @@ def verify_lander(policy: PolicyNetwork, nnlf: NeuralLyapunov, settings: Verific
     spec = policy.spec
     total = 60.0 * settings.budget_minutes
     by_boxes = settings.boxes_per_minute > 0
-    CLOCK.set(settings.boxes_per_minute / 60.0 if by_boxes else 0.0, settings.wall_guard_factor * total)
-    try:
+    with CLOCK.counting(settings, total):
         return _verify_lander(policy, nnlf, settings, tolerances, domain_lower, domain_upper, sdp_P, checkpoint_dir,
                               progress, log, scheduler, device, total, by_boxes)
-    finally:
-        CLOCK.set(0.0)
 
 
 def _verify_lander(policy, nnlf, settings, tolerances, domain_lower, domain_upper, sdp_P, checkpoint_dir, progress,

@@ -166,9 +166,9 @@ def input_scale(domain: tuple, G: tuple) -> np.ndarray:
     """W's input scale per state: 1 / sqrt(G's half-width x D's), so that G's faces sit
     at about 0.1 and D's at about 10 in W's first layer (with 1 / D's half-width, G's
     faces sat at 0.01, where a tanh network is flat and W decreased too slowly there).
-    Where G is unbounded (the tilt rate), 1 / D's half-width."""
+    Where G is unbounded (the tilt rate) or wider than D, 1 / D's half-width."""
     d = np.maximum(np.abs(domain[0]), np.abs(domain[1]))
-    g = np.where(np.isfinite(G[1]), np.minimum(np.abs(G[0]), np.abs(G[1])), d)
+    g = np.minimum(np.minimum(np.abs(G[0]), np.abs(G[1])), d)  # G's unbounded sides (±DBL_MAX) read as D's
     return 1.0 / np.sqrt(g * d)
 
 
@@ -359,7 +359,7 @@ def certify_reach(policy: PolicyNetwork, settings: ReachSettings, tolerances: La
     # A third each from D, the initial-condition box and the shell around G (4 x G's box,
     # the tilt rate, which G leaves free, over D's), where (i) is hardest.
     third = settings.starts // 3
-    shell = (np.where(np.isfinite(G[0]), 4 * G[0], domain[0]), np.where(np.isfinite(G[1]), 4 * G[1], domain[1]))
+    shell = (np.maximum(4 * G[0], domain[0]), np.minimum(4 * G[1], domain[1]))
     X0 = np.concatenate([rng.uniform(*domain, (settings.starts - 2 * third, spec.num_states)),
                          rng.uniform(*ic, (third, spec.num_states)), rng.uniform(*shell, (third, spec.num_states))])
     X, y = time_to_target(policy, X0, G, settings.horizon, settings.step)

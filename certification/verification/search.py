@@ -44,6 +44,24 @@ class BudgetClock:
         self.boxes_per_second, self.guard_seconds = float(boxes_per_second), float(guard_seconds)
         self.guard_fired, self._wall_start = False, time.perf_counter()
 
+    def counting(self, settings: VerificationSettings, seconds: float):
+        """A context in which this clock counts boxes when ``settings.boxes_per_minute``
+        asks for it (guarded at wall_guard_factor x ``seconds``); inside an enclosing
+        context (verify_lander's) it changes nothing."""
+        import contextlib
+
+        @contextlib.contextmanager
+        def ctx():
+            if self.boxes_per_second or not settings.boxes_per_minute:
+                yield self
+                return
+            self.set(settings.boxes_per_minute / 60.0, settings.wall_guard_factor * seconds)
+            try:
+                yield self
+            finally:
+                self.set(0.0)
+        return ctx()
+
     def now(self) -> float:
         if not self.boxes_per_second:
             return time.perf_counter()
@@ -337,6 +355,11 @@ def verify_candidate(problem: CandidateProblem, settings: VerificationSettings, 
     and the cluster's worker threads; ``device`` is where its sampled values are computed
     (ClosedLoopBounds' ``sample_device``). Freed memory is kept in this process's heap
     from here on (controllers.training_loop.retain_freed_memory)."""
+    with CLOCK.counting(settings, budget_seconds):
+        return _verify_candidate(problem, settings, budget_seconds, checkpoint, progress, log, scheduler, device)
+
+
+def _verify_candidate(problem, settings, budget_seconds, checkpoint, progress, log, scheduler, device) -> dict:
     spec, pol = problem.spec, problem.policy
     start = CLOCK.now()
     retain_freed_memory()

@@ -22,7 +22,7 @@ class VerificationSettings:
     budget_minutes x boxes_per_minute boxes bounded in all (every share and sub-budget
     of the search read off that count), so that two runs prove the same levels whatever
     the machine's load; wall time then only guards (``wall_guard_factor``)."""
-    wall_guard_factor: float = 3.0
+    wall_guard_factor: float = 10.0
     """With a box budget: the search stops at wall_guard_factor x budget_minutes of wall
     time even if its boxes are not spent, and the record says the guard fired [-]."""
     candidates: tuple = CANDIDATES
