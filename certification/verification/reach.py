@@ -359,7 +359,8 @@ def certify_reach(policy: PolicyNetwork, settings: ReachSettings, tolerances: La
     # A third each from D, the initial-condition box and the shell around G (4 x G's box,
     # the tilt rate, which G leaves free, over D's), where (i) is hardest.
     third = settings.starts // 3
-    shell = (np.maximum(4 * G[0], domain[0]), np.minimum(4 * G[1], domain[1]))
+    g_lo, g_hi = np.maximum(G[0], domain[0]), np.minimum(G[1], domain[1])  # G's unbounded sides cut to D
+    shell = (np.maximum(4 * g_lo, domain[0]), np.minimum(4 * g_hi, domain[1]))
     X0 = np.concatenate([rng.uniform(*domain, (settings.starts - 2 * third, spec.num_states)),
                          rng.uniform(*ic, (third, spec.num_states)), rng.uniform(*shell, (third, spec.num_states))])
     X, y = time_to_target(policy, X0, G, settings.horizon, settings.step)
