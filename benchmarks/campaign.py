@@ -69,7 +69,7 @@ def main() -> int:
             Client(cluster):
         startup = time.perf_counter() - t0
         wall, info = timed_campaign(paper, DaskExecutor(cluster.scheduler_address))
-    rows.append([f"paper-preset slice (tolerance 1e-8), Dask LocalCluster 2 workers", args.slice, wall,
+    rows.append(["paper-preset slice (tolerance 1e-8), Dask LocalCluster 2 workers", args.slice, wall,
                  args.slice / wall, len(info.get("failures") or []), info.get("median_solve_seconds")])
     per_worker = (wall / args.slice) * 2  # seconds per trajectory per worker
     for workers in (2, 16, 64, 256):

@@ -221,7 +221,7 @@ def preset(name: str) -> StudySettings:
         # on this machine kind's two cores (benchmarks/verification.py measures the
         # rates; the quadratics' boxes are cheaper and finish sooner); wall time only
         # guards (verification.wall_guard_factor).
-        s.verification.boxes_per_minute = 30000
+        s.verification.boxes_per_minute = 60000
         # The cross-check of each proved set on 250,000 states (the default: 10^6): at 10^6
         # the NNLF's check took longer than the share the budget keeps for it and ran past
         # the budget (README, "Where the quick preset's minutes go"). A sampled check of a

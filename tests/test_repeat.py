@@ -2,24 +2,23 @@
 processes at 2 threads writes byte-identical model files and equal report figures, the
 verified levels included (the verifier's budget counts boxes, tests/tiny.yaml)."""
 
+import json
 import os
 import subprocess
 import sys
-from pathlib import Path
-
-import json
 
 TIMING_KEYS = {"seconds", "wall_seconds", "timings", "simulation_seconds", "seconds_expected", "seconds_reserved",
                "boxes_per_second", "median_solve_seconds", "solve_seconds", "background", "elapsed"}
 
 
-def _figures(x):
-    """report.json without its timings and paths."""
+def _figures(x, root: str):
+    """report.json without its timings, and with the run folder's path written RUN."""
     if isinstance(x, dict):
-        return {k: _figures(v) for k, v in x.items() if k not in TIMING_KEYS and "seconds" not in k
-                and k not in ("path", "folder", "dataset", "data")}
+        return {k: _figures(v, root) for k, v in x.items() if k not in TIMING_KEYS and "seconds" not in k}
     if isinstance(x, list):
-        return [_figures(v) for v in x]
+        return [_figures(v, root) for v in x]
+    if isinstance(x, str):
+        return x.replace(root, "RUN")
     return x
 
 
@@ -38,7 +37,7 @@ def test_a_run_repeats_bit_for_bit(tmp_path, root):
     assert len(models) >= 6
     differ = [str(m) for m in models if (a / m).read_bytes() != (b / m).read_bytes()]
     assert differ == []
-    ra, rb = (_figures(json.loads((p / "report.json").read_text())) for p in (a, b))
+    ra, rb = (_figures(json.loads((p / "report.json").read_text()), str(p)) for p in (a, b))
     assert _differences(ra["point-mass"]["verification"], rb["point-mass"]["verification"]) == []
     assert _differences(ra, rb) == []
 

@@ -38,6 +38,8 @@ The package's modules name its parts:
 - :mod:`.search`: the branch and bound for (a)-(c) on one candidate;
 - :mod:`.lander`: every candidate of one lander, the proved sets' sizes and their
   sampled cross-check;
+- :mod:`.reach`: the reach certificate (a learned time to go W, its proof and the
+  proved sub-boxes of the initial-condition box);
 - :mod:`.settings`: the stage's typed settings.
 """
 
@@ -48,6 +50,6 @@ from certification.verification.search import CandidateProblem, minimum_of_v, re
 from certification.verification.reach import ReachSettings, certify_reach
 from certification.verification.lander import CHECK_SHARE, describe_verified_set, sampled_check, verify_lander
 
-__all__ = ["CANDIDATES", "CHECK_SHARE", "CandidateGraph", "CandidateProblem", "ClosedLoopBounds",
-           "VerificationSettings", "describe_verified_set", "lyapunov_equation_P", "minimum_of_v", "reach_time",
+__all__ = ["CANDIDATES", "CHECK_SHARE", "CandidateGraph", "CandidateProblem", "ClosedLoopBounds", "ReachSettings",
+           "VerificationSettings", "certify_reach", "describe_verified_set", "lyapunov_equation_P", "minimum_of_v", "reach_time",
            "sampled_check", "v_at_most", "verify_candidate", "verify_lander"]

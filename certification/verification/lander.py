@@ -135,7 +135,6 @@ def verify_lander(policy: PolicyNetwork, nnlf: NeuralLyapunov, settings: Verific
             bounds are computed on the CPU.
     """
     settings.validate()
-    spec = policy.spec
     total = 60.0 * settings.budget_minutes
     by_boxes = settings.boxes_per_minute > 0
     with CLOCK.counting(settings, total):
