@@ -244,7 +244,9 @@ def preset(name: str) -> StudySettings:
         s.verification.budget_minutes = 240.0
         s.reach.max_boxes = 2_000_000
         s.reach.rounds = 4
+        s.reach.starts = 8192
         s.reach.epochs = 4000
+        s.reach.step = 0.02
         return s
     raise InputError(f"unknown preset {name!r}: choose one of {', '.join(PRESETS)}")
 

@@ -55,18 +55,18 @@ class ReachSettings:
     """W's tanh layer widths after the 6 states (Richards form, no biases) [-]."""
     time_scale: float = 10.0
     """W is fitted to (time to enter G) / time_scale [s]: W's unit."""
-    horizon: float = 40.0
+    horizon: float = 30.0
     """Simulated time for the labels [s]; a state that has not entered G by then is
     labelled horizon (W is pushed above the level there)."""
-    step: float = 0.02
+    step: float = 0.05
     """RK4 step of the label simulations [s] (torch, float64, the clipped policy)."""
-    starts: int = 3072
+    starts: int = 1024
     """Label trajectories per round, from D and the initial-condition box, half each."""
     offset: float = 1.0
     """Added to the label of every state outside G [s]: W then rises by offset /
     time_scale across G's faces, where a Richards-shaped W would otherwise be flat
     (W ~ x^T Q x near the target) and decrease too slowly for (i)."""
-    epochs: int = 1000
+    epochs: int = 400
     """Adam steps per round of W's training [-]."""
     epsilon_fraction: float = 0.25
     """epsilon = epsilon_fraction / time_scale [W per s]: the decrease proved in (i); W
