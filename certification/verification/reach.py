@@ -356,6 +356,8 @@ def certify_reach(policy: PolicyNetwork, settings: ReachSettings, tolerances: La
     domain = (np.asarray(spec.domain_lower, float), np.asarray(spec.domain_upper, float))
     ic = (np.asarray(spec.box_lower, float), np.asarray(spec.box_upper, float))
     G = target_box(spec, tolerances)
+    if np.any(ic[0] < domain[0]) or np.any(ic[1] > domain[1]):
+        raise ValueError(f"{spec.name}: the initial-condition box must lie in D (the reach proof covers D only)")
     # A third each from D, the initial-condition box and the shell around G (4 x G's box,
     # the tilt rate, which G leaves free, over D's), where (i) is hardest.
     third = settings.starts // 3
