@@ -264,10 +264,12 @@ def batched_vdot(candidate, spec, X: np.ndarray, U: Optional[np.ndarray] = None,
     out = []
     with torch.no_grad():
         for i in range(0, len(X), batch):
-            x = torch.as_tensor(X[i:i + batch], dtype=dtype, device=dev)
+            # A copy: X may be a read-only memory map (the pairs store), which torch
+            # refuses to wrap without a warning.
+            x = torch.as_tensor(np.array(X[i:i + batch]), dtype=dtype, device=dev)
             if pol is not None:  # the closed loop, accurate near the target (closed_loop_field)
                 out.append(cand.value_and_derivative(x, closed_loop_field(pol, x))[1].cpu().numpy())
             else:
-                u = torch.as_tensor(U[i:i + batch], dtype=dtype, device=dev)
+                u = torch.as_tensor(np.array(U[i:i + batch]), dtype=dtype, device=dev)
                 out.append(vdot(cand, spec, x, u).cpu().numpy())
     return np.concatenate(out) if out else np.zeros(0)

@@ -34,7 +34,7 @@ sos:
   check_samples: 2000
 verification:
   budget_minutes: 0.3
-  boxes_per_minute: 20000
+  boxes_per_minute: 120000
   check_samples: 20000
   sample_states: 5000
 local_decay:
