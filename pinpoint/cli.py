@@ -209,15 +209,20 @@ def cmd_simulate(args) -> int:
         run, lander, s, args.workers, _log, landings=args.landings, scheduler=args.scheduler))
 
 
+def _scheduler_answers(address) -> None:
+    """Fails at once, not at a search's first batch, when no scheduler answers at ``address``."""
+    if address:
+        from controllers.parallel import DaskExecutor
+
+        DaskExecutor(address).close()
+
+
 def cmd_verify(args) -> int:
     from pinpoint import stages
 
     if args.budget_minutes is not None and not args.budget_minutes > 0:
         raise InputError(f"--budget-minutes must be > 0, got {args.budget_minutes}")
-    if args.scheduler:  # fail at once, not at the search's first batch, when no scheduler answers
-        from controllers.parallel import DaskExecutor
-
-        DaskExecutor(args.scheduler).close()
+    _scheduler_answers(args.scheduler)
     return _per_lander(args, lambda run, lander, s: stages.stage_verify(
         run, lander, s, _log, budget_minutes=args.budget_minutes, scheduler=args.scheduler))
 
@@ -227,10 +232,7 @@ def cmd_reach(args) -> int:
 
     if args.max_boxes is not None:
         _positive("--max-boxes", args.max_boxes)
-    if args.scheduler:
-        from controllers.parallel import DaskExecutor
-
-        DaskExecutor(args.scheduler).close()
+    _scheduler_answers(args.scheduler)
     return _per_lander(args, lambda run, lander, s: stages.stage_reach(
         run, lander, s, _log, scheduler=args.scheduler, max_boxes=args.max_boxes))
 

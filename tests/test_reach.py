@@ -152,3 +152,24 @@ def test_prove_reach_fails_closed_on_nan(pd_policy):
     G = target_box(spec, LandingTolerances())
     r = prove_reach(bounds, (spec.domain_lower, spec.domain_upper), G, 0.01, 200, progress=False)
     assert r["level"] == 0.0
+
+
+def test_reach_level_stops_below_states_that_decrease_too_slowly(pd_policy):
+    """With epsilon = 0.005 the Lyapunov-equation W (W_dot ~ -|x|^2) decreases too slowly
+    just outside G: the proved level must stay below every such state (a prover that
+    accepted W_dot <= +0.05 would reach D's boundary level and include them)."""
+    spec = pd_policy.spec
+    bounds = ClosedLoopBounds(CandidateGraph(_lyapunov_w(pd_policy)), pd_policy, spec,
+                              torch.eye(6, dtype=torch.float64))
+    G = target_box(spec, LandingTolerances())
+    D = (-np.ones(6), np.ones(6))
+    eps = 0.005
+    r = prove_reach(bounds, D, G, eps, 30000, progress=False, first_level=1e-4)
+    rng = np.random.default_rng(3)
+    x = rng.uniform(*D, (200000, 6)) * rng.uniform(0, 1, (200000, 1)) ** 3
+    v, vd = bounds.true_values(x)
+    outside = ~np.all((x >= G[0]) & (x <= G[1]), 1)
+    slow = outside & (vd > -eps)
+    assert slow.any() and v[slow].min() < 0.1  # the planted region exists, below D's boundary level
+    keep = outside & (v <= r["level"])
+    assert np.all(vd[keep] <= -eps)
