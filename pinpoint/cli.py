@@ -7,7 +7,12 @@ and the exit status is 1.
 
 from __future__ import annotations
 
-import argparse
+# Before anything imports torch or NumPy: their thread pools read this once (pinpoint/threads.py).
+from pinpoint.threads import fix_thread_environment
+
+fix_thread_environment()
+
+import argparse  # noqa: E402
 import dataclasses
 import json
 import math

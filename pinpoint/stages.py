@@ -39,8 +39,11 @@ Log = Callable[[str], None]
 def record_run_metadata(run: Run, s: StudySettings, landers: list[str], argv: list[str]) -> None:
     """RUN/settings.json: the full settings, the landers, the command line, the versions."""
     run.root.mkdir(parents=True, exist_ok=True)
+    from pinpoint.threads import RECORD
+
     write_json_atomic(run.root / "settings.json", {"settings": to_dict(s), "landers": landers, "command": argv,
-                                                   "software": software_versions()})
+                                                   "software": software_versions(),
+                                                   "thread_environment": dict(RECORD) or None})
 
 
 # ----------------------------------------------------------------------------- data

@@ -52,3 +52,17 @@ def _differences(x, y, path="") -> list:
     if isinstance(x, list) and isinstance(y, list) and len(x) == len(y):
         return [d for i, (a, b) in enumerate(zip(x, y)) for d in _differences(a, b, f"{path}[{i}]")]
     return [] if x == y else [f"{path}: {x!r} != {y!r}"[:300]]
+
+
+def test_the_cli_fixes_the_thread_environment_before_torch_loads(root):
+    """A user's OMP_NUM_THREADS=1 and OMP_DYNAMIC=TRUE would change how torch splits its
+    reductions, so the CLI overrides them before torch loads, in a fresh process."""
+    env = dict(os.environ, OMP_NUM_THREADS="1", OMP_DYNAMIC="TRUE", MKL_NUM_THREADS="7")
+    code = ("import pinpoint.cli, os, torch, json; from pinpoint.threads import RECORD, available_cores; "
+            "print(json.dumps([torch.get_num_threads(), available_cores(), os.environ['OMP_DYNAMIC'], RECORD]))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=root, env=env, capture_output=True, text=True, check=True)
+    threads, cores, dynamic, record = json.loads(out.stdout.strip().splitlines()[-1])
+    assert threads == cores == record["threads"]
+    assert dynamic == "FALSE"
+    assert record["late"] == []
+    assert record["overridden"]["OMP_NUM_THREADS"] == "1" and record["overridden"]["MKL_NUM_THREADS"] == "7"

@@ -1,0 +1,59 @@
+"""The thread environment of a ``pinpoint`` command, fixed by the command itself.
+
+OpenMP (torch's CPU kernels), MKL and OpenBLAS (NumPy's) read their thread settings once,
+when their library loads. Their results depend on how a reduction is split across
+threads, so a run's numbers depend on these settings: a user's ``OMP_NUM_THREADS=1`` or an
+OpenMP runtime that resizes its teams to the machine's load (``OMP_DYNAMIC``) would change
+the report. :func:`fix_thread_environment` is called by :mod:`pinpoint.cli` before any of
+those libraries loads and overrides whatever the environment said:
+
+- every library gets the same thread count: the cores this process may run on
+  (``os.sched_getaffinity``; restrict it with ``taskset`` or the cluster's CPU binding);
+- OpenMP and MKL keep that count fixed (``OMP_DYNAMIC=FALSE``, ``MKL_DYNAMIC=FALSE``);
+- cuBLAS uses a fixed workspace (``CUBLAS_WORKSPACE_CONFIG``), which deterministic
+  cuBLAS products need on a GPU.
+
+The values set, and what the environment had said before, are recorded in the run's
+settings.json (``thread_environment``).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+LIBRARIES = ("torch", "numpy")
+"""Modules whose thread pools read the environment when they load."""
+
+
+def available_cores() -> int:
+    """The cores this process may run on (its CPU affinity), at least 1."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def fixed_values(threads: int) -> dict:
+    """The environment variables a command sets, for ``threads`` threads."""
+    n = str(int(threads))
+    return {"OMP_NUM_THREADS": n, "MKL_NUM_THREADS": n, "OPENBLAS_NUM_THREADS": n, "OMP_DYNAMIC": "FALSE",
+            "MKL_DYNAMIC": "FALSE", "CUBLAS_WORKSPACE_CONFIG": ":4096:8"}
+
+
+RECORD: dict = {}
+"""What :func:`fix_thread_environment` set: {"threads", "set", "overridden", "late"}."""
+
+
+def fix_thread_environment() -> dict:
+    """Sets :func:`fixed_values` for :func:`available_cores` threads in ``os.environ`` and
+    returns the record. ``late`` lists the libraries already loaded (whose pools the
+    settings then no longer reach); a command started by ``pinpoint`` has none."""
+    threads = available_cores()
+    values = fixed_values(threads)
+    overridden = {k: os.environ[k] for k in values if k in os.environ and os.environ[k] != values[k]}
+    late = [m for m in LIBRARIES if m in sys.modules]
+    os.environ.update(values)
+    RECORD.clear()
+    RECORD.update({"threads": threads, "set": values, "overridden": overridden, "late": late})
+    return dict(RECORD)
