@@ -296,7 +296,8 @@ def write_report(run_dir: Path) -> Path:
     return out
 
 
-CANDIDATE_NAMES = {"nnlf": "NNLF", "quadratic_lyapunov": "xᵀPx, AᵀP + PA = −I at hover",
+CANDIDATE_NAMES = {"nnlf": "NNLF", "quadratic_funnel": "xᵀPx shaped for the funnel (SDP on closed-loop samples)",
+                   "quadratic_lyapunov": "xᵀPx, AᵀP + PA = −I at hover",
                    "quadratic_sdp": "xᵀPx, the SDP's best on expert pairs", "quadratic_half": "½xᵀx"}
 
 

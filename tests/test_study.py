@@ -77,7 +77,7 @@ def test_report_has_every_section(tiny_run):
         sos = r["sos"]
         assert sos["roa_caveat"] == "surrogate only, not a certificate of the true loop"
         assert sos["roa_rho"] == 0 or sos["roa_check_samples"] > 0
-        for name in ("nnlf", "quadratic_lyapunov", "quadratic_sdp", "quadratic_half"):
+        for name in ("nnlf", "quadratic_funnel", "quadratic_lyapunov", "quadratic_sdp", "quadratic_half"):
             v = r["verification"][name]
             assert v["full_domain_lower"] == list(ds.spec.domain_lower) and v["sound"] in (True, False)
             assert all(lo <= d <= 0 for lo, d in zip(v["full_domain_lower"], v["domain_lower"]))  # D_c within D
@@ -359,12 +359,13 @@ def test_train_certify_simulate_sos_verify_from_the_cli(tiny_run, root, tmp_path
         assert (d / out).exists()
     rep = json.loads((run / "report.json").read_text())["point-mass"]
     assert rep["monte_carlo"]["landings"] == 3 and set(rep["verification"]) == {
-        "nnlf", "quadratic_lyapunov", "quadratic_sdp", "quadratic_half"}
-    # 6 s shared cheapest first: 1/2 x^T x gets a quarter, the NNLF (last) what is left.
+        "nnlf", "quadratic_funnel", "quadratic_lyapunov", "quadratic_sdp", "quadratic_half"}
+    # 6 s shared cheapest first: 1/2 x^T x gets a fifth, the NNLF (last) what is left.
     ver = rep["verification"]
-    assert ver["quadratic_half"]["budget_seconds"] == pytest.approx(6 / 4, abs=0.05)
-    assert 6 / 4 - 0.05 <= ver["nnlf"]["budget_seconds"] <= 6 - sum(
-        ver[c]["seconds"] for c in ("quadratic_half", "quadratic_sdp", "quadratic_lyapunov")) + 0.05
+    assert ver["quadratic_half"]["budget_seconds"] == pytest.approx(6 / 5, abs=0.05)
+    assert 6 / 5 - 0.05 <= ver["nnlf"]["budget_seconds"] <= 6 - sum(
+        ver[c]["seconds"] for c in ("quadratic_half", "quadratic_sdp", "quadratic_lyapunov", "quadratic_funnel")) + 0.05
+    assert "ratio" in ver["quadratic_funnel"]["funnel_sdp"]
     for bad in (["verify", str(run), "--budget-minutes", "0"], ["verify", str(tmp_path / "none")]):
         r = _cli(root, *bad)
         assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr

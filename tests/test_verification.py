@@ -637,3 +637,51 @@ def test_a_box_budget_proves_the_same_levels_twice():
     for key in ("level", "inner_level", "boxes", "tolerance_box_multiple", "inner_box_half_widths"):
         assert runs[0][key] == runs[1][key], key
     assert not runs[0]["wall_guard_fired"]
+
+
+def test_a_well_damped_loop_gets_a_proved_funnel_around_the_tolerances_box():
+    """The funnel quadratic of a well-damped loop (the PD law): its SDP's level ratio is
+    close to the box's own (V = |x/h|^2 gives 6 in six dimensions), and the verifier,
+    with a box budget, proves a set {V <= c} that holds the tolerances' whole box, and
+    {V <= rho} inside it."""
+    from certification.verification.candidates import funnel_quadratic
+    from certification.verification.lander import tolerance_half_widths
+
+    pol = _pd_policy()
+    spec = pol.spec
+    s = VerificationSettings(candidates=("quadratic_funnel",), budget_minutes=0.3, boxes_per_minute=60000,
+                             check_samples=20000, sample_states=2000, funnel_check_samples=50000)
+    h = tolerance_half_widths(spec, LandingTolerances())
+    f = funnel_quadratic(pol, h, s)
+    assert f["P"] is not None and 6.0 <= f["ratio"] < 10.0 and f["rounds"][-1]["violations"] == 0
+    P = f["P"]
+    for i in range(6):  # V >= 1 on the box's faces: min over face i of x^T P x = h_i^2 / (P^-1)_ii
+        assert h[i] ** 2 / np.linalg.inv(P)[i, i] >= 1.0 - 1e-6
+    rec = verify_lander(pol, None, s, LandingTolerances(), spec.domain_lower, spec.domain_upper, progress=False,
+                        log=lambda m: None)["quadratic_funnel"]
+    assert rec["sound"] and rec["contains_tolerance_box"] and rec["tolerance_box_multiple"] >= 1.0
+    assert rec["inner_level"] <= 1.0 and rec["level"] >= f["ratio"]
+    assert rec["sampled_check"]["violations"] == 0 and rec["sampled_check"]["inside"] > 1000
+    assert rec["funnel_sdp"]["ratio"] == pytest.approx(f["ratio"])
+
+
+def test_the_funnel_quadratic_of_a_loop_with_a_planted_violation_is_refuted():
+    """The PD law with a destabilising position gain along x (u_x = 29 x - 2 v_x): no
+    quadratic decreases near the target, so the SDP has no solution and the verifier
+    proves nothing; a proof would be wrong."""
+    from certification.verification.candidates import funnel_quadratic
+    from certification.verification.lander import tolerance_half_widths
+
+    pol = _pd_policy()
+    h = tolerance_half_widths(pol.spec, LandingTolerances())
+    with torch.no_grad():  # + 30 N/m along x, through the tanh(0.01 x) unit
+        pol.net[2].weight[0, 0] += 30.0 / 0.01
+    A = closed_loop_jacobian(pol, pol.spec).numpy()
+    assert np.linalg.eigvals(A).real.max() > 0  # the planted term makes the target unstable
+    s = VerificationSettings(candidates=("quadratic_funnel",), budget_minutes=0.1, boxes_per_minute=60000,
+                             check_samples=0, sample_states=1000, funnel_check_samples=20000, funnel_rounds=2)
+    f = funnel_quadratic(pol, h, s)
+    assert f["P"] is None and "no solution" in f["reason"]
+    rec = verify_lander(pol, None, s, LandingTolerances(), pol.spec.domain_lower, pol.spec.domain_upper,
+                        progress=False, log=lambda m: None)["quadratic_funnel"]
+    assert not rec["sound"] and rec["reason"]

@@ -6,6 +6,7 @@ from __future__ import annotations
 from typing import Optional
 
 import numpy as np
+import torch
 
 from certification.lyapunov import QuadraticLyapunov, closed_loop_jacobian
 from controllers.policy import PolicyNetwork
@@ -34,3 +35,112 @@ def sdp_candidate(P, spec) -> Optional[QuadraticLyapunov]:
     return QuadraticLyapunov(P, spec.num_states)
 
 
+
+
+def _closed_loop_field64(policy: PolicyNetwork, X: np.ndarray) -> np.ndarray:
+    """f(x, clip(pi(x))) at the rows of X, in float64 [state units / s]."""
+    from certification.lyapunov import _forward64
+    from landers.torch_twin import torch_dynamics
+
+    spec = policy.spec
+    out = []
+    with torch.no_grad():
+        for i in range(0, len(X), 4096):
+            x = torch.as_tensor(X[i:i + 4096], dtype=torch.float64)
+            u = _forward64(policy, x)
+            lo, hi = (torch.as_tensor(v, dtype=torch.float64) for v in (spec.control_lower, spec.control_upper))
+            out.append(torch_dynamics(spec, x, torch.minimum(torch.maximum(u, lo), hi)).numpy())
+    return np.concatenate(out)
+
+
+def funnel_quadratic(policy: PolicyNetwork, half_widths: np.ndarray, settings, log=lambda m: None) -> dict:
+    """A quadratic V = x^T P x shaped for the funnel proof around the landing tolerances.
+
+    With h the tolerances' inscribed box's half-widths, an SDP (Drake MathematicalProgram,
+    solved by Clarabel) finds P that minimises R subject to
+      - V >= 1 on every face of the box [-h, h]: h_i^2 - e_i^T P^-1 e_i >= 0, an LMI;
+      - V <= R at the box's corners (a convex V has its maximum over a box there);
+      - A^T P + P A <= -eps diag(1/h^2), A the closed loop's Jacobian at the target;
+      - V_dot(x) = 2 x^T P f(x, clip(pi(x))) <= -eps |x / h|^2 at sampled states of the
+        true closed loop (the policy in float64, its saturation, the lander's dynamics):
+        ``funnel_samples`` draws, uniform in directions of the box, their scales
+        log-uniform from 0.05 to ``funnel_box_multiple`` times h.
+    Then {V <= 1} lies in the box (the verifier's inner level rho is about 1) and
+    {V <= R} contains it, so a proof of V_dot < 0 on 1 <= V <= R makes the box part of a
+    proved funnel. Counterexample rounds (at most ``funnel_rounds``): ``funnel_check_samples``
+    fresh draws are checked on the annulus 1 <= V <= R, and the states where
+    V_dot > -eps/2 |x / h|^2 join the constraints. No step here is a proof: the verifier
+    proves (or refutes) the P this returns.
+
+    Returns {"P": ndarray or None, "ratio": R, "rounds": [...], "reason": str or None}."""
+    from pydrake.solvers import ClarabelSolver, MathematicalProgram
+
+    from certification.lyapunov import closed_loop_jacobian
+
+    spec = policy.spec
+    n = spec.num_states
+    h = np.asarray(half_widths, float)
+    eps = float(settings.funnel_margin)
+    rng = np.random.default_rng([int(settings.seed), 31])
+
+    def draw(m):
+        scale = np.exp(rng.uniform(np.log(0.05), np.log(settings.funnel_box_multiple), (m, 1)))
+        return rng.uniform(-1.0, 1.0, (m, n)) * h * scale
+
+    X = draw(int(settings.funnel_samples))
+    F = _closed_loop_field64(policy, X)
+    corners = np.array(np.meshgrid(*[[-1.0, 1.0]] * n)).reshape(n, -1).T * h
+    A = closed_loop_jacobian(policy, spec).detach().cpu().numpy()
+    iu = np.triu_indices(n)
+    weight = np.where(iu[0] == iu[1], 1.0, 2.0)
+    rounds, P_out, R_out = [], None, None
+    for k in range(int(settings.funnel_rounds)):
+        prog = MathematicalProgram()
+        P = prog.NewSymmetricContinuousVariables(n, "P")
+        R = prog.NewContinuousVariables(1, "R")[0]
+        for i in range(n):
+            e = np.zeros((n, 1))
+            e[i] = 1.0
+            prog.AddPositiveSemidefiniteConstraint(np.block([[P, e], [e.T, np.array([[h[i] ** 2]])]]))
+        p_vars = np.array([P[i, j] for i, j in zip(*iu)])
+        # c^T P c - R <= 0 at each corner, as rows over (P's upper triangle, R).
+        rows = weight * (corners[:, iu[0]] * corners[:, iu[1]])
+        prog.AddLinearConstraint(np.hstack([rows, -np.ones((len(corners), 1))]), np.full(len(corners), -np.inf),
+                                 np.zeros(len(corners)), np.append(p_vars, R))
+        # NumPy's matmul of Drake expressions (object arrays) checks its float result for
+        # NaN and warns spuriously; the products here are symbolic, no float is computed.
+        with np.errstate(invalid="ignore"):
+            lyap = -(A.T @ P + P @ A) - eps * np.diag(1.0 / h ** 2)
+        prog.AddPositiveSemidefiniteConstraint(lyap)
+        G = np.einsum("ki,kj->kij", X, F)
+        G = G + G.transpose(0, 2, 1)
+        coef = weight * G[:, iu[0], iu[1]]  # 2 x^T P f as a row over P's upper triangle
+        prog.AddLinearConstraint(coef, np.full(len(X), -np.inf), -eps * np.sum((X / h) ** 2, 1), p_vars)
+        prog.AddLinearCost(R)
+        result = ClarabelSolver().Solve(prog)
+        if not result.is_success():
+            rounds.append({"round": k, "constraints": int(len(X)), "solved": False,
+                           "status": str(result.get_solution_result())})
+            why = f"the funnel SDP has no solution in round {k} ({result.get_solution_result()})"
+            return {"P": P_out, "ratio": R_out, "rounds": rounds, "reason": None if P_out is not None else why}
+        Pv = result.GetSolution(P)
+        Pv = 0.5 * (Pv + Pv.T)
+        Rv = float(result.GetSolution(R))
+        Y = draw(int(settings.funnel_check_samples))
+        FY = _closed_loop_field64(policy, Y)
+        v = np.einsum("ki,ij,kj->k", Y, Pv, Y)
+        vd = 2.0 * np.einsum("ki,ij,kj->k", Y, Pv, FY)
+        annulus = (v >= 1.0) & (v <= Rv)
+        bad = annulus & (vd > -0.5 * eps * np.sum((Y / h) ** 2, 1))
+        rounds.append({"round": k, "constraints": int(len(X)), "solved": True, "ratio": Rv,
+                       "checked": int(annulus.sum()), "violations": int(bad.sum())})
+        log(f"funnel quadratic, round {k}: ratio {Rv:.4g}, {int(bad.sum())} of {int(annulus.sum())} checked "
+            "states violate the margin")
+        if np.linalg.eigvalsh(Pv).min() > 0:
+            P_out, R_out = Pv, Rv
+        if not bad.any():
+            break
+        idx = np.nonzero(bad)[0][:2000]
+        X, F = np.concatenate([X, Y[idx]]), np.concatenate([F, FY[idx]])
+    return {"P": P_out, "ratio": R_out, "rounds": rounds,
+            "reason": None if P_out is not None else "the funnel SDP gave no positive definite P"}

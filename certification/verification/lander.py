@@ -11,7 +11,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from certification.lyapunov import NeuralLyapunov, QuadraticLyapunov
-from certification.verification.candidates import lyapunov_equation_P, sdp_candidate
+from certification.verification.candidates import funnel_quadratic, lyapunov_equation_P, sdp_candidate
 from certification.verification.graph import CandidateGraph, ClosedLoopBounds
 from certification.verification.search import (CLOCK, CandidateProblem, _branching_map, _scaled, v_at_most,
                                                verify_candidate)
@@ -147,16 +147,22 @@ def _verify_lander(policy, nnlf, settings, tolerances, domain_lower, domain_uppe
     spec = policy.spec
     clock = CLOCK.now()
     P_lyap = lyapunov_equation_P(policy)
+    funnel = None
+    if "quadratic_funnel" in settings.candidates:
+        funnel = funnel_quadratic(policy, tolerance_half_widths(spec, tolerances), settings, log)
     made = {
         "nnlf": (nnlf, None),
         "quadratic_half": (QuadraticLyapunov(num_states=spec.num_states), None),
         "quadratic_lyapunov": (QuadraticLyapunov(P_lyap, spec.num_states) if P_lyap is not None else None,
                                "the closed loop's linearisation at hover is not Hurwitz"),
+        "quadratic_funnel": (QuadraticLyapunov(funnel["P"], spec.num_states) if funnel and funnel["P"] is not None
+                             else None, funnel and funnel["reason"]),
         "quadratic_sdp": (sdp_candidate(sdp_P, spec), "the SOS stage found no best quadratic (its SDP failed "
                                                        "or the stage did not run)"),
     }
     out = {}
-    order = [c for c in ("quadratic_half", "quadratic_sdp", "quadratic_lyapunov", "nnlf") if c in settings.candidates]
+    order = [c for c in ("quadratic_half", "quadratic_sdp", "quadratic_lyapunov", "quadratic_funnel", "nnlf")
+             if c in settings.candidates]
     for i, name in enumerate(order):
         per = max(total - (CLOCK.now() - clock), 0.0) / (len(order) - i)
         candidate, why_not = made[name]
@@ -165,6 +171,8 @@ def _verify_lander(policy, nnlf, settings, tolerances, domain_lower, domain_uppe
                          "contains_tolerance_box": False, "tolerance_box_multiple": 0.0,
                          "seconds": 0.0, "budget_seconds": per, "domain_lower": list(map(float, domain_lower)),
                          "domain_upper": list(map(float, domain_upper))}
+            if name == "quadratic_funnel" and funnel is not None:
+                out[name]["funnel_sdp"] = {"ratio": funnel["ratio"], "rounds": funnel["rounds"]}
             continue
         problem = CandidateProblem(name, candidate, policy, spec, np.asarray(domain_lower, float),
                                    np.asarray(domain_upper, float), tolerances)
@@ -198,6 +206,8 @@ def _verify_lander(policy, nnlf, settings, tolerances, domain_lower, domain_uppe
                         "tolerance_box_half_widths": tolerance_half_widths(spec, tolerances).tolist()})
         if isinstance(candidate, QuadraticLyapunov):
             rec["P"] = candidate.P.numpy().tolist()
+        if name == "quadratic_funnel":
+            rec["funnel_sdp"] = {"ratio": funnel["ratio"], "rounds": funnel["rounds"]}
         rec["budget_seconds"] = per
         rec["budget_kind"] = f"boxes ({settings.boxes_per_minute} per budget minute)" if by_boxes else "wall time"
         rec["wall_seconds"] = time.perf_counter() - wall

@@ -6,7 +6,7 @@ import dataclasses
 
 from landers.errors import raise_first_bad
 
-CANDIDATES = ("nnlf", "quadratic_lyapunov", "quadratic_sdp", "quadratic_half")
+CANDIDATES = ("nnlf", "quadratic_funnel", "quadratic_lyapunov", "quadratic_sdp", "quadratic_half")
 CHECKPOINT_FORMAT = "pinpoint-verification-checkpoint-v2"  # v2: floors and the boxes set aside
 
 
@@ -26,7 +26,8 @@ class VerificationSettings:
     """With a box budget: the search stops at wall_guard_factor x budget_minutes of wall
     time even if its boxes are not spent, and the record says the guard fired [-]."""
     candidates: tuple = CANDIDATES
-    """Which candidates to verify: nnlf, quadratic_lyapunov (A^T P + P A = -I at hover),
+    """Which candidates to verify: nnlf, quadratic_funnel (a quadratic shaped for the funnel
+    around the tolerances' box, see candidates.funnel_quadratic), quadratic_lyapunov (A^T P + P A = -I at hover),
     quadratic_sdp (the SOS stage's best P on expert pairs), quadratic_half (V = x^T x / 2)."""
     batch_boxes: int = 512
     """Boxes split per step (each gives two children, bounded in one batch)."""
@@ -67,6 +68,18 @@ class VerificationSettings:
     check_samples: int = 1000000
     """States drawn to cross-check every proved set by sampling (a proof admits no state
     with V_dot >= 0 there) [-]."""
+    funnel_box_multiple: float = 1.5
+    """quadratic_funnel: its sampled states reach this multiple of the tolerances' box [-]."""
+    funnel_margin: float = 0.1
+    """quadratic_funnel: the sampled decrease it asks for, V_dot <= -margin |x / h|^2, h the
+    tolerances' box's half-widths [V/s]."""
+    funnel_samples: int = 4000
+    """quadratic_funnel: closed-loop states in its SDP's first round [-]."""
+    funnel_rounds: int = 6
+    """quadratic_funnel: the most counterexample rounds of its SDP [-]."""
+    funnel_check_samples: int = 400000
+    """quadratic_funnel: fresh states checked after each round; the violations join the
+    next round's constraints [-]."""
     seed: int = 7
 
     def validate(self) -> None:
@@ -91,6 +104,11 @@ class VerificationSettings:
             ("checkpoint_seconds", self.checkpoint_seconds > 0, "must be > 0"),
             ("sample_states", self.sample_states >= 1, "must be >= 1"),
             ("check_samples", self.check_samples >= 0, "must be >= 0"),
+            ("funnel_box_multiple", self.funnel_box_multiple > 0.05, "must be > 0.05"),
+            ("funnel_margin", self.funnel_margin > 0, "must be > 0"),
+            ("funnel_samples", self.funnel_samples >= 1, "must be >= 1"),
+            ("funnel_rounds", self.funnel_rounds >= 1, "must be >= 1"),
+            ("funnel_check_samples", self.funnel_check_samples >= 1, "must be >= 1"),
         ])
 
 
