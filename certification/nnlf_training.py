@@ -49,7 +49,7 @@ class NnlfSettings:
     margin: float = 0.4
     """Margin on the normalised derivative r (penalty relu(r + margin)) [-]. Once the
     penalty reaches zero the training stops moving, so a margin is what buys
-    generalisation to unseen trajectories (README, "NNLF step-1 margin")."""
+    generalisation to unseen trajectories (docs/training.md, "The NNLF's margins")."""
     expert_steps: int = 600
     """Step 1: Adam steps on the expert training pairs (eq. 15)."""
     policy_steps: int = 400
@@ -62,7 +62,7 @@ class NnlfSettings:
     domain D, which also holds the fast states of a landing's first seconds;
     "domain_velocities", D's half-widths for the translational velocities and the box's
     for the rest. Under "box" a landing's fast states can saturate the first tanh layer;
-    "domain" also coarsens the tilt (README, "The NNLF near the target")."""
+    "domain" also coarsens the tilt (docs/training.md)."""
     seed: int = 0
 
     def validate(self) -> None:
@@ -102,7 +102,7 @@ class ConstrainedSettings:
     """Imitation MSE on the validation split [N^2] (authors: 0.5)."""
     lambda_initial: float = 0.0
     margin: float = 0.2
-    """Margin on the normalised derivative r [-] (README, "constrained episodes")."""
+    """Margin on the normalised derivative r [-] (docs/training.md, "The NNLF's margins")."""
     policy_learning_rate: float = 1e-4
     """Adam step for the policy's weights (the NNLF uses learning_rate)."""
     hover_stability_margin: float = 0.3
@@ -113,7 +113,7 @@ class ConstrainedSettings:
     rollout_weight: float = 0.0
     """Weight of the closed-loop rollout loss (controllers.refinement) in the policy's
     loss (beyond the paper; 0 gives the paper's loss). The Lyapunov penalty alone pulls
-    a refined policy back towards the clone (README, "Refinement")."""
+    a refined policy back towards the clone (docs/training.md, "Refinement")."""
     rollout_batch_size: int = 128
     """Rollouts per step when rollout_weight > 0."""
     seed: int = 0
@@ -652,7 +652,7 @@ class PolishSettings:
     pool_period: float = 0.02
     """Time between two pool states along a rollout [s], a multiple of POOL_TIME_STEP.
     The violations left come in windows of a few 0.02 s (the Monte Carlo's log period),
-    which a state every 0.1 s mostly misses (README, "The policy polish")."""
+    which a state every 0.1 s mostly misses (docs/training.md)."""
     seed: int = 0
 
     def validate(self) -> None:

@@ -419,7 +419,7 @@ class FuelOptimalExpert:
         U = prog.NewContinuousVariables(n, spec.num_controls, "u")
         # One step variable per interval, chained equal. A single shared h would be a
         # dense column in the KKT matrix, and SPRAL's ordering then fills the factor
-        # completely (README, "Expert").
+        # completely (docs/expert.md).
         H = prog.NewContinuousVariables(n - 1, "h")
         prog.AddBoundingBoxConstraint(
             s.t_final_min / (n - 1) * np.ones(n - 1), s.t_final_max / (n - 1) * np.ones(n - 1), H

@@ -143,18 +143,16 @@ def preset(name: str) -> StudySettings:
         # Epoch and episode counts, not the wall clock, end the quick stages (the minute
         # caps are only a safety net), so a quick run gives the same numbers on a busy machine.
         s.imitation.max_epochs = 250
-        # Batches of 1000 at 3x the authors' step size: the same validation MSE as batches
-        # of 100 in a third of the time (README, "Where the quick preset's minutes go").
+        # Batches of 1000 at 3x the authors' step size: the validation MSE of batches of 100
+        # in a fraction of the time.
         s.imitation.batch_size = 1000
         s.imitation.learning_rate = 3e-3
         s.imitation.max_minutes = 30.0
         s.nnlf.expert_steps = 800
         s.nnlf.policy_steps = 300
         s.nnlf.batch_size = 4000
-        # The point mass: 100 episodes. Its validation share with V_dot <= 0 is flat after
-        # about 100, and at 100 every target still holds (at 75 its closed-loop states fell
-        # under 99.99 %: README, "Where the quick preset's minutes go"). The rigid body
-        # keeps 200 (below).
+        # The point mass: 100 episodes, where its validation share with V_dot <= 0 has
+        # flattened; fewer cost the closed-loop target. The rigid body keeps 200 (below).
         s.constrained.max_episodes = 100
         s.constrained.samples_per_episode = 20000
         s.constrained.batch_size = 4000
@@ -165,38 +163,30 @@ def preset(name: str) -> StudySettings:
         # co-training); the Monte Carlo in Drake's Simulator judges the result.
         s.refinement.time_step = 0.08
         s.constrained.rollout_weight = 0.5
-        # The point mass's local decay runs 600 steps (README, "Where the quick preset's
-        # minutes go"). Nothing in the stage depends on the step count, so these are the
-        # first 600 steps of a longer run. After 150 co-training episodes its best validated
-        # weights came at step 100; after 100 episodes they come at its last validation,
-        # and every target still holds there.
+        # The point mass's local decay runs 600 steps. Nothing in the stage depends on the
+        # step count, so these are the first 600 steps of a longer run.
         s.local_decay.steps = 600
         s.local_decay.rollouts = 1024
         s.local_decay.rollout_share = 0.45
         s.local_decay.near_target_share = 0.25
         # A fifth of each local-decay batch from the rollout states where the penalty is
-        # active: far fewer closed-loop violations on the same landings (README, "The NNLF
-        # near the target").
+        # active: fewer closed-loop violations on the same landings.
         s.local_decay.hard_share = 0.2
-        # The rigid body (README, "The NNLF near the target"): its rollouts keep RK4 at
-        # 0.04 s and its co-training 200 episodes (at 0.08 s and 150 episodes its median
-        # fuel gap rose from 1.7 % to 5.5 %: "Where the quick preset's minutes go").
+        # The rigid body: its rollouts keep RK4 at 0.04 s and its co-training 200 episodes
+        # (a coarser step and fewer episodes cost it the fuel target).
         # Its NNLF divides the translational velocities by the verifier's domain D, not by
         # the initial box: the landings' fast first seconds otherwise saturate its first
-        # layer. NNLF seed 1: under this scaling seed 0 missed step 1's target by one
-        # state, seeds 1 and 2 met it.
+        # layer. NNLF seed 1 (seed 0 missed step 1's target under this scaling).
         # Its local decay gives up X_MC margin fast, so it runs a smaller step than the
         # point mass's and mines its hard states in an X_MC draw too; half of each batch
         # comes from those hard states. Its best weights come near the end of the steps it
-        # runs. Validating and mining every 100 steps instead of 50 cut the stage by a
-        # quarter and left its figures within their spread over variants.
+        # runs. It validates and mines every 100 steps.
         # Its policy then gets a polish with that NNLF frozen: 400 steps on the V_dot
         # penalty at its own closed-loop states (a state every 0.02 s), anchored to the
-        # co-trained outputs (README, "The policy polish"). Its seed draws the pools;
-        # the closed-loop count it reaches varies with it (README gives each seed's).
-        # Its NNLF decays slowly near the target, and at 1/16 of the tolerance bound the
-        # verifier did not close the first shell in its minute; at 1/256 it closes it in
-        # about 40 s (README, "What the verifier proved").
+        # co-trained outputs (docs/training.md). Its seed draws the pools; the closed-loop
+        # count it reaches varies with it.
+        # Its NNLF decays slowly near the target, so the verifier starts its first shell at
+        # 1/256 of the tolerance bound (at 1/16 the shell does not close in the budget).
         s.by_lander = {"rigid-body": {"nnlf": {"input_scale": "domain_velocities", "seed": 1},
                                       "local_decay": {"learning_rate": 2e-4, "rollout_share": 0.2,
                                                       "near_target_share": 0.15, "steps": 2000,
@@ -209,12 +199,11 @@ def preset(name: str) -> StudySettings:
                                                        "budget_minutes": 2.0}}}
         s.certificates.xmc_test_samples = 100000
         s.monte_carlo.landings = 200
-        # A minute and a half of branch and bound for the point mass, shared equally by
-        # the candidates (the verifier uses both cores; the verification issue allows at
-        # most three). A round the budget cuts short still proves the least level left in
-        # its queue, so a shorter budget gives a smaller proved level, not an unsound one
-        # (README, "Where the quick preset's minutes go"). The rigid body keeps two
-        # minutes (below): its NNLF needs them to close its first shell at one thread.
+        # A minute and a half of branch and bound for the point mass, shared by the
+        # candidates (docs/verification.md). A round the budget cuts short still proves the
+        # least level left in its queue, so a shorter budget gives a smaller proved level,
+        # not an unsound one. The rigid body keeps two minutes (above): its NNLF needs them
+        # to close its first shell at one thread.
         s.verification.budget_minutes = 1.5
         # The budget counts boxes, not seconds, so that two runs prove the same levels.
         # The rate is chosen so that the NNLF's share takes about its minutes of wall time
@@ -222,10 +211,9 @@ def preset(name: str) -> StudySettings:
         # rates; the quadratics' boxes are cheaper and finish sooner); wall time only
         # guards (verification.wall_guard_factor).
         s.verification.boxes_per_minute = 60000
-        # The cross-check of each proved set on 250,000 states (the default: 10^6): at 10^6
-        # the NNLF's check took longer than the share the budget keeps for it and ran past
-        # the budget (README, "Where the quick preset's minutes go"). A sampled check of a
-        # proof, not part of it.
+        # The cross-check of each proved set on 250,000 states (the default: 10^6, whose
+        # check of the NNLF runs past the budget here). A sampled check of a proof, not
+        # part of it.
         s.verification.check_samples = 250_000
         s.monte_carlo.expert_fuel_landings = 60
         return s

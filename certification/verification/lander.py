@@ -224,7 +224,7 @@ CHECK_SHARE = 0.1
 [-]; a check expected to take longer is not kept for and runs past the budget. Small,
 because the time kept is taken from the search: at one torch thread (each lander of
 ``--lander both``) the quick preset's NNLFs need their whole share, and the point mass's
-does not close its first shell in it (README, "`--lander both` on two cores")."""
+does not close its first shell in it (docs/verification.md)."""
 CHECK_PER_RAY = 20
 """States drawn along each direction by sampled_check."""
 CHECK_SCAN_POINTS = 16
