@@ -53,7 +53,8 @@ def _closed_loop_field64(policy: PolicyNetwork, X: np.ndarray) -> np.ndarray:
     return np.concatenate(out)
 
 
-def funnel_quadratic(policy: PolicyNetwork, half_widths: np.ndarray, settings, log=lambda m: None) -> dict:
+def funnel_quadratic(policy: PolicyNetwork, half_widths: np.ndarray, settings, log=lambda m: None,
+                     refuting_states: Optional[np.ndarray] = None) -> dict:
     """A quadratic V = x^T P x shaped for the funnel proof around the landing tolerances.
 
     With h the tolerances' inscribed box's half-widths, an SDP (Drake MathematicalProgram,
@@ -70,7 +71,9 @@ def funnel_quadratic(policy: PolicyNetwork, half_widths: np.ndarray, settings, l
     proved funnel. Counterexample rounds (at most ``funnel_rounds``): ``funnel_check_samples``
     fresh draws are checked on the annulus 1 <= V <= R, and the states where
     V_dot > -eps/2 |x / h|^2 join the constraints. No step here is a proof: the verifier
-    proves (or refutes) the P this returns.
+    proves (or refutes) the P this returns. ``refuting_states``: states the verifier found
+    with V_dot > -delta for an earlier P (its counterexamples), which join the first
+    round's constraints with ``funnel_refutation_neighbours`` states drawn around each.
 
     Returns {"P": ndarray or None, "ratio": R, "rounds": [...], "reason": str or None}."""
     from pydrake.solvers import ClarabelSolver, MathematicalProgram
@@ -88,6 +91,12 @@ def funnel_quadratic(policy: PolicyNetwork, half_widths: np.ndarray, settings, l
         return rng.uniform(-1.0, 1.0, (m, n)) * h * scale
 
     X = draw(int(settings.funnel_samples))
+    if refuting_states is not None and len(refuting_states):
+        R0 = np.atleast_2d(np.asarray(refuting_states, float))
+        m = int(settings.funnel_refutation_neighbours)
+        # Around each: the state moved by up to 5 % of its own size along each axis.
+        near = R0[:, None, :] * (1.0 + 0.05 * rng.uniform(-1.0, 1.0, (len(R0), m, n)))
+        X = np.concatenate([X, R0, near.reshape(-1, n)])
     F = _closed_loop_field64(policy, X)
     corners = np.array(np.meshgrid(*[[-1.0, 1.0]] * n)).reshape(n, -1).T * h
     A = closed_loop_jacobian(policy, spec).detach().cpu().numpy()

@@ -3,6 +3,7 @@ sampled cross-check."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from pathlib import Path
@@ -190,8 +191,38 @@ def _verify_lander(policy, nnlf, settings, tolerances, domain_lower, domain_uppe
         # search's share depend on the machine's load): the check runs after it.
         reserve = expected if expected <= CHECK_SHARE * per and not by_boxes else 0.0
         wall = time.perf_counter()
-        rec = verify_candidate(problem, settings, per * (1 - size_share) - reserve, ck, progress, log, scheduler,
-                               device)
+        search_share = per * (1 - size_share) - reserve
+        rec = verify_candidate(problem, settings, search_share, ck, progress, log, scheduler, device)
+        if name == "quadratic_funnel":
+            # Counterexample-guided: a state the search found with V_dot > -delta goes back
+            # into the SDP, and its new P is proved in what is left of the share. The
+            # attempt kept is the one whose proved level is the largest multiple of its
+            # own R (V <= R on the tolerances' box: level / R >= 1 would hold the box).
+            def reach_of(r, f):
+                return r["level"] / f["ratio"] if r["sound"] and f["ratio"] else 0.0
+
+            best = (rec, candidate, problem, bounds, funnel)
+            refuting, spent, tries = [], rec.get("seconds", 0.0), [_attempt(rec, funnel)]
+            last = rec
+            while (last.get("counterexample") is not None and len(refuting) < settings.funnel_refutations
+                   and search_share - spent > 0):
+                refuting.append(last["counterexample"]["state"])
+                f2 = funnel_quadratic(policy, tolerance_half_widths(spec, tolerances), settings, log,
+                                      refuting_states=np.array(refuting))
+                if f2["P"] is None:
+                    tries.append({"sound": False, "reason": f2["reason"]})
+                    break
+                c2 = QuadraticLyapunov(f2["P"], spec.num_states)
+                p2 = dataclasses.replace(problem, candidate=c2)
+                g2 = CandidateGraph(c2)
+                b2 = ClosedLoopBounds(g2, policy, spec, _branching_map(g2, policy, spec)[0], sample_device=device)
+                last = verify_candidate(p2, settings, search_share - spent, ck, progress, log, scheduler, device)
+                spent += last.get("seconds", 0.0)
+                tries.append(_attempt(last, f2))
+                if reach_of(last, f2) > reach_of(best[0], best[4]):
+                    best = (last, c2, p2, b2, f2)
+            rec, candidate, problem, bounds, funnel = best
+            rec["funnel_attempts"] = tries
         if rec["sound"]:
             proved_in = _scaled(problem, rec["scale"])  # the box the set was proved in
             rec.update(describe_verified_set(bounds, proved_in, rec["level"], settings, per * size_share))
@@ -217,6 +248,12 @@ def _verify_lander(policy, nnlf, settings, tolerances, domain_lower, domain_uppe
             f"inner {rec.get('inner_level', float('nan')):.3g}, {rec['boxes']} boxes in {rec['seconds']:.0f} s")
     return {name: out[name] for name in settings.candidates}
 
+
+
+def _attempt(rec: dict, funnel: dict) -> dict:
+    """What the funnel quadratic's record keeps of each of its proof attempts."""
+    return {"sound": bool(rec.get("sound")), "level": float(rec.get("level", 0.0)), "ratio": funnel["ratio"],
+            "boxes": int(rec.get("boxes", 0)), "counterexample": rec.get("counterexample")}
 
 
 CHECK_SHARE = 0.1

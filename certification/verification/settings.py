@@ -80,6 +80,12 @@ class VerificationSettings:
     funnel_check_samples: int = 400000
     """quadratic_funnel: fresh states checked after each round; the violations join the
     next round's constraints [-]."""
+    funnel_refutations: int = 2
+    """quadratic_funnel: how many times a state the branch and bound finds with
+    V_dot > -delta goes back into the SDP for a new P, proved again in what is left of
+    the candidate's share [-]."""
+    funnel_refutation_neighbours: int = 256
+    """quadratic_funnel: states drawn around each refuting state for the next SDP [-]."""
     seed: int = 7
 
     def validate(self) -> None:
@@ -109,6 +115,9 @@ class VerificationSettings:
             ("funnel_samples", self.funnel_samples >= 1, "must be >= 1"),
             ("funnel_rounds", self.funnel_rounds >= 1, "must be >= 1"),
             ("funnel_check_samples", self.funnel_check_samples >= 1, "must be >= 1"),
+            ("funnel_refutations", int(self.funnel_refutations) == self.funnel_refutations
+             and self.funnel_refutations >= 0, "must be an integer >= 0"),
+            ("funnel_refutation_neighbours", self.funnel_refutation_neighbours >= 0, "must be >= 0"),
         ])
 
 
