@@ -6,11 +6,12 @@ its landing-time bound), for the trained policy of a run folder.
     python benchmarks/certified_landing.py RUN [--lander point-mass] [--minutes 5 15 60]
                                             [--scheduler tcp://HOST:PORT]
 
-Each budget is split in half: the Lyapunov candidates share one half
-(verify_lander, wall-clock), the reach certificate gets the other as a count of boxes,
-converted from the rate of a timed pilot search on this machine (so the count, not the
-clock, ends it). Each budget starts from scratch (no checkpoint carried over). Writes
-benchmarks/results/certified_landing.json.
+Each budget is split in half: the Lyapunov candidates share one half (verify_lander,
+counted in boxes at the quick preset's rate, verification.boxes_per_minute, so a loaded
+machine proves the same levels, later), the reach certificate gets the other as a count
+of boxes, converted from the rate of a timed pilot search on this machine. Each budget
+starts from scratch (no checkpoint carried over); its wall time is reported beside it.
+Writes benchmarks/results/certified_landing.json.
 """
 
 from __future__ import annotations
@@ -36,6 +37,11 @@ from certification.verification.reach import (ReachSettings, certify_reach, prov
                                               train_time_to_go, time_to_target)
 from controllers.policy import PolicyNetwork  # noqa: E402
 from landers.spec import LandingTolerances  # noqa: E402
+from pinpoint.settings import preset  # noqa: E402
+
+
+BOXES_PER_MINUTE = preset("quick").verification.boxes_per_minute
+"""The verifier's boxes per budget minute: the quick preset's."""
 
 
 def pilot_rate(policy, settings: ReachSettings, tolerances) -> float:
@@ -74,20 +80,25 @@ def main() -> int:
     rows = []
     for minutes in args.minutes:
         with tempfile.TemporaryDirectory() as tmp:
-            ver = verify_lander(policy, V, VerificationSettings(budget_minutes=minutes / 2), tol, spec.domain_lower,
-                                spec.domain_upper, checkpoint_dir=Path(tmp), progress=False, scheduler=args.scheduler)
+            wall = time.perf_counter()
+            vs = VerificationSettings(budget_minutes=minutes / 2, boxes_per_minute=BOXES_PER_MINUTE)
+            ver = verify_lander(policy, V, vs, tol, spec.domain_lower, spec.domain_upper, checkpoint_dir=Path(tmp),
+                                progress=False, scheduler=args.scheduler)
             boxes = int(rate * 60 * minutes / 2 / reach.rounds)
             rec = certify_reach(policy, dataclasses.replace(reach, max_boxes=max(boxes, 100)), tol, progress=False,
                                 scheduler=args.scheduler)
+            wall = time.perf_counter() - wall
         for name, v in ver.items():
             rows.append([args.lander, minutes, name, v["sound"], v["level"], v.get("tolerance_box_multiple", 0.0),
-                         rec["level"], rec["proved_volume_fraction"], rec["sampled_fraction"], rec["time_bound"],
-                         boxes])
+                         v.get("boxes", 0), rec["level"], rec["proved_volume_fraction"], rec["sampled_fraction"],
+                         rec["time_bound"], boxes, round(wall)])
     save("certified_landing", "Certified landings against the budget", ["lander", "budget [min]", "candidate",
-         "sound", "level c", "tolerance box ×k proved inside", "reach level w", "reach proved share (volume)",
-         "reach sampled share", "reach time bound [s]", "reach boxes per round"], rows,
+         "sound", "level c", "tolerance box ×k proved inside", "boxes", "reach level w",
+         "reach proved share (volume)", "reach sampled share", "reach time bound [s]", "reach boxes per round",
+         "wall [s]"], rows,
          notes=[f"Run folder {args.run}; reach search rate {rate:.0f} boxes/s (pilot). The reach columns repeat per "
-                "candidate: one reach certificate per budget."])
+                "candidate: one reach certificate per budget. The candidates' budget counts "
+                f"{BOXES_PER_MINUTE:,} boxes per minute; wall: the budget's whole wall time (verifier and reach)."])
     return 0
 
 

@@ -148,16 +148,13 @@ def _verify_lander(policy, nnlf, settings, tolerances, domain_lower, domain_uppe
     spec = policy.spec
     clock = CLOCK.now()
     P_lyap = lyapunov_equation_P(policy)
-    funnel = None
-    if "quadratic_funnel" in settings.candidates:
-        funnel = funnel_quadratic(policy, tolerance_half_widths(spec, tolerances), settings, log)
+    funnel = None  # the funnel quadratic's SDP runs in its turn, on its own share (below)
     made = {
         "nnlf": (nnlf, None),
         "quadratic_half": (QuadraticLyapunov(num_states=spec.num_states), None),
         "quadratic_lyapunov": (QuadraticLyapunov(P_lyap, spec.num_states) if P_lyap is not None else None,
                                "the closed loop's linearisation at hover is not Hurwitz"),
-        "quadratic_funnel": (QuadraticLyapunov(funnel["P"], spec.num_states) if funnel and funnel["P"] is not None
-                             else None, funnel and funnel["reason"]),
+        "quadratic_funnel": (None, None),
         "quadratic_sdp": (sdp_candidate(sdp_P, spec), "the SOS stage found no best quadratic (its SDP failed "
                                                        "or the stage did not run)"),
     }
@@ -167,6 +164,13 @@ def _verify_lander(policy, nnlf, settings, tolerances, domain_lower, domain_uppe
     for i, name in enumerate(order):
         per = max(total - (CLOCK.now() - clock), 0.0) / (len(order) - i)
         candidate, why_not = made[name]
+        sdp_seconds = 0.0
+        if name == "quadratic_funnel":
+            t = CLOCK.now()
+            funnel = funnel_quadratic(policy, tolerance_half_widths(spec, tolerances), settings, log)
+            candidate = QuadraticLyapunov(funnel["P"], spec.num_states) if funnel["P"] is not None else None
+            why_not = funnel["reason"]
+            sdp_seconds = CLOCK.now() - t  # wall time only: a box budget does not count the SDP
         if candidate is None:
             out[name] = {"candidate": name, "sound": False, "level": 0.0, "reason": why_not, "boxes": 0,
                          "contains_tolerance_box": False, "tolerance_box_multiple": 0.0,
@@ -191,7 +195,7 @@ def _verify_lander(policy, nnlf, settings, tolerances, domain_lower, domain_uppe
         # search's share depend on the machine's load): the check runs after it.
         reserve = expected if expected <= CHECK_SHARE * per and not by_boxes else 0.0
         wall = time.perf_counter()
-        search_share = per * (1 - size_share) - reserve
+        search_share = per * (1 - size_share) - reserve - sdp_seconds
         rec = verify_candidate(problem, settings, search_share, ck, progress, log, scheduler, device)
         if name == "quadratic_funnel":
             # Counterexample-guided: a state the search found with V_dot > -delta goes back
