@@ -261,7 +261,7 @@ class FixedTimeSocp:
         self.evaluations = 0
 
     def _defect_matrix(self, h):
-        n, I = self.n, np.eye(self.n)
+        I = np.eye(self.n)
         A_eq = np.hstack([-(I + 0.5 * h * self.A), I - 0.5 * h * self.A, -0.5 * h * self.B, -0.5 * h * self.B])
         return A_eq, h * self.c
 

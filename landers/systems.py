@@ -10,7 +10,7 @@ import copy
 
 import numpy as np
 import pydrake.math as drake_math
-from pydrake.systems.framework import BasicVector_, LeafSystem_
+from pydrake.systems.framework import LeafSystem_
 from pydrake.systems.scalar_conversion import TemplateSystem
 
 from landers.parameters import PointMassParameters, RigidBodyParameters

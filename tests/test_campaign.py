@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from controllers.campaign import CampaignSettings, TrajectoryDataset, dataset_info, run_campaign
+from controllers.campaign import CampaignSettings, TrajectoryDataset, run_campaign
 from controllers.expert import ExpertSettings
 
 ARGS = ["--lander", "point-mass", "--trajectories", "6", "--nodes", "30", "--seed", "5"]

@@ -1,7 +1,6 @@
 """No silent failure: each way a result used to look valid when something failed now
 gives an error or a value that says what happened."""
 
-import json
 import os
 import subprocess
 import sys
