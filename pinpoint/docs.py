@@ -132,12 +132,15 @@ def stale(docs=None, results: Path = RESULTS) -> list:
     return [p for p in (docs or DOCS) if p.exists() and render(p.read_text(), results) != p.read_text()]
 
 
-def record_run(run: Path, name: str) -> Path:
-    """A named run's headline figures (from its report.json) as a result file."""
+def record_run(run: Path, name: str, commit: str | None = None) -> Path:
+    """A named run's headline figures (from its report.json) as a result file, under the
+    commit that made the run: ``commit``, else the one its settings.json records."""
     sys.path.insert(0, str(ROOT))
     from benchmarks.record import save
 
     rep = json.loads((Path(run) / "report.json").read_text())
+    made = json.loads((Path(run) / "settings.json").read_text()) if (Path(run) / "settings.json").exists() else {}
+    commit = commit or made.get("commit") or "unknown (the run did not record it)"
     rows = []
     for lander, r in rep.items():
         if not isinstance(r, dict):
@@ -159,7 +162,8 @@ def record_run(run: Path, name: str) -> Path:
     when = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d")
     return save(name, f"run {Path(run).name} ({when})", cols, rows,
                 notes=["Shares are fractions (1 = 100 %). Sampled figures are estimates; the sound candidates, the "
-                       "tolerance-box multiples and the reach figures marked proved come from bounds."])
+                       "tolerance-box multiples and the reach figures marked proved come from bounds."],
+                extra={"commit": commit, "command": " ".join(made.get("command", [])) or "unknown"})
 
 
 def main(argv=None) -> int:
@@ -167,9 +171,10 @@ def main(argv=None) -> int:
     ap.add_argument("--check", action="store_true", help="exit 1 when a generated table differs from its result file")
     ap.add_argument("--record-run", metavar="RUN", help="write RUN's report.json figures to a result file")
     ap.add_argument("--name", default="run_quick", help="the result file's name for --record-run (default: run_quick)")
+    ap.add_argument("--commit", help="the commit that made RUN, for a run whose settings.json does not record it")
     args = ap.parse_args(argv)
     if args.record_run:
-        record_run(Path(args.record_run), args.name)
+        record_run(Path(args.record_run), args.name, args.commit)
     if args.check:
         bad = stale()
         for p in bad:

@@ -9,6 +9,7 @@ stages call the domain packages.
 from __future__ import annotations
 
 import dataclasses
+import subprocess
 import functools
 import time
 from pathlib import Path
@@ -36,13 +37,28 @@ from pinpoint.settings import StudySettings, to_dict
 Log = Callable[[str], None]
 
 
+def checkout_commit() -> str:
+    """The project checkout's commit ("+changes" when its tracked files differ from it),
+    or "unknown" outside a git checkout."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True,
+                              check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                               capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head + ("+changes" if dirty else "")
+
+
 def record_run_metadata(run: Run, s: StudySettings, landers: list[str], argv: list[str]) -> None:
-    """RUN/settings.json: the full settings, the landers, the command line, the versions."""
+    """RUN/settings.json: the full settings, the landers, the command line, the versions,
+    the code's commit and the thread environment."""
     run.root.mkdir(parents=True, exist_ok=True)
     from pinpoint.threads import RECORD
 
     write_json_atomic(run.root / "settings.json", {"settings": to_dict(s), "landers": landers, "command": argv,
-                                                   "software": software_versions(),
+                                                   "software": software_versions(), "commit": checkout_commit(),
                                                    "thread_environment": dict(RECORD) or None})
 
 
