@@ -142,6 +142,6 @@ def policy_mse(policy: PolicyNetwork, X: np.ndarray, U: np.ndarray) -> float:
     if len(X) == 0:
         return float("nan")
     p = in_dtype(policy, torch.float64)
-    with torch.no_grad():
-        out = p(torch.as_tensor(X, dtype=torch.float64)).numpy()
+    with torch.no_grad():  # a copy: the pairs are a read-only memory map, which torch wraps only with a warning
+        out = p(torch.from_numpy(np.array(X, dtype=np.float64))).numpy()
     return float(np.mean((out - U) ** 2))
