@@ -408,3 +408,19 @@ def test_local_decay_finds_hard_states_in_the_xmc_draw_too():
     for bad in (dict(hard_xmc_states=-1, hard_share=0.1), dict(hard_xmc_states=100)):
         with pytest.raises(Exception, match="local_decay.hard_xmc_states"):
             LocalDecaySettings(**bad).validate()
+
+
+def test_policy_mse_reads_a_read_only_memory_map_without_a_warning(tmp_path):
+    """The pairs store is memory-mapped read-only; torch wraps such an array only with a
+    warning (an error in this suite), so policy_mse must copy it."""
+    import warnings
+
+    from controllers.cloning import policy_mse
+    from controllers.policy import PolicyNetwork
+
+    np.save(tmp_path / "x.npy", np.zeros((5, 6)))
+    X = np.load(tmp_path / "x.npy", mmap_mode="r")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        mse = policy_mse(PolicyNetwork("point-mass"), X, np.zeros((5, 3)))
+    assert np.isfinite(mse) and mse > 0
