@@ -66,3 +66,27 @@ def test_the_cli_fixes_the_thread_environment_before_torch_loads(root):
     assert dynamic == "FALSE"
     assert record["late"] == []
     assert record["overridden"]["OMP_NUM_THREADS"] == "1" and record["overridden"]["MKL_NUM_THREADS"] == "7"
+
+
+def test_a_seed_shift_moves_every_training_and_evaluation_seed(tmp_path):
+    """benchmarks/seeds.py's config, loaded as a user's config, shifts each stage's seed
+    and the rigid body's own seeds by k, and leaves the verifier's alone."""
+    import dataclasses
+
+    import yaml
+
+    from benchmarks.seeds import EVALUATION, TRAINING, seed_config
+    from pinpoint.settings import load_settings, preset
+
+    base = preset("quick")
+    cfg = tmp_path / "seed2.yaml"
+    cfg.write_text(yaml.safe_dump(seed_config(2)))
+    shifted = load_settings("quick", str(cfg))
+    seeded = {f.name for f in dataclasses.fields(base) if hasattr(getattr(base, f.name), "seed")}
+    assert set(TRAINING + EVALUATION) == seeded - {"verification", "reach"}
+    for lander in ("point-mass", "rigid-body"):
+        a, b = base.for_lander(lander), shifted.for_lander(lander)
+        for name in TRAINING + EVALUATION:
+            assert getattr(b, name).seed == getattr(a, name).seed + 2, (lander, name)
+        assert b.verification.seed == a.verification.seed and b.reach.seed == a.reach.seed
+        assert dataclasses.replace(b.local_decay, seed=a.local_decay.seed) == a.local_decay

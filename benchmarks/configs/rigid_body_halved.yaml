@@ -1,6 +1,6 @@
 # Every count of the rigid body's quick preset halved, the point mass unchanged: the
 # settings under which `pinpoint run --lander both` comes near 20 minutes on 2 cores.
-# README, "`--lander both` on two cores", gives its stage times and the targets it misses:
+# benchmarks/main_job.py gives its stage times; its report, the targets it misses:
 #   pinpoint run --lander both --out runs/half --config benchmarks/configs/rigid_body_halved.yaml
 data:
   trajectories_by_lander: {rigid-body: 180}   # the preset: 360
