@@ -8,13 +8,19 @@ The seconds come from RUN/<lander>/stages.json, written by each stage as it ends
 it took in the run that last ran it (a campaign that found its files already solved shows
 the few seconds it needed to see so). The estimate column is what `pinpoint run` prints
 before it starts (pinpoint/estimate.py) for RUN's recorded settings, on --workers
-campaign workers; its data row covers both campaigns.
+campaign workers; its data row covers both campaigns. --wall adds the command's own wall
+time, set-up included (as `time` measured it). Writes benchmarks/results/main_job_<lander>.json.
 """
 
 import argparse
 import json
 import sys
 from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from benchmarks.record import save  # noqa: E402
 
 # Issue 14, fresh clone of 35e8877, point mass, quick preset [s]. A stage not listed
 # there had no figure in the issue.
@@ -65,6 +71,8 @@ def main():
     ap.add_argument("baseline", type=Path, nargs="?")
     ap.add_argument("--lander", default="point-mass")
     ap.add_argument("--workers", type=int, default=2, help="campaign workers the estimate assumes (default 2)")
+    ap.add_argument("--wall", type=float, help="the command's measured wall time with its set-up [s], for the table")
+    ap.add_argument("--name", help="the result file's name (default: main_job_<lander>)")
     args = ap.parse_args()
     if args.workers < 1:
         print("error: --workers must be >= 1", file=sys.stderr)
@@ -75,29 +83,29 @@ def main():
     base = stage_seconds(_records(args.baseline, args.lander)) if args.baseline else None
     names = [s for s in ORDER if s in now or (base and s in base)]
     names += sorted(set(now) - set(names))
-    head = f"{'stage':<20} {'this run [s]':>13}"
-    if base is not None:
-        head += f" {'baseline run [s]':>17} {'ratio':>7}"
-    head += f" {'estimate [s]':>13} {'issue 14 [s]':>13}"
-    print(f"stage times, {args.lander}: {args.run}" + (f" against {args.baseline}" if base else ""))
-    print(head)
-    print("-" * len(head))
+    cols = ["stage", "this run [s]"] + (["baseline run [s]", "ratio"] if base is not None else [])
+    cols += ["estimate [s]", "issue 14 [s]"]
+    rows = []
     for s in names:
-        row = f"{s:<20} {now.get(s, float('nan')):>13.0f}"
+        row = [s, now.get(s)]
         if base is not None:
-            b = base.get(s, float("nan"))
-            row += f" {b:>17.0f} {now.get(s, float('nan')) / b if b else float('nan'):>7.2f}"
-        row += f" {est[s]:>13.0f}" if s in est else f" {'(in data)' if s == 'data.terminal' else '':>13}"
-        issue = ISSUE_14_BASELINE.get(s) if args.lander == "point-mass" else None  # a point-mass figure
-        row += f" {issue:>13.0f}" if issue is not None else f" {'':>13}"
-        print(row)
+            b = base.get(s)
+            row += [b, now[s] / b if b and s in now else None]
+        row += [est.get(s, "(in data)" if s == "data.terminal" else None)]
+        row += [ISSUE_14_BASELINE.get(s) if args.lander == "point-mass" else None]  # point-mass figures
+        rows.append(row)
     total = sum(now.values())
-    row = f"{'total':<20} {total:>13.0f}"
+    row = ["total of the stages", total]
     if base is not None:
-        row += f" {sum(base.values()):>17.0f} {total / sum(base.values()):>7.2f}"
-    print(row + f" {sum(est.values()):>13.0f} {'':>13}")
-    for s, own in background_seconds(records).items():
-        print(f"{s}: {own:.0f} s of its own in a background process; the row counts the wait for it")
+        row += [sum(base.values()), total / sum(base.values())]
+    rows.append(row + [sum(est.values()), None])
+    if args.wall is not None:
+        rows.append(["the command, set-up included (--wall)", args.wall] + [None] * (len(cols) - 2))
+    notes = [f"{s}: {own:.0f} s of its own in a background process; its row counts the wait for it"
+             for s, own in background_seconds(records).items()]
+    print(f"stage times, {args.lander}: {args.run}" + (f" against {args.baseline}" if base else ""))
+    save(args.name or f"main_job_{args.lander.replace('-', '_')}", f"Stage times of {args.run.name}, {args.lander}",
+         cols, rows, notes=notes)
 
 
 if __name__ == "__main__":
