@@ -72,6 +72,7 @@ def main():
     ap.add_argument("--lander", default="point-mass")
     ap.add_argument("--workers", type=int, default=2, help="campaign workers the estimate assumes (default 2)")
     ap.add_argument("--wall", type=float, help="the command's measured wall time with its set-up [s], for the table")
+    ap.add_argument("--note", action="append", default=[], help="a line for the table's notes (repeatable)")
     ap.add_argument("--name", help="the result file's name (default: main_job_<lander>)")
     args = ap.parse_args()
     if args.workers < 1:
@@ -102,10 +103,12 @@ def main():
     if args.wall is not None:
         rows.append(["the command, set-up included (--wall)", args.wall] + [None] * (len(cols) - 2))
     notes = [f"{s}: {own:.0f} s of its own in a background process; its row counts the wait for it"
-             for s, own in background_seconds(records).items()]
+             for s, own in background_seconds(records).items()] + list(args.note)
     print(f"stage times, {args.lander}: {args.run}" + (f" against {args.baseline}" if base else ""))
+    made = _run_json(args.run / "settings.json")
     save(args.name or f"main_job_{args.lander.replace('-', '_')}", f"Stage times of {args.run.name}, {args.lander}",
-         cols, rows, notes=notes)
+         cols, rows, notes=notes, extra={"commit": made.get("commit", "unknown (the run did not record it)"),
+                                         "command": " ".join(made.get("command", [])) or "unknown"})
 
 
 if __name__ == "__main__":
