@@ -74,6 +74,7 @@ def main():
     ap.add_argument("--wall", type=float, help="the command's measured wall time with its set-up [s], for the table")
     ap.add_argument("--note", action="append", default=[], help="a line for the table's notes (repeatable)")
     ap.add_argument("--name", help="the result file's name (default: main_job_<lander>)")
+    ap.add_argument("--result", type=Path, help="write the result file here instead of benchmarks/results/")
     args = ap.parse_args()
     if args.workers < 1:
         print("error: --workers must be >= 1", file=sys.stderr)
@@ -96,7 +97,7 @@ def main():
         row += [ISSUE_14_BASELINE.get(s) if args.lander == "point-mass" else None]  # point-mass figures
         rows.append(row)
     total = sum(now.values())
-    row = ["total of the stages", total]
+    row = ["total", total]
     if base is not None:
         row += [sum(base.values()), total / sum(base.values())]
     rows.append(row + [sum(est.values()), None])
@@ -108,7 +109,8 @@ def main():
     made = _run_json(args.run / "settings.json")
     save(args.name or f"main_job_{args.lander.replace('-', '_')}", f"Stage times of {args.run.name}, {args.lander}",
          cols, rows, notes=notes, extra={"commit": made.get("commit", "unknown (the run did not record it)"),
-                                         "command": " ".join(made.get("command", [])) or "unknown"})
+                                         "command": " ".join(made.get("command", [])) or "unknown"},
+         out=args.result)
 
 
 if __name__ == "__main__":

@@ -7,16 +7,17 @@ and the exit status is 1.
 
 from __future__ import annotations
 
-# Before anything imports torch or NumPy: their thread pools read this once (pinpoint/threads.py).
-from pinpoint.threads import fix_thread_environment
+import sys
 
-fix_thread_environment()
+# Before anything imports torch or NumPy: their thread pools read this once (pinpoint/threads.py).
+from pinpoint.threads import RECORD, fix_thread_environment, requested_threads
+
+fix_thread_environment(requested_threads(sys.argv[1:]))
 
 import argparse  # noqa: E402
 import dataclasses
 import json
 import math
-import sys
 import time
 from pathlib import Path
 
@@ -365,6 +366,8 @@ def _device_option(parser, default: str = "the settings'") -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="pinpoint", description="Certified neural feedback control for pinpoint landers.")
+    p.add_argument("--threads", type=int, help="threads of torch, NumPy and OpenMP, fixed before they load and "
+                                               "recorded in settings.json (default: the cores this process may run on)")
     sub = p.add_subparsers(dest="command", required=True)
 
     e = sub.add_parser("expert", help="solve one fuel-optimal landing")
@@ -480,6 +483,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    if args.threads is not None and args.threads < 1:
+        print(f"pinpoint: error: --threads must be >= 1, got {args.threads}", file=sys.stderr)
+        return 2
+    if args.threads is not None and args.threads != RECORD.get("threads"):  # main(argv) called in-process
+        fix_thread_environment(args.threads)
+        if "torch" in sys.modules:
+            import torch
+
+            torch.set_num_threads(args.threads)
     try:
         if getattr(args, "device", None) is not None:  # a missing GPU stops the command before it reads anything
             from controllers.training_loop import compute_device

@@ -13,7 +13,13 @@ from pinpoint.settings import StudySettings
 # takes up to twice as long; `benchmarks/main_job.py RUN` prints a run's stage times
 # beside this estimate.
 SECONDS_PER_SOLVE = {"point-mass": 1.6, "rigid-body": 5.3}
-"""Wall seconds per expert solve and worker at IPOPT tol 1e-8; tol 1e-5 halves them."""
+"""Wall seconds per expert solve and worker at IPOPT tol 1e-8 with ``expert.backend:
+drake``; tol 1e-5 halves them."""
+# The exact backend: the point mass's from the data stage of a fresh clone's command 1 at
+# 2 workers (ebe18ef), the rigid body's scaled by the two landers' median solves in
+# benchmarks/expert.py.
+SECONDS_PER_SOLVE_EXACT = {"point-mass": 0.5, "rigid-body": 0.25}
+"""The same with ``expert.backend: exact``."""
 SECONDS_PER_CLONING_STEP = 1.4e-3  # cloning: per Adam step ...
 SECONDS_PER_CLONING_PAIR = 2.8e-6  # ... plus per pair in it
 SAMPLES_PER_SECOND = 90000.0  # V_dot with gradients (NNLF steps, local decay)
@@ -32,7 +38,8 @@ def estimate_seconds(s: StudySettings, lander: str, workers: int, threads: int =
     lander of `--lander both`). NNLF step 1 (``train.nnlf_expert``) counts only what it
     adds beside the refinement when it runs there, on the core the refinement leaves idle
     (pinpoint.stages.start_nnlf_expert)."""
-    per_solve = SECONDS_PER_SOLVE[get_spec(lander).name]
+    rates = SECONDS_PER_SOLVE_EXACT if s.data.expert.backend == "exact" else SECONDS_PER_SOLVE
+    per_solve = rates[get_spec(lander).name]
     if s.data.expert.tolerance >= 1e-5:
         per_solve *= 0.5
     data = (s.data.trajectories_for(lander) + s.data.terminal_trajectories) * per_solve / max(workers, 1)

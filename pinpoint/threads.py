@@ -7,8 +7,9 @@ OpenMP runtime that resizes its teams to the machine's load (``OMP_DYNAMIC``) wo
 the report. :func:`fix_thread_environment` is called by :mod:`pinpoint.cli` before any of
 those libraries loads and overrides whatever the environment said:
 
-- every library gets the same thread count: the cores this process may run on
-  (``os.sched_getaffinity``; restrict it with ``taskset`` or the cluster's CPU binding);
+- every library gets the same thread count: ``pinpoint --threads N`` when given, else the
+  cores this process may run on (``os.sched_getaffinity``; restrict it with ``taskset``
+  or the cluster's CPU binding);
 - OpenMP and MKL keep that count fixed (``OMP_DYNAMIC=FALSE``, ``MKL_DYNAMIC=FALSE``);
 - cuBLAS uses a fixed workspace (``CUBLAS_WORKSPACE_CONFIG``), which deterministic
   cuBLAS products need on a GPU.
@@ -45,11 +46,27 @@ RECORD: dict = {}
 """What :func:`fix_thread_environment` set: {"threads", "set", "overridden", "late"}."""
 
 
-def fix_thread_environment() -> dict:
-    """Sets :func:`fixed_values` for :func:`available_cores` threads in ``os.environ`` and
-    returns the record. ``late`` lists the libraries already loaded (whose pools the
-    settings then no longer reach); a command started by ``pinpoint`` has none."""
-    threads = available_cores()
+def requested_threads(argv: list) -> int | None:
+    """The N of ``--threads N`` (or ``--threads=N``) in a command line, None when it is
+    absent or not a positive integer (the argument parser then names the error)."""
+    for i, arg in enumerate(argv):
+        text = arg.split("=", 1)[1] if arg.startswith("--threads=") else (
+            argv[i + 1] if arg == "--threads" and i + 1 < len(argv) else None)
+        if text is not None:
+            try:
+                n = int(text)
+            except ValueError:
+                return None
+            return n if n >= 1 else None
+    return None
+
+
+def fix_thread_environment(threads: int | None = None) -> dict:
+    """Sets :func:`fixed_values` for ``threads`` threads (default :func:`available_cores`)
+    in ``os.environ`` and returns the record. ``late`` lists the libraries already loaded
+    (whose pools the settings then no longer reach); a command started by ``pinpoint``
+    has none."""
+    threads = int(threads) if threads else available_cores()
     values = fixed_values(threads)
     overridden = {k: os.environ[k] for k in values if k in os.environ and os.environ[k] != values[k]}
     late = [m for m in LIBRARIES if m in sys.modules]

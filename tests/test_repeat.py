@@ -23,8 +23,8 @@ def _figures(x, root: str):
 
 
 def _run(root, out):
-    env = dict(os.environ, PYTHONPATH=str(root), MPLBACKEND="Agg", OMP_NUM_THREADS="2")
-    r = subprocess.run([sys.executable, "-m", "pinpoint", "run", "--lander", "point-mass", "--out", str(out),
+    env = dict(os.environ, PYTHONPATH=str(root), MPLBACKEND="Agg")
+    r = subprocess.run([sys.executable, "-m", "pinpoint", "--threads", "2", "run", "--lander", "point-mass", "--out", str(out),
                         "--config", str(root / "tests" / "tiny.yaml")], capture_output=True, text=True, env=env)
     assert r.returncode == 0, r.stderr[-3000:]
 
@@ -66,6 +66,20 @@ def test_the_cli_fixes_the_thread_environment_before_torch_loads(root):
     assert dynamic == "FALSE"
     assert record["late"] == []
     assert record["overridden"]["OMP_NUM_THREADS"] == "1" and record["overridden"]["MKL_NUM_THREADS"] == "7"
+
+
+def test_threads_are_chosen_on_the_command_line_not_in_the_shell(root):
+    """`pinpoint --threads 1` fixes one thread before torch loads, whatever the shell says,
+    and a bad count is refused with exit 2."""
+    env = dict(os.environ, OMP_NUM_THREADS="2", PYTHONPATH=str(root))
+    code = ("import sys; sys.argv = ['pinpoint', '--threads', '1', 'run', '--help']; import pinpoint.cli, os, torch, "
+            "json; from pinpoint.threads import RECORD; "
+            "print(json.dumps([torch.get_num_threads(), os.environ['OMP_NUM_THREADS'], RECORD['threads']]))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=root, env=env, capture_output=True, text=True, check=True)
+    assert json.loads(out.stdout.strip().splitlines()[-1]) == [1, "1", 1]
+    bad = subprocess.run([sys.executable, "-m", "pinpoint", "--threads", "0", "dataset", "info", "nowhere"], cwd=root,
+                         env=env, capture_output=True, text=True)
+    assert bad.returncode == 2 and "--threads must be >= 1" in bad.stderr
 
 
 def test_a_seed_shift_moves_every_training_and_evaluation_seed(tmp_path):

@@ -100,12 +100,18 @@ def test_report_has_every_section(tiny_run):
         boxes = json.loads((d / reach["boxes_file"]).read_text())
         assert len(boxes["lower"]) == len(boxes["upper"]) == reach["proved_boxes"]
         assert (reach["time_bound"] is None) == (reach["proved_boxes"] == 0)
-    # --lander both: the rigid body (the longer study) solved its campaigns on every worker
-    # before the landers' processes started; the point mass solved its own in its process,
-    # after the rigid body's.
+    # --lander both: the lander with the longer estimated study solved its campaigns on
+    # every worker before the landers' processes started; the other solved its own in its
+    # process, after them.
+    from pinpoint.estimate import estimate_seconds
+    from pinpoint.settings import settings_from_record
+
+    made = settings_from_record(json.loads((tiny_run / "settings.json").read_text()))
+    first, other = sorted(("point-mass", "rigid-body"),
+                          key=lambda ld: -sum(estimate_seconds(made.for_lander(ld), ld, 1, 1).values()))
     st = {lander: json.loads((tiny_run / lander / "stages.json").read_text()) for lander in ("point-mass", "rigid-body")}
-    pm_data_start = st["point-mass"]["data"]["finished"] - st["point-mass"]["data"]["seconds"]
-    assert st["rigid-body"]["data.terminal"]["finished"] <= pm_data_start + 0.5
+    other_start = st[other]["data"]["finished"] - st[other]["data"]["seconds"]
+    assert st[first]["data.terminal"]["finished"] <= other_start + 0.5
     md = (tiny_run / "report.md").read_text()
     for needle in ("74.8 %", "Monte Carlo", "surrogate only, not a certificate of the true loop", "### Verified",
                    "figures/vdot_nnlf_mc_test.png", "Stage timings", "## Settings", "sampling unit"):
@@ -128,14 +134,14 @@ def test_report_has_every_section(tiny_run):
         assert short == no_level or (no_level and len(lines) == 10)  # ten lines: the rest cut
 
 
-def test_main_job_benchmark_prints_the_run_beside_its_estimate(tiny_run, root):
+def test_main_job_benchmark_prints_the_run_beside_its_estimate(tiny_run, root, tmp_path):
     """benchmarks/main_job.py: the run's own stage seconds and the estimate that
     `pinpoint run` prints for the settings the run recorded, stage by stage."""
     from pinpoint.estimate import estimate_seconds
     from pinpoint.settings import settings_from_record
 
     r = subprocess.run([sys.executable, str(root / "benchmarks" / "main_job.py"), str(tiny_run), "--lander",
-                        "rigid-body"], capture_output=True, text=True, env=dict(os.environ, PYTHONPATH=str(root)))
+                        "rigid-body", "--wall", "123.5", "--result", str(tmp_path / "m.json")], capture_output=True, text=True, env=dict(os.environ, PYTHONPATH=str(root)))
     assert r.returncode == 0, r.stderr[-2000:]
     rows = {line.split()[0]: line.split()[1:] for line in r.stdout.splitlines()[3:]}
     s = settings_from_record(json.loads((tiny_run / "settings.json").read_text())).for_lander("rigid-body")
@@ -148,6 +154,10 @@ def test_main_job_benchmark_prints_the_run_beside_its_estimate(tiny_run, root):
         assert float(rows[name][1]) == pytest.approx(seconds, abs=0.5), name
     assert rows["data.terminal"][1:3] == ["(in", "data)"]
     assert float(rows["total"][1]) == pytest.approx(sum(est.values()), abs=0.5)
+    saved = json.loads((tmp_path / "m.json").read_text())
+    assert saved["rows"][-1][:2] == ["the command, set-up included (--wall)", 123.5]
+    made = json.loads((tiny_run / "settings.json").read_text())
+    assert saved["commit"] == made.get("commit", "unknown (the run did not record it)") != ""
     # The estimate follows the settings: twice the local-decay steps, more local-decay time.
     longer = copy.deepcopy(s)
     longer.local_decay.steps = 2 * max(s.local_decay.steps, 1)
@@ -341,8 +351,8 @@ def test_train_certify_simulate_sos_verify_from_the_cli(tiny_run, root, tmp_path
     # One torch thread, as each lander of the tiny run's '--lander both' had: at two threads
     # the matrix products may sum in another order, and the networks then differ in the
     # last bits (seen on an AMD EPYC machine for the NNLF's pretraining).
-    r = _cli(root, "train", "--data", str(tiny_run / "point-mass" / "data"), "--out", str(run), "--config", cfg,
-             "--terminal-data", str(tiny_run / "point-mass" / "data_terminal"), OMP_NUM_THREADS="1")
+    r = _cli(root, "--threads", "1", "train", "--data", str(tiny_run / "point-mass" / "data"), "--out", str(run),
+             "--config", cfg, "--terminal-data", str(tiny_run / "point-mass" / "data_terminal"))
     assert r.returncode == 0, r.stderr[-2000:]
     d = run / "point-mass"
     for f in ("policy_pretrained.pt", "policy_refined.pt", "nnlf_step1.pt", "nnlf_step2.pt", "policy.pt", "nnlf.pt"):
