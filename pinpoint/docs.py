@@ -158,7 +158,8 @@ def record_run(run: Path, name: str, commit: str | None = None) -> Path:
                      reach.get("time_bound"), sum((r.get("timings") or {}).values())])
     cols = ["lander", "X_MC P(V̇≤0)", "closed-loop states V̇≤0", "landed", "fuel gap median %", "fuel gap p95 %",
             "sound candidates", "NNLF tolerance box ×k", "best tolerance box ×k", "reach level w",
-            "reach proved share (volume)", "reach sampled share", "reach time bound [s]", "stage seconds"]
+            "reach proved share (volume)", "reach sampled share", "reach time bound [s]",
+            "stage seconds (summed; a background stage in full)"]
     when = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d")
     return save(name, f"run {Path(run).name} ({when})", cols, rows,
                 notes=["Shares are fractions (1 = 100 %). Sampled figures are estimates; the sound candidates, the "
