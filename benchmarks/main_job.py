@@ -1,6 +1,5 @@
-"""Stage times of a run folder, beside a baseline: another run folder when given, and
-always the figures measured on a fresh clone of 35e8877 (issue 14's table, point mass,
-quick preset; its cloning time had another job on the cores, 142 s idle).
+"""Stage times of a run folder, beside the estimate `pinpoint run` printed for it and,
+when given, a baseline run folder.
 
     python benchmarks/main_job.py RUN [BASELINE_RUN] [--lander point-mass] [--workers 2]
 
@@ -22,10 +21,6 @@ sys.path.insert(0, str(ROOT))
 
 from benchmarks.record import save  # noqa: E402
 
-# Issue 14, fresh clone of 35e8877, point mass, quick preset [s]. A stage not listed
-# there had no figure in the issue.
-ISSUE_14_BASELINE = {"data": 81, "train.imitation": 475, "train.refinement": 161, "train.constrained": 294,
-                     "simulate": 44}
 ORDER = ("data", "data.terminal", "train.imitation", "train.refinement", "train.nnlf_expert", "train.nnlf",
          "train.constrained",
          "train.local_decay", "train.polish", "certify", "simulate", "sos", "verify")
@@ -86,7 +81,7 @@ def main():
     names = [s for s in ORDER if s in now or (base and s in base)]
     names += sorted(set(now) - set(names))
     cols = ["stage", "this run [s]"] + (["baseline run [s]", "ratio"] if base is not None else [])
-    cols += ["estimate [s]", "issue 14 [s]"]
+    cols += ["estimate [s]"]
     rows = []
     for s in names:
         row = [s, now.get(s)]
@@ -94,13 +89,12 @@ def main():
             b = base.get(s)
             row += [b, now[s] / b if b and s in now else None]
         row += [est.get(s, "(in data)" if s == "data.terminal" else None)]
-        row += [ISSUE_14_BASELINE.get(s) if args.lander == "point-mass" else None]  # point-mass figures
         rows.append(row)
     total = sum(now.values())
     row = ["total", total]
     if base is not None:
         row += [sum(base.values()), total / sum(base.values())]
-    rows.append(row + [sum(est.values()), None])
+    rows.append(row + [sum(est.values())])
     if args.wall is not None:
         rows.append(["the command, set-up included (--wall)", args.wall] + [None] * (len(cols) - 2))
     notes = [f"{s}: {own:.0f} s of its own in a background process; its row counts the wait for it"
