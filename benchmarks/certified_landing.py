@@ -11,13 +11,15 @@ counted in boxes at the quick preset's rate, verification.boxes_per_minute, so a
 machine proves the same levels, later), the reach certificate gets the other as a count
 of boxes, converted from the rate of a timed pilot search on this machine. Each budget
 starts from scratch (no checkpoint carried over); its wall time is reported beside it.
-Writes benchmarks/results/certified_landing.json.
+The SOS program's quadratic (candidate quadratic_sdp) comes from the run's sos.json, as
+in the verify stage. Writes benchmarks/results/certified_landing.json.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import sys
 import tempfile
 import time
@@ -72,6 +74,8 @@ def main() -> int:
     d = Path(args.run) / args.lander
     policy = PolicyNetwork.load(d / "policy.pt")
     V = NeuralLyapunov.load(d / "nnlf.pt")
+    sos = json.loads((d / "sos.json").read_text()) if (d / "sos.json").exists() else {}
+    sdp_P = (sos.get("best_quadratic") or {}).get("best_P")  # the SOS stage's quadratic, as verify uses it
     spec = policy.spec
     tol = LandingTolerances()
     reach = ReachSettings()
@@ -82,8 +86,8 @@ def main() -> int:
         with tempfile.TemporaryDirectory() as tmp:
             wall = time.perf_counter()
             vs = VerificationSettings(budget_minutes=minutes / 2, boxes_per_minute=BOXES_PER_MINUTE)
-            ver = verify_lander(policy, V, vs, tol, spec.domain_lower, spec.domain_upper, checkpoint_dir=Path(tmp),
-                                progress=False, scheduler=args.scheduler)
+            ver = verify_lander(policy, V, vs, tol, spec.domain_lower, spec.domain_upper, sdp_P,
+                                checkpoint_dir=Path(tmp), progress=False, scheduler=args.scheduler)
             boxes = int(rate * 60 * minutes / 2 / reach.rounds)
             rec = certify_reach(policy, dataclasses.replace(reach, max_boxes=max(boxes, 100)), tol, progress=False,
                                 scheduler=args.scheduler)

@@ -96,7 +96,9 @@ def main(argv=None) -> int:
         if not (run / "report.json").exists():
             print(f"error: --reuse {k}={run}: no report.json there; give a finished run folder", file=sys.stderr)
             return 2
-    rows = [row(k, reuse[k] if k in reuse else run_seed(k, lander, Path(a.out)), lander) for k in a.seeds]
+    runs = {k: reuse[k] if k in reuse else run_seed(k, lander, Path(a.out)) for k in a.seeds}
+    rows = [row(k, runs[k], lander) for k in a.seeds]
+    made = [json.loads((run / "settings.json").read_text()).get("commit", "unknown") for run in runs.values()]
     t = TARGETS[lander]
     checks = [("xmc", 1, ">="), ("closed_loop", 2, ">="), ("landed", 5, ">="), ("gap_median", 6, "<="),
               ("gap_p95", 7, "<=")]
@@ -111,7 +113,9 @@ def main(argv=None) -> int:
     save("seeds", f"quick preset, {lander}, seeds {' '.join(map(str, a.seeds))}", cols, rows,
                 notes=["Shares are fractions (1 = 100 %), sampled estimates: X_MC over the preset's test draws, "
                        "closed-loop states logged along the Monte Carlo's landings (their unit: the landing), "
-                       "fuel gaps over the landings with an expert reference. The proved level is a bound."])
+                       "fuel gaps over the landings with an expert reference. The proved level is a bound.",
+                       "The runs' commits (their settings.json), seed by seed: " + ", ".join(made) + "."],
+         extra={"commit": ", ".join(sorted(set(made)))})
     return 0
 
 

@@ -67,23 +67,28 @@ def _start_worker(parent_pid: int, niceness: int) -> None:
 
 @contextlib.contextmanager
 def _one_openmp_thread():
-    """OMP_NUM_THREADS=1 in this process's environment inside the block (restored after),
-    so that the processes started in it inherit it."""
-    old = os.environ.get("OMP_NUM_THREADS")
-    os.environ["OMP_NUM_THREADS"] = "1"
+    """One thread for every library's pool in this process's environment inside the block
+    (restored after), so that the processes started in it inherit it. All three counts:
+    torch takes MKL_NUM_THREADS over OMP_NUM_THREADS when both are set, and the pinpoint
+    command sets both (pinpoint/threads.py)."""
+    names = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
+    old = {k: os.environ.get(k) for k in names}
+    os.environ.update({k: "1" for k in names})
     try:
         yield
     finally:
-        if old is None:
-            os.environ.pop("OMP_NUM_THREADS", None)
-        else:
-            os.environ["OMP_NUM_THREADS"] = old
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 @contextlib.contextmanager
 def single_thread_process_pool(workers: int):
-    """A spawn ProcessPoolExecutor whose workers run one OpenMP thread each (they inherit
-    OMP_NUM_THREADS=1; the pool starts them as tasks arrive, so the variable stays set
+    """A spawn ProcessPoolExecutor whose workers run one thread each (they inherit
+    OMP_NUM_THREADS=1 and its MKL and OpenBLAS twins; the pool starts them as tasks
+    arrive, so the variables stay set
     for the whole block) and die with this process (:func:`die_with_parent`). One thread
     each keeps SPRAL deterministic and stops K workers from oversubscribing the cores."""
     with _one_openmp_thread():
