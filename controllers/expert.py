@@ -444,7 +444,8 @@ class FuelOptimalExpert:
             # Trapezoid cost: sum_k h_k (c_k + c_{k+1}) / 2, c_k = sqrt(u_k.u_k + eps).
             c = [sym.sqrt(U[k].dot(U[k]) + s.smoothing) for k in range(n)]
         for defect in defects:
-            binding = prog.AddConstraint(eq(defect, 0))
+            with np.errstate(invalid="ignore"):  # eq() is numpy-vectorised over Expressions too
+                binding = prog.AddConstraint(eq(defect, 0))
             binding.evaluator().SetGradientSparsityPattern(expression_sparsity(binding))
         for k in range(n - 1):
             binding = prog.AddCost(0.5 * H[k] * (c[k] + c[k + 1]))

@@ -86,7 +86,7 @@ def test_affine_twin_is_read_off_the_equations():
     heavy = get_spec("point-mass", PointMassParameters(mass=3.0, gravity=1.62))
     a, b = torch_dynamics(heavy, x, u), columnwise_dynamics(heavy, x, u)
     torch.testing.assert_close(a, b, rtol=1e-15, atol=1e-15)
-    assert float(a[0, 5] - u[0, 2] / 3.0 + 1.62) == pytest.approx(0.0, abs=1e-14)
+    assert float((a[0, 5] - u[0, 2] / 3.0 + 1.62).detach()) == pytest.approx(0.0, abs=1e-14)
 
 
 @pytest.mark.parametrize("name", ["point-mass", "rigid-body"])
