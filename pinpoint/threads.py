@@ -66,6 +66,16 @@ def fix_thread_environment(threads: int | None = None) -> dict:
     in ``os.environ`` and returns the record. ``late`` lists the libraries already loaded
     (whose pools the settings then no longer reach); a command started by ``pinpoint``
     has none."""
+    import multiprocessing
+
+    if multiprocessing.current_process().name != "MainProcess":
+        # A process the command spawned (a pool worker, a background task) imports the
+        # command's main module again; its parent already chose its environment (one
+        # thread for a worker, controllers/parallel.py), which must stand.
+        RECORD.clear()
+        RECORD.update({"threads": int(os.environ.get("OMP_NUM_THREADS", "0") or 0), "set": {}, "overridden": {},
+                       "late": [], "inherited": True})
+        return dict(RECORD)
     threads = int(threads) if threads else available_cores()
     values = fixed_values(threads)
     overridden = {k: os.environ[k] for k in values if k in os.environ and os.environ[k] != values[k]}

@@ -106,16 +106,22 @@ def test_a_seed_shift_moves_every_training_and_evaluation_seed(tmp_path):
         assert dataclasses.replace(b.local_decay, seed=a.local_decay.seed) == a.local_decay
 
 
-def test_background_and_pool_processes_run_one_thread_under_the_cli_environment(root):
+def test_background_and_pool_processes_run_one_thread_under_the_cli_environment(root, tmp_path):
     """The CLI sets OMP, MKL and OpenBLAS counts alike; torch takes MKL_NUM_THREADS over
     OMP_NUM_THREADS, so a background task (NNLF step 1 beside the refinement) and a pool
-    worker must get all three at 1, or they run on two threads and train other networks."""
-    code = ("import pinpoint.cli, torch\n"
-            "from controllers.parallel import BackgroundTask, single_thread_process_pool\n"
-            "background = BackgroundTask(torch.get_num_threads, niceness=0).wait()\n"
-            "with single_thread_process_pool(2) as pool:\n"
-            "    workers = sorted({pool.submit(torch.get_num_threads).result() for _ in range(4)})\n"
-            "print(background, workers)")
+    worker must get all three at 1, and a spawned child that imports the command's main
+    module again (as `pinpoint`'s own script is) must keep them, or it trains on two
+    threads."""
+    script = tmp_path / "main.py"
+    script.write_text(
+        "import pinpoint.cli, torch\n"
+        "from controllers.parallel import BackgroundTask, single_thread_process_pool\n"
+        "if __name__ == '__main__':\n"
+        "    background = BackgroundTask(torch.get_num_threads, niceness=0).wait()\n"
+        "    with single_thread_process_pool(2) as pool:\n"
+        "        workers = sorted({pool.submit(torch.get_num_threads).result() for _ in range(4)})\n"
+        "    print(torch.get_num_threads(), background, workers)\n")
     env = dict(os.environ, PYTHONPATH=str(root))
-    out = subprocess.run([sys.executable, "-c", code], cwd=root, env=env, capture_output=True, text=True, check=True)
-    assert out.stdout.strip().splitlines()[-1] == "1 [1]"
+    out = subprocess.run([sys.executable, str(script), "--threads", "2"], cwd=root, env=env, capture_output=True,
+                         text=True, check=True)
+    assert out.stdout.strip().splitlines()[-1] == "2 1 [1]"

@@ -372,6 +372,7 @@ def test_train_certify_simulate_sos_verify_from_the_cli(tiny_run, root, tmp_path
         "nnlf", "quadratic_funnel", "quadratic_lyapunov", "quadratic_sdp", "quadratic_half"}
     # 6 s shared cheapest first: 1/2 x^T x gets a fifth, the NNLF (last) what is left.
     ver = rep["verification"]
+    assert not any(v.get("wall_guard_fired") for v in ver.values())
     assert ver["quadratic_half"]["budget_seconds"] == pytest.approx(6 / 5, abs=0.05)
     assert 6 / 5 - 0.05 <= ver["nnlf"]["budget_seconds"] <= 6 - sum(
         ver[c]["seconds"] for c in ("quadratic_half", "quadratic_sdp", "quadratic_lyapunov", "quadratic_funnel")) + 0.05

@@ -35,6 +35,10 @@ sos:
 verification:
   budget_minutes: 0.3
   boxes_per_minute: 120000
+  # The budget counts boxes; wall time only guards. A CI machine running other jobs can be
+  # many times slower than its rate, and the guard would then cut the proof (and change
+  # the levels these tests compare), so it sits far out.
+  wall_guard_factor: 1000
   check_samples: 20000
   sample_states: 5000
 local_decay:
