@@ -11,9 +11,11 @@ import datetime
 import json
 import os
 import platform
-import subprocess
 import sys
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from pinpoint.provenance import checkout_commit  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -33,15 +35,7 @@ def machine() -> dict:
 
 def commit() -> str:
     """The checkout's commit, with "+changes" when its tracked files differ from it."""
-    root = Path(__file__).resolve().parents[1]
-    try:
-        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True,
-                              check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
-                               capture_output=True, text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-    return head + ("+changes" if dirty else "")
+    return checkout_commit()
 
 
 def print_table(columns: list, rows: list) -> None:

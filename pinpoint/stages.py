@@ -9,7 +9,6 @@ stages call the domain packages.
 from __future__ import annotations
 
 import dataclasses
-import subprocess
 import functools
 import time
 from pathlib import Path
@@ -31,24 +30,11 @@ from controllers.refinement import ExpertStarts, RolloutObjective, refine_policy
 from landers.errors import InputError
 from landers.spec import canonical_lander_name
 from pinpoint import figures
+from pinpoint.provenance import checkout_commit
 from pinpoint.run_folder import FinishedTask, Run, settings_hash
 from pinpoint.settings import StudySettings, to_dict
 
 Log = Callable[[str], None]
-
-
-def checkout_commit() -> str:
-    """The project checkout's commit ("+changes" when its tracked files differ from it),
-    or "unknown" outside a git checkout."""
-    root = Path(__file__).resolve().parents[1]
-    try:
-        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True,
-                              check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
-                               capture_output=True, text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-    return head + ("+changes" if dirty else "")
 
 
 def record_run_metadata(run: Run, s: StudySettings, landers: list[str], argv: list[str]) -> None:
