@@ -467,7 +467,7 @@ CHECKPOINT_FORMAT = "pinpoint-constrained-checkpoint-v1"
 def constrained_training(V: NeuralLyapunov, policy: PolicyNetwork, spec: LanderSpec,
                          X: np.ndarray, U: np.ndarray, Xv: np.ndarray, Uv: np.ndarray,
                          s: ConstrainedSettings, checkpoint: Optional[Path] = None,
-                         progress: bool = True, rollout=None, device=None) -> dict:
+                         progress: bool = True, rollout=None, device=None, terminal=None) -> dict:
     """Maximin co-training; resumable from ``checkpoint`` (written after every episode).
 
     Args:
@@ -480,6 +480,8 @@ def constrained_training(V: NeuralLyapunov, policy: PolicyNetwork, spec: LanderS
         rollout: a controllers.refinement.RolloutObjective, required when
             ``s.rollout_weight > 0``; its loss joins the policy's imitation term. It must
             have been made for ``device``.
+        terminal: a controllers.terminal_law.TerminalLaw whose loss joins the policy's
+            every step (its states drawn per episode from the episode's seed), or None.
         device: where the episodes run ("cpu", the default, or "cuda"); V and the
             policy come back on the CPU, and the checkpoint holds CPU tensors, so a run
             can resume on either device.
@@ -496,11 +498,11 @@ def constrained_training(V: NeuralLyapunov, policy: PolicyNetwork, spec: LanderS
     if rollout is not None and rollout.device != dev:
         raise ValueError(f"the rollout objective runs on {rollout.device}, the co-training on {dev}")
     with on_device(dev, V, policy):
-        return _constrained_training(V, policy, spec, X, U, Xv, Uv, s, checkpoint, progress, rollout, dev)
+        return _constrained_training(V, policy, spec, X, U, Xv, Uv, s, checkpoint, progress, rollout, dev, terminal)
 
 
 def _constrained_training(V, policy, spec, X, U, Xv, Uv, s: ConstrainedSettings, checkpoint, progress: bool,
-                          rollout, dev: torch.device) -> dict:
+                          rollout, dev: torch.device, terminal=None) -> dict:
     torch.manual_seed(s.seed)
     opt = torch.optim.Adam([
         {"params": list(policy.parameters()), "lr": s.policy_learning_rate},
@@ -544,7 +546,7 @@ def _constrained_training(V, policy, spec, X, U, Xv, Uv, s: ConstrainedSettings,
         while state["episode"] < s.max_episodes and not state["converged"]:
             ep = state["episode"]
             lam = state["lam"]
-            last = _constrained_episode(V, policy, spec, s, opt, Xt, Ut, ep, lam, rollout)
+            last = _constrained_episode(V, policy, spec, s, opt, Xt, Ut, ep, lam, rollout, terminal)
             r_val, vd_val = evaluated_vdot(V, spec, policy, xval)
             with torch.no_grad():
                 max_vd = float(vd_val.max())
@@ -575,7 +577,8 @@ def _constrained_training(V, policy, spec, X, U, Xv, Uv, s: ConstrainedSettings,
             "stopping_pairs": stopping_pairs, "checkpoint": checkpoint_note}
 
 
-def _constrained_episode(V, policy, spec, s: ConstrainedSettings, opt, Xt, Ut, ep: int, lam: float, rollout) -> dict:
+def _constrained_episode(V, policy, spec, s: ConstrainedSettings, opt, Xt, Ut, ep: int, lam: float, rollout,
+                         law=None) -> dict:
     """One episode: fresh X_MC states, Adam steps on imitation + lam * penalty (+ the
     rollout and hover terms). Returns the rollout terms of the last batch (or {})."""
     rng = np.random.default_rng([s.seed, 1000 + ep])
@@ -588,6 +591,8 @@ def _constrained_episode(V, policy, spec, s: ConstrainedSettings, opt, Xt, Ut, e
         mse = policy.imitation_loss(Xt[idx], Ut[idx])
         r, _ = normalised_vdot(V, spec, x, policy.clipped(x))
         loss = mse + lam * penalty(r, s.margin)
+        if law is not None:  # the terminal law (controllers.terminal_law)
+            loss = loss + law.loss(policy, gen)
         if s.hover_stability_margin > 0:
             A = closed_loop_jacobian(policy, spec, create_graph=True)
             if not bool(torch.isfinite(A).all()):
@@ -675,24 +680,26 @@ class PolishSettings:
 
 
 def polish_policy(policy: PolicyNetwork, V: NeuralLyapunov, spec: LanderSpec, s: PolishSettings,
-                  progress: bool = True, device=None) -> dict:
+                  progress: bool = True, device=None, terminal=None) -> dict:
     """Trains the policy alone (V frozen) as PolishSettings says, on ``device`` ("cpu", the
     default, or "cuda"; both modules come back on the CPU); returns the log
-    {"log": [...], "best_step", "growth_rate", "growth_rate_before"}."""
+    {"log": [...], "best_step", "growth_rate", "growth_rate_before"}. ``terminal``: a
+    controllers.terminal_law.TerminalLaw whose loss joins every step's, or None."""
     s.validate()
     dev = compute_device(device)
     with on_device(dev, V, policy):
         for p in V.parameters():
             p.requires_grad_(False)
         try:
-            return _polish_policy(policy, V, spec, s, progress, dev)
+            return _polish_policy(policy, V, spec, s, progress, dev, terminal)
         finally:
             for p in V.parameters():
                 p.requires_grad_(True)
 
 
-def _polish_policy(policy, V, spec, s: PolishSettings, progress: bool, dev: torch.device) -> dict:
+def _polish_policy(policy, V, spec, s: PolishSettings, progress: bool, dev: torch.device, terminal=None) -> dict:
     torch.manual_seed(s.seed)
+    terminal_gen = torch.Generator().manual_seed(s.seed + 7919)
     rng = np.random.default_rng([s.seed, 41])
     anchor = copy.deepcopy(policy)
     for p in anchor.parameters():
@@ -743,6 +750,8 @@ def _polish_policy(policy, V, spec, s: PolishSettings, progress: bool, dev: torc
             kept = torch.cat([xm, xc])
             change = torch.mean((policy.normalized_output(kept) - anchor.normalized_output(kept)) ** 2)
             loss = penalty(r, s.margin) + s.anchor_weight * change
+            if terminal is not None:
+                loss = loss + terminal.loss(policy, terminal_gen)
             opt.zero_grad()
             loss.backward()
             opt.step()

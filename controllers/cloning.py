@@ -75,7 +75,7 @@ def normalisation(X: np.ndarray, U: np.ndarray):
 
 def train_policy(lander: str, X: np.ndarray, U: np.ndarray, Xv: np.ndarray, Uv: np.ndarray,
                  settings: Optional[ImitationSettings] = None, progress: bool = True,
-                 device=None) -> ImitationResult:
+                 device=None, terminal=None) -> ImitationResult:
     """Behavioral cloning on (X, U) with early stopping on (Xv, Uv).
 
     Args:
@@ -87,6 +87,8 @@ def train_policy(lander: str, X: np.ndarray, U: np.ndarray, Xv: np.ndarray, Uv: 
         device: where the epochs run ("cpu", the default, or "cuda"); the returned
             policy is on the CPU either way, and the batches are drawn on the CPU, so
             both devices see the same batches.
+        terminal: a controllers.terminal_law.TerminalLaw whose loss joins every step's
+            (its states drawn from their own seeded generator), or None.
     """
     s = settings or ImitationSettings()
     s.validate()
@@ -94,6 +96,7 @@ def train_policy(lander: str, X: np.ndarray, U: np.ndarray, Xv: np.ndarray, Uv: 
         raise InputError("train_policy: the training split has no pairs; generate more trajectories")
     torch.manual_seed(s.seed)
     gen = torch.Generator().manual_seed(s.seed)
+    terminal_gen = torch.Generator().manual_seed(s.seed + 7919)
     policy = PolicyNetwork(lander, s.hidden, *normalisation(X, U), pin_equilibrium=s.pin_equilibrium)
     dev = compute_device(device)
     Xt = torch.as_tensor(X, dtype=torch.float32, device=dev)
@@ -117,6 +120,8 @@ def train_policy(lander: str, X: np.ndarray, U: np.ndarray, Xv: np.ndarray, Uv: 
                 for i in range(0, len(Xt), s.batch_size):
                     idx = perm[i:i + s.batch_size]
                     loss = policy.imitation_loss(Xt[idx], Ut[idx])
+                    if terminal is not None:
+                        loss = loss + terminal.loss(policy, terminal_gen)
                     opt.zero_grad()
                     loss.backward()
                     opt.step()

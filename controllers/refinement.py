@@ -256,13 +256,14 @@ class RefinementResult:
 
 def refine_policy(policy: PolicyNetwork, train: ExpertStarts, validation: Optional[ExpertStarts],
                   X: np.ndarray, U: np.ndarray, s: RefinementSettings, progress: bool = True,
-                  device=None) -> RefinementResult:
+                  device=None, terminal=None) -> RefinementResult:
     """Adam on normalised imitation MSE + rollout loss, from the clone's weights, on
     ``device`` ("cpu", the default, or "cuda"; the policy comes back on the CPU).
 
     ``validation`` (None: the training starts) gives a fixed draw of starts whose rollout
     loss picks the weights that are kept; step 0 (the clone itself) is a candidate, so
-    the refinement never returns a policy with a higher loss on that draw than the clone."""
+    the refinement never returns a policy with a higher loss on that draw than the clone.
+    ``terminal``: a controllers.terminal_law.TerminalLaw whose loss joins every step's, or None."""
     s.validate()
     spec = policy.spec
     torch.manual_seed(s.seed)
@@ -283,10 +284,12 @@ def refine_policy(policy: PolicyNetwork, train: ExpertStarts, validation: Option
 
     with torch_threads(s.rollout_threads), on_device(dev, policy):
         opt = torch.optim.Adam(policy.parameters(), lr=s.learning_rate)
-        return _refine(policy, objective, x_val, Xt, Ut, opt, evaluate, gen, s, progress)
+        return _refine(policy, objective, x_val, Xt, Ut, opt, evaluate, gen, s, progress, terminal)
 
 
-def _refine(policy, objective, x_val, Xt, Ut, opt, evaluate, gen, s: RefinementSettings, progress: bool):
+def _refine(policy, objective, x_val, Xt, Ut, opt, evaluate, gen, s: RefinementSettings, progress: bool,
+            terminal=None):
+    terminal_gen = torch.Generator().manual_seed(s.seed + 7919)
     log = [evaluate(0)]
     best = BestWeights(policy, log[0]["loss"], 0)
     deadline = Deadline(s.max_minutes)
@@ -296,6 +299,8 @@ def _refine(policy, objective, x_val, Xt, Ut, opt, evaluate, gen, s: RefinementS
             mse = policy.imitation_loss(Xt[j], Ut[j])
             roll, _, _ = objective.sampled_loss(policy, s.batch_size, gen)
             loss = mse + roll
+            if terminal is not None:
+                loss = loss + terminal.loss(policy, terminal_gen)
             opt.zero_grad()
             loss.backward()
             opt.step()

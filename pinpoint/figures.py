@@ -153,7 +153,8 @@ def verified_sets_figure(path: Path, spec, records: dict, nnlf, rows=None, grid:
 
     planes = [spec.phase_plane, (spec.position_indices[0], spec.position_indices[-1])]
     colors = {"nnlf": "tab:blue", "quadratic_lyapunov": "tab:orange", "quadratic_sdp": "tab:green",
-              "quadratic_half": "tab:purple", "quadratic_funnel": "tab:red"}
+              "quadratic_half": "tab:purple", "quadratic_funnel": "tab:red",
+              "quadratic_lqr": "tab:brown"}
     sound = {name: rec for name, rec in records.items() if rec.get("sound")}
     windows = [(spec.domain_lower, spec.domain_upper, "domain D", True)]
     if sound:

@@ -190,6 +190,16 @@ def write_report(run_dir: Path) -> Path:
                              _f(pol.get('open_loop_test_mse_constrained'))))
                 rows.append(("policy polish (NNLF frozen): steps run, step kept (0: the co-trained policy)",
                              f"{pol['polish_steps']}, {pol.get('polish_best_step')}"))
+            law = pol.get("terminal_law")
+            if law:
+                hw = law["box_half_widths"]
+                rows.append((f"terminal LQR law imitated inside {law['box_multiple']:g} x the tolerances' box "
+                             f"(half-widths {', '.join(f'{w:.3g}' for w in hw)}): closed-loop poles, decay of xᵀSx, "
+                             "largest thrust share of the margin",
+                             f"{law['fastest_pole']:.3g} to {law['slowest_pole']:.3g} 1/s, {law['decay_rate']:.3g} 1/s, "
+                             f"{law['peak_thrust_share']:.2f}"))
+                rows.append(("the final policy's largest error to the law on B_T, sampled (10⁴ uniform states) [N]",
+                             _f(law.get("largest_error"))))
             if pol.get("open_loop_test_mse_refined") is not None:
                 rows.append((f"open-loop test MSE after the refinement ({pol.get('refinement_steps')} "
                              "closed-loop rollout steps) [N²]", _f(pol['open_loop_test_mse_refined'])))
@@ -298,6 +308,7 @@ def write_report(run_dir: Path) -> Path:
 
 CANDIDATE_NAMES = {"nnlf": "NNLF", "quadratic_funnel": "xᵀPx shaped for the funnel (SDP on closed-loop samples)",
                    "quadratic_lyapunov": "xᵀPx, AᵀP + PA = −I at hover",
+                   "quadratic_lqr": "xᵀSx, the terminal law's Riccati S",
                    "quadratic_sdp": "xᵀPx, the SDP's best on expert pairs", "quadratic_half": "½xᵀx"}
 
 

@@ -21,6 +21,7 @@ from certification.verification import ReachSettings, VerificationSettings
 from controllers.cloning import ImitationSettings
 from controllers.expert import ExpertSettings
 from controllers.refinement import RefinementSettings
+from controllers.terminal_law import TerminalLawSettings
 from controllers.training_loop import DEVICES
 from landers.errors import InputError, raise_first_bad
 from landers.spec import canonical_lander_name
@@ -86,6 +87,9 @@ class StudySettings:
     constrained: ConstrainedSettings = dataclasses.field(default_factory=ConstrainedSettings)
     local_decay: LocalDecaySettings = dataclasses.field(default_factory=LocalDecaySettings)
     polish: PolishSettings = dataclasses.field(default_factory=PolishSettings)
+    terminal_law: TerminalLawSettings = dataclasses.field(default_factory=TerminalLawSettings)
+    """The LQR law every policy stage imitates near the target (controllers.terminal_law;
+    box_multiple 0: off)."""
     certificates: CertificateSettings = dataclasses.field(default_factory=CertificateSettings)
     monte_carlo: MonteCarloSettings = dataclasses.field(default_factory=MonteCarloSettings)
     sos: SosSettings = dataclasses.field(default_factory=SosSettings)

@@ -27,6 +27,7 @@ from controllers.files import read_json, software_versions, write_json_atomic
 from controllers.parallel import open_executor
 from controllers.policy import PolicyNetwork
 from controllers.refinement import ExpertStarts, RolloutObjective, refine_policy
+from controllers.terminal_law import terminal_law
 from landers.errors import InputError
 from landers.spec import canonical_lander_name
 from pinpoint import figures
@@ -147,6 +148,9 @@ class TrainingPairs:
     symmetry_images: bool
     data_key: str
     terminal_key: Optional[str]
+    law: Optional[object] = None
+    """The terminal LQR law (controllers.terminal_law.TerminalLaw) every policy stage
+    imitates inside its box, or None (terminal_law.box_multiple = 0)."""
 
     @functools.cached_property
     def _starts(self) -> dict:
@@ -188,9 +192,17 @@ def load_training_pairs(run: Run, lander: str, s: StudySettings, data: Path, ter
         X, U = spec.symmetry_images(X, U)
         Xv, Uv = spec.symmetry_images(Xv, Uv)
         log(f"{spec.name}: symmetry augmentation x{1 + len(spec.symmetries)}: {len(X)} train, {len(Xv)} validation pairs")
+    law = terminal_law(spec, s.monte_carlo.tolerances(), s.terminal_law)
+    if law is not None:
+        keep, keep_v = ~law.inside_band(X), ~law.inside_band(Xv)
+        X, U, Xv, Uv = X[keep], U[keep], Xv[keep_v], Uv[keep_v]
+        d = law.describe()
+        log(f"{spec.name}: terminal law inside {s.terminal_law.box_multiple:g} x the tolerances' box (poles "
+            f"{d['fastest_pole']:.3g} to {d['slowest_pole']:.3g} 1/s): {int((~keep).sum())} train and "
+            f"{int((~keep_v).sum())} validation expert pairs inside {s.terminal_law.band:g} x that box left out")
     data_key = run.key(lander, "data") or settings_hash(sorted(p.name for p in (data / "trajectories").glob("*.npz")))
     return TrainingPairs(spec, ds, tds, X, U, Xv, Uv, Xt, Ut, test_ids, s.imitation.symmetry_augmentation,
-                         data_key, terminal_key)
+                         data_key, terminal_key, law)
 
 
 def stage_imitation(run: Run, lander: str, s: StudySettings, pairs: TrainingPairs, log: Log = print) -> dict:
@@ -198,7 +210,8 @@ def stage_imitation(run: Run, lander: str, s: StudySettings, pairs: TrainingPair
     d = run.lander_dir(lander)
 
     def fn():
-        res = train_policy(pairs.spec.name, pairs.X, pairs.U, pairs.Xv, pairs.Uv, s.imitation, device=s.device)
+        res = train_policy(pairs.spec.name, pairs.X, pairs.U, pairs.Xv, pairs.Uv, s.imitation, device=s.device,
+                           terminal=pairs.law)
         res.policy.save(d / "policy_pretrained.pt", {"best_epoch": res.best_epoch})
         write_json_atomic(d / "bc_log.json", {"train_loss": res.train_loss, "validation_loss": res.validation_loss,
                                               "best_epoch": res.best_epoch, "seconds": res.seconds})
@@ -207,6 +220,8 @@ def stage_imitation(run: Run, lander: str, s: StudySettings, pairs: TrainingPair
     key = {"data": pairs.data_key, "imitation": dataclasses.asdict(s.imitation)}
     if pairs.terminal_key is not None:  # absent when unused, so earlier runs stay cached
         key["terminal"] = pairs.terminal_key
+    if pairs.law is not None:  # likewise; every later policy stage's key chains from this one
+        key["terminal_law"] = dataclasses.asdict(s.terminal_law)
     return run.stage(lander, "train.imitation", key, ["policy_pretrained.pt"], fn, log)
 
 
@@ -217,7 +232,8 @@ def stage_refinement(run: Run, lander: str, s: StudySettings, pairs: TrainingPai
 
     def fn():
         res = refine_policy(PolicyNetwork.load(d / "policy_pretrained.pt"), pairs.starts("train"),
-                            pairs.starts("validation"), pairs.X, pairs.U, s.refinement, device=s.device)
+                            pairs.starts("validation"), pairs.X, pairs.U, s.refinement, device=s.device,
+                            terminal=pairs.law)
         res.policy.save(d / "policy_refined.pt", {"best_step": res.best_step})
         write_json_atomic(d / "refine_log.json", {"log": res.log, "best_step": res.best_step, "seconds": res.seconds})
         return {"best_step": res.best_step, "device": s.device}
@@ -327,7 +343,7 @@ def stage_constrained(run: Run, lander: str, s: StudySettings, pairs: TrainingPa
         objective = (RolloutObjective(pairs.spec, pairs.starts("train"), s.refinement, s.device)
                      if s.constrained.rollout_weight > 0 else None)
         out = constrained_training(V, policy, pairs.spec, pairs.X, pairs.U, pairs.Xv, pairs.Uv, s.constrained,
-                                   checkpoint=checkpoint, rollout=objective, device=s.device)
+                                   checkpoint=checkpoint, rollout=objective, device=s.device, terminal=pairs.law)
         policy.save(d / "policy_constrained.pt", {"converged": out["converged"]})
         V.save(d / "nnlf_constrained.pt")
         write_json_atomic(d / "constrained_log.json", out)
@@ -369,7 +385,8 @@ def stage_polish(run: Run, lander: str, s: StudySettings, upstream: dict, log: L
         out = {"log": [], "best_step": 0}
         if s.polish.steps > 0:
             V = NeuralLyapunov.load(d / "nnlf.pt")
-            out = polish_policy(policy, V, policy.spec, s.polish, device=s.device)
+            law = terminal_law(policy.spec, s.monte_carlo.tolerances(), s.terminal_law)
+            out = polish_policy(policy, V, policy.spec, s.polish, device=s.device, terminal=law)
         policy.save(d / "policy.pt", {"polish_best_step": out["best_step"]})
         write_json_atomic(d / "polish_log.json", out)
         return {"best_step": out["best_step"], "device": s.device}
@@ -421,9 +438,26 @@ def stage_train(run: Run, lander: str, s: StudySettings, data: Path, log: Log = 
         "open_loop_test_mse_constrained": policy_mse(PolicyNetwork.load(d / "policy_constrained.pt"), pairs.Xt, pairs.Ut),
         "polish_steps": int(s.polish.steps),
         "polish_best_step": int(polish.get("best_step", 0)),
+        "terminal_law": _terminal_law_record(pairs.law, post, s),
     })
     figures.training_figure(d, refined=refine)
     return con
+
+
+def _terminal_law_record(law, policy: PolicyNetwork, s: StudySettings) -> Optional[dict]:
+    """The report's account of the terminal law (None without one): the law, and the final
+    policy's largest thrust error to it at 10^4 uniform states of its box (sampled)."""
+    if law is None:
+        return None
+    import torch
+
+    rec = {k: v for k, v in law.describe().items() if k not in ("K", "S")}
+    X = np.random.default_rng(17).uniform(-1.0, 1.0, (10000, policy.spec.num_states)) * law.half_widths
+    with torch.no_grad():
+        u = policy(torch.as_tensor(X, dtype=torch.float32)).double().numpy()
+    rec.update({"box_multiple": float(s.terminal_law.box_multiple),
+                "largest_error": float(np.abs(u - law.thrust(X)).max()), "error_samples": int(len(X))})
+    return rec
 
 
 # ----------------------------------------------------------------------------- certificates
@@ -664,8 +698,10 @@ def stage_verify(run: Run, lander: str, s: StudySettings, log: Log = print,
         policy = PolicyNetwork.load(d / "policy.pt")
         V = NeuralLyapunov.load(d / "nnlf.pt")
         spec = policy.spec
+        law = terminal_law(spec, tolerances, s.terminal_law)
         out = verify_lander(policy, V, vs, tolerances, spec.domain_lower, spec.domain_upper, sdp_P,
-                            checkpoint_dir=d / "verification", log=log, scheduler=scheduler, device=s.device)
+                            checkpoint_dir=d / "verification", log=log, scheduler=scheduler, device=s.device,
+                            terminal_S=None if law is None else law.S)
         write_json_atomic(d / "verification.json", out)
         states = read_json(d / "monte_carlo.json", {}).get("rows")
         figures.verified_sets_figure(d / "figures" / "verified_sets.png", spec, out, V, states)

@@ -369,13 +369,16 @@ def test_train_certify_simulate_sos_verify_from_the_cli(tiny_run, root, tmp_path
         assert (d / out).exists()
     rep = json.loads((run / "report.json").read_text())["point-mass"]
     assert rep["monte_carlo"]["landings"] == 3 and set(rep["verification"]) == {
-        "nnlf", "quadratic_funnel", "quadratic_lyapunov", "quadratic_sdp", "quadratic_half"}
-    # 6 s shared cheapest first: 1/2 x^T x gets a fifth, the NNLF (last) what is left.
+        "nnlf", "quadratic_lqr", "quadratic_funnel", "quadratic_lyapunov", "quadratic_sdp", "quadratic_half"}
+    # 6 s shared cheapest first: 1/2 x^T x gets a sixth, the NNLF (last) what is left.
     ver = rep["verification"]
     assert not any(v.get("wall_guard_fired") for v in ver.values())
-    assert ver["quadratic_half"]["budget_seconds"] == pytest.approx(6 / 5, abs=0.05)
-    assert 6 / 5 - 0.05 <= ver["nnlf"]["budget_seconds"] <= 6 - sum(
-        ver[c]["seconds"] for c in ("quadratic_half", "quadratic_sdp", "quadratic_lyapunov", "quadratic_funnel")) + 0.05
+    assert ver["quadratic_half"]["budget_seconds"] == pytest.approx(6 / 6, abs=0.05)
+    # The tiny config trains without a terminal law, so its LQR candidate is refused, saying why.
+    assert not ver["quadratic_lqr"]["sound"] and "terminal law" in ver["quadratic_lqr"]["reason"]
+    assert 6 / 6 - 0.05 <= ver["nnlf"]["budget_seconds"] <= 6 - sum(
+        ver[c]["seconds"] for c in ("quadratic_half", "quadratic_sdp", "quadratic_lyapunov", "quadratic_lqr",
+                                    "quadratic_funnel")) + 0.05
     assert "ratio" in ver["quadratic_funnel"]["funnel_sdp"]
     for bad in (["verify", str(run), "--budget-minutes", "0"], ["verify", str(tmp_path / "none")]):
         r = _cli(root, *bad)
@@ -410,3 +413,24 @@ def test_per_lander_overrides(tmp_path):
         cfg.write_text(bad + "\n")
         with pytest.raises(PinpointError, match=needle):
             load_settings("quick", str(cfg)).for_lander("rigid-body")
+
+
+def test_a_run_with_the_terminal_law_trains_to_it_and_verifies_its_quadratic(tiny_run, root, tmp_path):
+    """terminal_law.box_multiple > 0: the expert pairs near the target are left out, the
+    report gives the law and the policy's error to it, and the verifier runs the law's
+    quadratic (refused in the tiny run, which has no law)."""
+    cfg = tmp_path / "law.yaml"
+    cfg.write_text((root / "tests" / "tiny.yaml").read_text() + "terminal_law:\n  box_multiple: 4.0\n  batch: 64\n")
+    run = tmp_path / "RUN3"
+    r = _cli(root, "train", "--data", str(tiny_run / "point-mass" / "data"), "--out", str(run), "--config", str(cfg))
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "terminal law inside 4 x the tolerances' box" in r.stderr
+    r = _cli(root, "verify", str(run), "--budget-minutes", "0.1")
+    assert r.returncode == 0, r.stderr[-2000:]
+    rep = json.loads((run / "report.json").read_text())["point-mass"]
+    law = rep["policy"]["terminal_law"]
+    assert law["box_multiple"] == 4.0 and law["slowest_pole"] < 0 and law["peak_thrust_share"] == pytest.approx(0.8)
+    assert np.isfinite(law["largest_error"]) and law["error_samples"] == 10000
+    lqr = rep["verification"]["quadratic_lqr"]
+    assert lqr["boxes"] > 0 and "terminal law" not in (lqr.get("reason") or "")
+    assert "terminal LQR law" in (run / "report.md").read_text()

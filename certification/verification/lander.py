@@ -111,7 +111,7 @@ def verify_lander(policy: PolicyNetwork, nnlf: NeuralLyapunov, settings: Verific
                   tolerances: LandingTolerances, domain_lower: np.ndarray, domain_upper: np.ndarray,
                   sdp_P: Optional[np.ndarray] = None, checkpoint_dir: Optional[Path] = None,
                   progress: bool = True, log: Callable[[str], None] = print,
-                  scheduler: Optional[str] = None, device=None) -> dict:
+                  scheduler: Optional[str] = None, device=None, terminal_S: Optional[np.ndarray] = None) -> dict:
     """{candidate: record} for the candidates in ``settings.candidates``.
 
     The candidates share ``settings.budget_minutes``: each, in the order quadratic_half,
@@ -129,6 +129,9 @@ def verify_lander(policy: PolicyNetwork, nnlf: NeuralLyapunov, settings: Verific
         tolerances: the landing tolerances the inner set must lie in.
         domain_lower, domain_upper: the box D [state units].
         sdp_P: the SOS stage's best quadratic on expert pairs (None: not available).
+        terminal_S: the Riccati solution S of the terminal law the policy was trained to
+            follow near the target (controllers.terminal_law; None: no terminal law), the
+            ``quadratic_lqr`` candidate.
         checkpoint_dir: where each candidate's queue is checkpointed (None: nowhere).
         scheduler: a Dask scheduler's address to bound boxes on (None: local processes).
         device: where the sampled values run ("cpu", the default, or "cuda"): the
@@ -140,11 +143,11 @@ def verify_lander(policy: PolicyNetwork, nnlf: NeuralLyapunov, settings: Verific
     by_boxes = settings.boxes_per_minute > 0
     with CLOCK.counting(settings, total):
         return _verify_lander(policy, nnlf, settings, tolerances, domain_lower, domain_upper, sdp_P, checkpoint_dir,
-                              progress, log, scheduler, device, total, by_boxes)
+                              progress, log, scheduler, device, total, by_boxes, terminal_S)
 
 
 def _verify_lander(policy, nnlf, settings, tolerances, domain_lower, domain_upper, sdp_P, checkpoint_dir, progress,
-                   log, scheduler, device, total: float, by_boxes: bool) -> dict:
+                   log, scheduler, device, total: float, by_boxes: bool, terminal_S=None) -> dict:
     spec = policy.spec
     clock = CLOCK.now()
     P_lyap = lyapunov_equation_P(policy)
@@ -157,9 +160,12 @@ def _verify_lander(policy, nnlf, settings, tolerances, domain_lower, domain_uppe
         "quadratic_funnel": (None, None),
         "quadratic_sdp": (sdp_candidate(sdp_P, spec), "the SOS stage found no best quadratic (its SDP failed "
                                                        "or the stage did not run)"),
+        "quadratic_lqr": (sdp_candidate(terminal_S, spec), "the policy was trained without a terminal law "
+                                                           "(terminal_law.box_multiple: 0)"),
     }
     out = {}
-    order = [c for c in ("quadratic_half", "quadratic_sdp", "quadratic_lyapunov", "quadratic_funnel", "nnlf")
+    order = [c for c in ("quadratic_half", "quadratic_sdp", "quadratic_lyapunov", "quadratic_lqr", "quadratic_funnel",
+                         "nnlf")
              if c in settings.candidates]
     for i, name in enumerate(order):
         per = max(total - (CLOCK.now() - clock), 0.0) / (len(order) - i)

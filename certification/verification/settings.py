@@ -6,7 +6,7 @@ import dataclasses
 
 from landers.errors import raise_first_bad
 
-CANDIDATES = ("nnlf", "quadratic_funnel", "quadratic_lyapunov", "quadratic_sdp", "quadratic_half")
+CANDIDATES = ("nnlf", "quadratic_lqr", "quadratic_funnel", "quadratic_lyapunov", "quadratic_sdp", "quadratic_half")
 CHECKPOINT_FORMAT = "pinpoint-verification-checkpoint-v2"  # v2: floors and the boxes set aside
 
 
@@ -26,7 +26,8 @@ class VerificationSettings:
     """With a box budget: the search stops at wall_guard_factor x budget_minutes of wall
     time even if its boxes are not spent, and the record says the guard fired [-]."""
     candidates: tuple = CANDIDATES
-    """Which candidates to verify: nnlf, quadratic_funnel (a quadratic shaped for the funnel
+    """Which candidates to verify: nnlf, quadratic_lqr (the Riccati S of the terminal law the
+    policy was trained to follow, controllers.terminal_law; refused without one), quadratic_funnel (a quadratic shaped for the funnel
     around the tolerances' box, see candidates.funnel_quadratic), quadratic_lyapunov (A^T P + P A = -I at hover),
     quadratic_sdp (the SOS stage's best P on expert pairs), quadratic_half (V = x^T x / 2)."""
     batch_boxes: int = 512
