@@ -1,10 +1,13 @@
 """Certified landings against the budget: for each budget, the proved funnel of every
 Lyapunov candidate (its level and the multiple of the landing tolerances' box proved
 inside it) and the reach certificate (its proved share of the initial-condition box and
-its landing-time bound), for the trained policy of a run folder.
+its landing-time bound), for the trained policy of each run folder given, beside the
+run's terminal law (docs/training.md; its quadratic is the quadratic_lqr candidate) and
+the fuel gap its Monte Carlo measured, so that a funnel and what it costs in fuel are read
+in one row.
 
-    python benchmarks/certified_landing.py RUN [--lander point-mass] [--minutes 5 15 60]
-                                            [--scheduler tcp://HOST:PORT]
+    python benchmarks/certified_landing.py RUN [RUN ...] [--lander point-mass]
+                                            [--minutes 5 15 60] [--scheduler tcp://HOST:PORT]
 
 Each budget is split in half: the Lyapunov candidates share one half (verify_lander,
 counted in boxes at the quick preset's rate, verification.boxes_per_minute, so a loaded
@@ -34,6 +37,8 @@ sys.path.insert(0, str(ROOT))
 from benchmarks.record import save  # noqa: E402
 from certification.lyapunov import NeuralLyapunov  # noqa: E402
 from certification.verification import VerificationSettings, verify_lander  # noqa: E402
+from controllers.terminal_law import terminal_law  # noqa: E402
+from pinpoint.settings import settings_from_record  # noqa: E402
 from certification.verification.graph import CandidateGraph, ClosedLoopBounds  # noqa: E402
 from certification.verification.reach import (ReachSettings, certify_reach, prove_reach, target_box,  # noqa: E402
                                               train_time_to_go, time_to_target)
@@ -66,44 +71,62 @@ def pilot_rate(policy, settings: ReachSettings, tolerances) -> float:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("run", help="a run folder with policy.pt and nnlf.pt")
+    ap.add_argument("runs", nargs="+", metavar="RUN", help="run folders with policy.pt and nnlf.pt")
     ap.add_argument("--lander", default="point-mass", help="point-mass or rigid-body")
     ap.add_argument("--minutes", type=float, nargs="+", default=[5.0, 15.0, 60.0], help="budgets [min]")
     ap.add_argument("--scheduler", help="a Dask scheduler's address for the boxes (default: local processes)")
     args = ap.parse_args()
-    d = Path(args.run) / args.lander
+    rows, notes = [], []
+    for run in args.runs:
+        rows += _run_rows(Path(run), args, notes)
+    save("certified_landing", "Certified landings against the budget", ["run", "terminal law ×", "fuel gap median [%]",
+         "lander", "budget [min]", "candidate", "sound", "level c", "tolerance box ×k proved inside", "boxes",
+         "reach level w", "reach proved share (volume)", "reach sampled share", "reach time bound [s]",
+         "reach boxes per round", "wall [s]"], rows,
+         notes=notes + ["The reach columns repeat per candidate: one reach certificate per budget. The candidates' "
+                        f"budget counts {BOXES_PER_MINUTE:,} boxes per minute; wall: the budget's whole wall time "
+                        "(verifier and reach). Fuel gap: the run's own Monte Carlo (report.json), against the expert "
+                        "from the same initial states."])
+    return 0
+
+
+def _run_rows(run: Path, args, notes: list) -> list:
+    d = run / args.lander
     policy = PolicyNetwork.load(d / "policy.pt")
     V = NeuralLyapunov.load(d / "nnlf.pt")
     sos = json.loads((d / "sos.json").read_text()) if (d / "sos.json").exists() else {}
     sdp_P = (sos.get("best_quadratic") or {}).get("best_P")  # the SOS stage's quadratic, as verify uses it
     spec = policy.spec
     tol = LandingTolerances()
+    # The terminal law the run's policy was trained to follow (its quadratic_lqr candidate).
+    settings_file = run / "settings.json"
+    study = settings_from_record(json.loads(settings_file.read_text())) if settings_file.exists() else None
+    law_settings = study.for_lander(spec.name).terminal_law if study is not None else None
+    law = terminal_law(spec, tol, law_settings) if law_settings is not None else None
+    report = json.loads((run / "report.json").read_text()) if (run / "report.json").exists() else {}
+    fuel = ((report.get(spec.name) or {}).get("monte_carlo") or {}).get("fuel_gap_median_pct")
     reach = ReachSettings()
     rate = pilot_rate(policy, reach, tol)
-    print(f"reach search: {rate:.0f} boxes/s on this machine")
+    print(f"{run}: reach search {rate:.0f} boxes/s on this machine")
+    notes.append(f"Run folder {run}; reach search rate {rate:.0f} boxes/s (pilot).")
     rows = []
     for minutes in args.minutes:
         with tempfile.TemporaryDirectory() as tmp:
             wall = time.perf_counter()
             vs = VerificationSettings(budget_minutes=minutes / 2, boxes_per_minute=BOXES_PER_MINUTE)
             ver = verify_lander(policy, V, vs, tol, spec.domain_lower, spec.domain_upper, sdp_P,
-                                checkpoint_dir=Path(tmp), progress=False, scheduler=args.scheduler)
+                                checkpoint_dir=Path(tmp), progress=False, scheduler=args.scheduler,
+                                terminal_S=None if law is None else law.S)
             boxes = int(rate * 60 * minutes / 2 / reach.rounds)
             rec = certify_reach(policy, dataclasses.replace(reach, max_boxes=max(boxes, 100)), tol, progress=False,
                                 scheduler=args.scheduler)
             wall = time.perf_counter() - wall
         for name, v in ver.items():
-            rows.append([args.lander, minutes, name, v["sound"], v["level"], v.get("tolerance_box_multiple", 0.0),
-                         v.get("boxes", 0), rec["level"], rec["proved_volume_fraction"], rec["sampled_fraction"],
-                         rec["time_bound"], boxes, round(wall)])
-    save("certified_landing", "Certified landings against the budget", ["lander", "budget [min]", "candidate",
-         "sound", "level c", "tolerance box ×k proved inside", "boxes", "reach level w",
-         "reach proved share (volume)", "reach sampled share", "reach time bound [s]", "reach boxes per round",
-         "wall [s]"], rows,
-         notes=[f"Run folder {args.run}; reach search rate {rate:.0f} boxes/s (pilot). The reach columns repeat per "
-                "candidate: one reach certificate per budget. The candidates' budget counts "
-                f"{BOXES_PER_MINUTE:,} boxes per minute; wall: the budget's whole wall time (verifier and reach)."])
-    return 0
+            rows.append([run.name, law_settings.box_multiple if law is not None else 0.0, fuel, args.lander, minutes,
+                         name, v["sound"], v["level"], v.get("tolerance_box_multiple", 0.0), v.get("boxes", 0),
+                         rec["level"], rec["proved_volume_fraction"], rec["sampled_fraction"], rec["time_bound"],
+                         boxes, round(wall)])
+    return rows
 
 
 if __name__ == "__main__":
