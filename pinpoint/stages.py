@@ -260,6 +260,8 @@ def _nnlf_expert_key(s: StudySettings, pairs: TrainingPairs) -> dict:
     key = {"data": pairs.data_key, "symmetry_augmentation": bool(s.imitation.symmetry_augmentation), "nnlf": nnlf}
     if pairs.terminal_key is not None:
         key["terminal"] = pairs.terminal_key
+    if pairs.law is not None:  # its band's expert pairs are left out of step 1's pairs too
+        key["terminal_law"] = dataclasses.asdict(s.terminal_law)
     return key
 
 

@@ -128,3 +128,19 @@ def test_the_lqr_candidate_is_verified_on_a_policy_that_follows_the_law():
     refused = verify_lander(policy, V, s, tol, spec.domain_lower, spec.domain_upper, progress=False,
                             log=lambda m: None)["quadratic_lqr"]
     assert not refused["sound"] and "terminal law" in refused["reason"]
+
+
+def test_nnlf_step1_is_not_reused_across_a_change_of_the_terminal_law():
+    """Step 1 trains on the expert pairs, which the law's band thins; its cache key must
+    change with the law (as the imitation stage's, from which the others chain)."""
+    from types import SimpleNamespace
+
+    from pinpoint.settings import preset
+    from pinpoint.stages import _nnlf_expert_key
+
+    s = preset("quick")
+    off = _nnlf_expert_key(s, SimpleNamespace(data_key="d", terminal_key=None, law=None))
+    s.terminal_law.box_multiple = 4.0
+    law = terminal_law(point_mass_spec(), LandingTolerances(), s.terminal_law)
+    on = _nnlf_expert_key(s, SimpleNamespace(data_key="d", terminal_key=None, law=law))
+    assert off != on and on["terminal_law"]["box_multiple"] == 4.0

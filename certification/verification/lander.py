@@ -115,7 +115,8 @@ def verify_lander(policy: PolicyNetwork, nnlf: NeuralLyapunov, settings: Verific
     """{candidate: record} for the candidates in ``settings.candidates``.
 
     The candidates share ``settings.budget_minutes``: each, in the order quadratic_half,
-    quadratic_sdp, quadratic_lyapunov, nnlf (cheapest first), gets an equal share of the
+    quadratic_sdp, quadratic_lyapunov, quadratic_lqr, quadratic_funnel, nnlf (cheapest
+    first), gets an equal share of the
     time still left, so what a candidate does not need (one that grows near the target is
     refused in milliseconds) goes to those after it. Of a share, 10 % describes a proved
     set (describe_verified_set), the cross-check's expected time (check_seconds) is kept
