@@ -121,6 +121,10 @@ class TerminalLaw:
         for _ in range(100):
             mid = np.sqrt(lo * hi)
             lo, hi = (mid, hi) if peak(mid) > settings.thrust_share else (lo, mid)
+        if peak(hi) > settings.thrust_share * (1 + 1e-6):
+            raise InputError(f"{spec.name}: no LQR law keeps its thrust within terminal_law.thrust_share "
+                             f"{settings.thrust_share} over {settings.box_multiple:g} x the tolerances' box; "
+                             "choose a smaller terminal_law.box_multiple")
         self.R = hi * R0
         self.K, S = LinearQuadraticRegulator(self.A, self.B, self.Q, self.R)
         self.S = 0.5 * (S + S.T)
@@ -148,7 +152,7 @@ class TerminalLaw:
 
     def loss(self, policy, generator, count: Optional[int] = None):
         """The terminal loss for one step: sum over controls of (pi(x) - u_law(x))^2 over
-        |u_law(x) - u_eq|^2 + (1e-3 m_u)^2, averaged over ``count`` fresh states of B_T
+        |u_law(x) - u_eq|^2 + (1e-3 min_u m_u)^2 [-], times ``weight``, averaged over ``count`` fresh states of B_T
         (``small_share`` of them at log-uniform scales down to 1 % of B_T), drawn with the
         torch ``generator``. Relative, so that the law's slope at the target weighs as much
         as its values at B_T's faces."""
