@@ -15,7 +15,7 @@ machine proves the same levels, later), the reach certificate gets the other as 
 of boxes, converted from the rate of a timed pilot search on this machine. Each budget
 starts from scratch (no checkpoint carried over); its wall time is reported beside it.
 The SOS program's quadratic (candidate quadratic_sdp) comes from the run's sos.json, as
-in the verify stage. Writes benchmarks/results/certified_landing.json.
+in the verify stage. Writes benchmarks/results/certified_landing.json (``--name``: another name there).
 """
 
 from __future__ import annotations
@@ -75,11 +75,13 @@ def main() -> int:
     ap.add_argument("--lander", default="point-mass", help="point-mass or rigid-body")
     ap.add_argument("--minutes", type=float, nargs="+", default=[5.0, 15.0, 60.0], help="budgets [min]")
     ap.add_argument("--scheduler", help="a Dask scheduler's address for the boxes (default: local processes)")
+    ap.add_argument("--name", default="certified_landing",
+                    help="the result file's name in benchmarks/results/ (default: certified_landing)")
     args = ap.parse_args()
     rows, notes = [], []
     for run in args.runs:
         rows += _run_rows(Path(run), args, notes)
-    save("certified_landing", "Certified landings against the budget", ["run", "terminal law ×", "fuel gap median [%]",
+    save(args.name, "Certified landings against the budget", ["run", "terminal law ×", "fuel gap median [%]",
          "lander", "budget [min]", "candidate", "sound", "level c", "tolerance box ×k proved inside", "boxes",
          "reach level w", "reach proved share (volume)", "reach sampled share", "reach time bound [s]",
          "reach boxes per round", "wall [s]"], rows,
