@@ -216,6 +216,8 @@ def write_report(run_dir: Path) -> Path:
         if loc:
             L += _value_table("At the target (Lyapunov's indirect method)", [
                 ("slowest closed-loop mode, max Re eig(A) [1/s]", _f(loc['slowest_mode'])),
+                ("fastest closed-loop mode, min Re eig(A) [1/s] (a stiff loop near the target)",
+                 _f(min(loc['closed_loop_eigenvalues_real'])) if loc.get('closed_loop_eigenvalues_real') else "—"),
                 ("NNLF local growth rate γ (V̇ ≤ γV on the linearisation) [1/s]", _f(loc['nnlf_growth_rate'])),
                 ("best γ any quadratic form could reach, 2 max Re eig(A) [1/s]", _f(loc['best_possible_growth_rate'])),
                 ("NNLF decreasing on a neighbourhood of the target",
