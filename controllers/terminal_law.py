@@ -114,8 +114,7 @@ class TerminalLaw:
         R0 = np.diag(1.0 / self.margin ** 2)
 
         def peak(scale):
-            K, _ = LinearQuadraticRegulator(self.A, self.B, self.Q, scale * R0)
-            return (np.abs(K) @ self.half_widths / self.margin).max()
+            return self._thrust_share(LinearQuadraticRegulator(self.A, self.B, self.Q, scale * R0)[0])
 
         lo, hi = 1e-8, 1e8  # peak falls as the control weight grows
         for _ in range(100):
@@ -129,6 +128,16 @@ class TerminalLaw:
         self.K, S = LinearQuadraticRegulator(self.A, self.B, self.Q, self.R)
         self.S = 0.5 * (S + S.T)
         self.u_eq = u_eq
+        # The loss's constants as float64 tensors, made once: it runs at every training step.
+        import torch
+
+        self._half_widths_t, self._K_t, self._u_eq_t = (torch.as_tensor(v, dtype=torch.float64)
+                                                        for v in (self.half_widths, self.K, u_eq))
+        self._floor = float((1e-3 * self.margin.min()) ** 2)
+
+    def _thrust_share(self, K: np.ndarray) -> float:
+        """The largest |K x| over B_T as a share of the thrusters' margins, max_j (|K| h_T)_j / m_j."""
+        return float((np.abs(K) @ self.half_widths / self.margin).max())
 
     def thrust(self, X: np.ndarray) -> np.ndarray:
         """u_eq - K x at the rows of X [N] (not clipped: it stays within the bounds on B_T)."""
@@ -146,7 +155,7 @@ class TerminalLaw:
         poles = self.closed_loop_poles()
         M = self.Q + self.K.T @ self.R @ self.K
         return {"box_half_widths": self.half_widths.tolist(), "K": self.K.tolist(), "S": self.S.tolist(),
-                "peak_thrust_share": float((np.abs(self.K) @ self.half_widths / self.margin).max()),
+                "peak_thrust_share": self._thrust_share(self.K),
                 "slowest_pole": float(poles.real.max()), "fastest_pole": float(poles.real.min()),
                 "decay_rate": float(np.linalg.eigvals(np.linalg.solve(self.S, M)).real.min())}
 
@@ -163,10 +172,9 @@ class TerminalLaw:
         u = torch.rand(n, self.spec.num_states, generator=generator, dtype=torch.float64) * 2.0 - 1.0
         small = torch.rand(n, 1, generator=generator, dtype=torch.float64) < self.settings.small_share
         scale = torch.exp(torch.rand(n, 1, generator=generator, dtype=torch.float64) * np.log(100.0) - np.log(100.0))
-        x = u * torch.as_tensor(self.half_widths) * torch.where(small, scale, torch.ones_like(scale))
-        target = torch.as_tensor(self.u_eq) - x @ torch.as_tensor(self.K).T
-        floor = (1e-3 * torch.as_tensor(self.margin)) ** 2
-        denom = ((target - torch.as_tensor(self.u_eq)) ** 2).sum(1, keepdim=True) + floor.min()
+        x = u * self._half_widths_t * torch.where(small, scale, torch.ones_like(scale))
+        target = self._u_eq_t - x @ self._K_t.T
+        denom = ((target - self._u_eq_t) ** 2).sum(1, keepdim=True) + self._floor
         x32, t32, d32 = (v.to(device=dev, dtype=torch.float32) for v in (x, target, denom))
         err = policy(x32) - t32
         return self.settings.weight * torch.mean((err ** 2 / d32).sum(1))
