@@ -15,7 +15,9 @@ machine proves the same levels, later), the reach certificate gets the other as 
 of boxes, converted from the rate of a timed pilot search on this machine. Each budget
 starts from scratch (no checkpoint carried over); its wall time is reported beside it.
 The SOS program's quadratic (candidate quadratic_sdp) comes from the run's sos.json, as
-in the verify stage. Writes benchmarks/results/certified_landing.json (``--name``: another name there).
+in the verify stage. Each quadratic candidate also gets its Jacobian funnel
+(certification/verification/jacobian.py) with JACOBIAN_BOXES_PER_MINUTE boxes per
+budget minute of the candidates' half. Writes benchmarks/results/certified_landing.json (``--name``: another name there).
 """
 
 from __future__ import annotations
@@ -49,6 +51,9 @@ from pinpoint.settings import preset  # noqa: E402
 
 BOXES_PER_MINUTE = preset("quick").verification.boxes_per_minute
 """The verifier's boxes per budget minute: the quick preset's."""
+JACOBIAN_BOXES_PER_MINUTE = 4000
+"""The Jacobian funnel's boxes per budget minute, per quadratic candidate (its own count,
+beside the branch and bound's)."""
 
 
 def pilot_rate(policy, settings: ReachSettings, tolerances) -> float:
@@ -83,6 +88,7 @@ def main() -> int:
         rows += _run_rows(Path(run), args, notes)
     save(args.name, "Certified landings against the budget", ["run", "terminal law ×", "fuel gap median [%]",
          "lander", "budget [min]", "candidate", "sound", "level c", "tolerance box ×k proved inside", "boxes",
+         "Jacobian funnel: tolerance box ×k proved inside", "Jacobian funnel: time into the tolerances ≤ [s]",
          "reach level w", "reach proved share (volume)", "reach sampled share", "reach time bound [s]",
          "reach boxes per round", "wall [s]"], rows,
          notes=notes + ["The reach columns repeat per candidate: one reach certificate per budget. The candidates' "
@@ -115,7 +121,8 @@ def _run_rows(run: Path, args, notes: list) -> list:
     for minutes in args.minutes:
         with tempfile.TemporaryDirectory() as tmp:
             wall = time.perf_counter()
-            vs = VerificationSettings(budget_minutes=minutes / 2, boxes_per_minute=BOXES_PER_MINUTE)
+            vs = VerificationSettings(budget_minutes=minutes / 2, boxes_per_minute=BOXES_PER_MINUTE,
+                                      jacobian_boxes=int(JACOBIAN_BOXES_PER_MINUTE * minutes / 2))
             ver = verify_lander(policy, V, vs, tol, spec.domain_lower, spec.domain_upper, sdp_P,
                                 checkpoint_dir=Path(tmp), progress=False, scheduler=args.scheduler,
                                 terminal_S=None if law is None else law.S)
@@ -126,7 +133,8 @@ def _run_rows(run: Path, args, notes: list) -> list:
         for name, v in ver.items():
             rows.append([run.name, law_settings.box_multiple if law is not None else 0.0, fuel, args.lander, minutes,
                          name, v["sound"], v["level"], v.get("tolerance_box_multiple", 0.0), v.get("boxes", 0),
-                         rec["level"], rec["proved_volume_fraction"], rec["sampled_fraction"], rec["time_bound"],
+                         (v.get("jacobian") or {}).get("tolerance_box_multiple"),
+                         (v.get("jacobian") or {}).get("time_to_tolerances"), rec["level"], rec["proved_volume_fraction"], rec["sampled_fraction"], rec["time_bound"],
                          boxes, round(wall)])
     return rows
 

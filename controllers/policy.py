@@ -119,6 +119,22 @@ class PolicyNetwork(nn.Module):
 
         return pi
 
+    def jacobian(self, x: torch.Tensor) -> torch.Tensor:
+        """d pi / dx at the rows of x [B, n_u, n_x] (N per state unit), computed forward:
+        diag(u_std) W_L D_{L-1} ... D_1 W_1 diag(1 / x_std), D_k = 1 - tanh^2 of layer k at
+        x. Differentiable in the weights by ordinary backpropagation (no double backward:
+        a training loss on the slope costs a few matrix products)."""
+        linears = [m for m in self.net if isinstance(m, nn.Linear)]
+        h = (x - self.x_mean) / self.x_std
+        J = (linears[0].weight / self.x_std[None, :])[None].expand(len(x), -1, -1)
+        for k, lin in enumerate(linears):
+            if k > 0:
+                J = torch.matmul(lin.weight, J)
+            if k < len(linears) - 1:
+                h = torch.tanh(lin(h))
+                J = (1.0 - h * h)[:, :, None] * J
+        return self.u_std[None, :, None] * J
+
     def hover_thrust_in(self, like: torch.Tensor) -> torch.Tensor:
         """u_eq [N] from the spec, in the dtype and on the device of ``like``."""
         return torch.as_tensor(self._hover, dtype=like.dtype, device=like.device)

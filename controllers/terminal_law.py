@@ -55,6 +55,13 @@ class TerminalLawSettings:
     small_share: float = 0.5
     """Share of each batch drawn at log-uniform scales from 1 % of B_T to B_T (the rest
     uniform in B_T), so that the law's slope at the target is fitted too [-]."""
+    slope_weight: float = 0.0
+    """Weight of the slope match beside the terminal loss [-]: the policy's Jacobian
+    d pi / dx against -K over B_T, the squared Frobenius norm of (d pi/dx + K) diag(h_T)
+    over that of K diag(h_T), at the batch's states. The Jacobian funnel (certification.verification.jacobian) needs
+    S J + J^T S < 0 at every state of the set, which a policy whose values follow the law
+    can still miss where its slope wiggles. Taken at a quarter of each batch. 0: values
+    only."""
 
     @property
     def enabled(self) -> bool:
@@ -69,6 +76,7 @@ class TerminalLawSettings:
             ("weight", self.weight >= 0, "must be >= 0"),
             ("batch", isinstance(self.batch, int) and self.batch >= 1, "must be an integer >= 1"),
             ("small_share", 0 <= self.small_share <= 1, "must be in [0, 1]"),
+            ("slope_weight", self.slope_weight >= 0, "must be >= 0 (0: no slope match)"),
         ])
 
 
@@ -161,7 +169,8 @@ class TerminalLaw:
 
     def loss(self, policy, generator, count: Optional[int] = None):
         """The terminal loss for one step: sum over controls of (pi(x) - u_law(x))^2 over
-        |u_law(x) - u_eq|^2 + (1e-3 min_u m_u)^2 [-], times ``weight``, averaged over ``count`` fresh states of B_T
+        |u_law(x) - u_eq|^2 + (1e-3 min_u m_u)^2 [-], times ``weight``, plus the slope match
+        times ``slope_weight``, averaged over ``count`` fresh states of B_T
         (``small_share`` of them at log-uniform scales down to 1 % of B_T), drawn with the
         torch ``generator``. Relative, so that the law's slope at the target weighs as much
         as its values at B_T's faces."""
@@ -177,7 +186,14 @@ class TerminalLaw:
         denom = ((target - self._u_eq_t) ** 2).sum(1, keepdim=True) + self._floor
         x32, t32, d32 = (v.to(device=dev, dtype=torch.float32) for v in (x, target, denom))
         err = policy(x32) - t32
-        return self.settings.weight * torch.mean((err ** 2 / d32).sum(1))
+        value = self.settings.weight * torch.mean((err ** 2 / d32).sum(1))
+        if not self.settings.slope_weight:
+            return value
+        J = policy.jacobian(x32[: max(1, n // 4)])  # [n / 4, n_u, n_x], analytic
+        K = self._K_t.to(device=dev, dtype=torch.float32)
+        h = self._half_widths_t.to(device=dev, dtype=torch.float32)
+        slope = (((J + K) * h) ** 2).sum((1, 2)) / ((K * h) ** 2).sum()
+        return value + self.settings.slope_weight * torch.mean(slope)
 
 
 def terminal_law(spec: LanderSpec, tolerances: LandingTolerances,

@@ -153,7 +153,9 @@ def record_run(run: Path, name: str, commit: str | None = None) -> Path:
                      mc.get("landed_fraction"), mc.get("fuel_gap_median_pct"), mc.get("fuel_gap_p95_pct"),
                      ", ".join(n for n, v in ver.items() if v.get("sound")) or "none",
                      nnlf.get("tolerance_box_multiple"),
-                     max((v.get("tolerance_box_multiple") or 0.0) for v in ver.values()) if ver else None,
+                     max(max(v.get("tolerance_box_multiple") or 0.0,
+                             (v.get("jacobian") or {}).get("tolerance_box_multiple") or 0.0)
+                         for v in ver.values()) if ver else None,
                      reach.get("level"), reach.get("proved_volume_fraction"), reach.get("sampled_fraction"),
                      reach.get("time_bound"), sum((r.get("timings") or {}).values())])
     cols = ["lander", "X_MC P(V̇≤0)", "closed-loop states V̇≤0", "landed", "fuel gap median %", "fuel gap p95 %",

@@ -81,12 +81,18 @@ def summary_lines(rep: dict) -> list:
             continue
         ver = r.get("verification", {})
         proved = [_proved_phrase(CANDIDATE_NAMES.get(n, n), v) for n, v in ver.items() if v.get("sound")]
+        proved += [jacobian_phrase(CANDIDATE_NAMES.get(n, n), v["jacobian"]) for n, v in ver.items()
+                   if (v.get("jacobian") or {}).get("sound")]
         if proved:
             certified.append(f"{lander}: " + "; ".join(proved))
         for n, v in ver.items():
             if inside_tolerances(v):
                 failed.append(f"{lander}: {CANDIDATE_NAMES.get(n, n)}'s proved set lies inside the landing tolerances: "
                               "it proves nothing about landing")
+            jac = v.get("jacobian") or {}
+            if jac.get("sound") and jac.get("tolerance_level") is not None and jac["level"] <= jac["tolerance_level"]:
+                failed.append(f"{lander}: {CANDIDATE_NAMES.get(n, n)}'s Jacobian funnel lies inside the landing "
+                              "tolerances: it proves nothing about landing")
         if "reach" in r:
             reach = r["reach"] or {}
             (certified if reach.get("sound") and reach.get("proved_boxes") else failed).append(
@@ -354,7 +360,7 @@ def verified_section(lander: str, ver: dict) -> list:
             extra = (f" A state with V = {cex['V']:.3g} has V̇ = {cex['V_dot']:.3g}." if cex else "")
             L.append(f"- **{label}**: not proved: {why}.{extra}")
     L.append("")
-    return L
+    return L + jacobian_section(ver)
 
 
 def inside_tolerances(rec: dict) -> bool:
@@ -377,6 +383,38 @@ def funnel_sentence(rec: dict) -> str:
                 "their box's faces): this proof says nothing about landing, only that a lander already landed stays "
                 "near the target.")
     return f"The proved set does not contain the tolerances' box ±{hw} (no multiple of it was proved inside)."
+
+
+def jacobian_phrase(name: str, j: dict) -> str:
+    """'NAME by its Jacobian (c = ..., k x the tolerances' box inside, into them within T s)'."""
+    bits = [f"c = {_f(j.get('level'), '{:.3g}')}",
+            f"{_f(j.get('tolerance_box_multiple'), '{:.3g}')} × the tolerances' box inside"]
+    if j.get("time_to_tolerances") is not None:
+        bits.append(f"into them within {_f(j['time_to_tolerances'], '{:.3g}')} s")
+    return f"{name} by its Jacobian ({', '.join(bits)})"
+
+
+def jacobian_section(ver: dict) -> list:
+    """The report's table of the quadratic candidates' Jacobian funnels (jacobian.py)."""
+    recs = {n: v["jacobian"] for n, v in ver.items() if v.get("jacobian")}
+    if not recs:
+        return []
+    L = ["#### Funnels proved from the closed loop's Jacobian", "",
+         "A second proof for each quadratic V = xᵀPx (`certification/verification/jacobian.py`): over boxes that "
+         "cover {V ≤ c}, bounds of every generalised Jacobian J of x ↦ f(x, clip(π(x))) prove "
+         "PJ + JᵀP + 2αP negative definite, checked in exact rational arithmetic; by the mean-value theorem, "
+         "V̇ ≤ −2αV + 2β√V in the whole set (β bounds the target's float64 residual). So {V ≤ c} is invariant and "
+         "every trajectory from it enters the landing tolerances' box within the time bound given.", "",
+         "| candidate | sound | level c | tolerance box × k inside | decay rate α [1/s] | time into the "
+         "tolerances' box ≤ [s] | boxes (passed) | seconds | why not |",
+         "|---|---|---|---|---|---|---|---|---|"]
+    for name, j in recs.items():
+        L.append(f"| {CANDIDATE_NAMES.get(name, name)} | {'**yes**' if j.get('sound') else 'no'} "
+                 f"| {_f(j.get('level'))} | {_f(j.get('tolerance_box_multiple'), '{:.3g}')} "
+                 f"| {_f(j.get('decay_rate'), '{:.3g}')} | {_f(j.get('time_to_tolerances'), '{:.3g}')} "
+                 f"| {j.get('boxes', 0)} ({j.get('passed', 0)}) | {_f(j.get('seconds'), '{:.0f}')} "
+                 f"| {j.get('reason') or ''} |")
+    return L + [""]
 
 
 def reach_sentence(lander: str, reach: dict) -> str:

@@ -120,11 +120,15 @@ def test_the_lqr_candidate_is_verified_on_a_policy_that_follows_the_law():
         opt.step()
     V = NeuralLyapunov(6, layers=(8, 8, 8))
     s = VerificationSettings(candidates=("quadratic_lqr",), budget_minutes=0.2, boxes_per_minute=120000,
-                             check_samples=5000, processes=1)
+                             check_samples=5000, processes=1, jacobian_boxes=1500)
     out = verify_lander(policy, V, s, tol, spec.domain_lower, spec.domain_upper, progress=False,
                         log=lambda m: None, terminal_S=law.S)["quadratic_lqr"]
     assert out["sound"] and out["level"] > out["inner_level"] > 0
     assert out["sampled_check"]["violations"] == 0
+    # Its second proof, from the Jacobian's bounds, with S itself and a time bound.
+    jac = out["jacobian"]
+    assert jac["sound"] and jac["level"] > jac["tolerance_level"] and jac["time_to_tolerances"] > 0
+    assert np.allclose(jac["P"], law.S) and jac["boxes"] <= 1500 + 256
     refused = verify_lander(policy, V, s, tol, spec.domain_lower, spec.domain_upper, progress=False,
                             log=lambda m: None)["quadratic_lqr"]
     assert not refused["sound"] and "terminal law" in refused["reason"]

@@ -41,6 +41,7 @@ verification:
   wall_guard_factor: 1000
   check_samples: 20000
   sample_states: 5000
+  jacobian_boxes: 600
 local_decay:
   steps: 20
   batch_size: 500

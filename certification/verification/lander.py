@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Callable, Optional
 
 import numpy as np
+import torch
 
 from certification.lyapunov import NeuralLyapunov, QuadraticLyapunov
 from certification.verification.candidates import funnel_quadratic, lyapunov_equation_P, sdp_candidate
@@ -202,6 +203,18 @@ def _verify_lander(policy, nnlf, settings, tolerances, domain_lower, domain_uppe
         # search's share depend on the machine's load): the check runs after it.
         reserve = expected if expected <= CHECK_SHARE * per and not by_boxes else 0.0
         wall = time.perf_counter()
+        jacobian = None
+        if isinstance(candidate, QuadraticLyapunov) and settings.jacobian_boxes > 0:
+            # The second proof of a quadratic: from its Jacobian's bounds (jacobian.py). Its
+            # boxes are its own count; with a wall-time budget its seconds come out of the share.
+            t = time.perf_counter()
+            jacobian = jacobian_funnel(bounds, candidate, problem, settings, progress)
+            if not by_boxes:
+                sdp_seconds += time.perf_counter() - t
+            log(f"[{spec.name}] verify {name} by its Jacobian: "
+                + (f"sound at {jacobian['level']:.4g}, {jacobian['tolerance_box_multiple']:.3g} x the tolerances' box, "
+                   f"into them within {_fmt(jacobian.get('time_to_tolerances'))} s" if jacobian["sound"]
+                   else f"not sound ({jacobian['reason']})") + f"; {jacobian['boxes']} boxes")
         search_share = per * (1 - size_share) - reserve - sdp_seconds
         rec = verify_candidate(problem, settings, search_share, ck, progress, log, scheduler, device)
         if name == "quadratic_funnel":
@@ -250,6 +263,8 @@ def _verify_lander(policy, nnlf, settings, tolerances, domain_lower, domain_uppe
             rec["P"] = candidate.P.numpy().tolist()
         if name == "quadratic_funnel":
             rec["funnel_sdp"] = {"ratio": funnel["ratio"], "rounds": funnel["rounds"]}
+        if jacobian is not None:
+            rec["jacobian"] = jacobian
         rec["budget_seconds"] = per
         rec["budget_kind"] = f"boxes ({settings.boxes_per_minute} per budget minute)" if by_boxes else "wall time"
         rec["wall_seconds"] = time.perf_counter() - wall
@@ -259,6 +274,30 @@ def _verify_lander(policy, nnlf, settings, tolerances, domain_lower, domain_uppe
             f"inner {rec.get('inner_level', float('nan')):.3g}, {rec['boxes']} boxes in {rec['seconds']:.0f} s")
     return {name: out[name] for name in settings.candidates}
 
+
+
+def _fmt(x) -> str:
+    return "—" if x is None else f"{x:.3g}"
+
+
+def jacobian_funnel(bounds: ClosedLoopBounds, candidate: QuadraticLyapunov, problem: CandidateProblem,
+                    settings: VerificationSettings, progress: bool = False) -> dict:
+    """The Jacobian funnel of a quadratic candidate (jacobian.prove_jacobian_funnel) in the
+    candidate's domain, with ``settings.jacobian_boxes`` boxes."""
+    from certification.verification.jacobian import JacobianSettings, prove_jacobian_funnel
+    from controllers.training_loop import progress_bar
+
+    js = JacobianSettings(max_boxes=int(settings.jacobian_boxes), decay_fraction=settings.jacobian_decay_fraction,
+                          seed=settings.seed)
+    P = candidate.P.detach().to(torch.float64).numpy()
+    h = tolerance_half_widths(problem.spec, problem.tolerances)
+    with progress_bar(js.max_boxes, f"Jacobian funnel {problem.name}", progress, unit="box") as bar:
+        def tick(done):
+            bar.update(done - bar.n)
+
+        out = prove_jacobian_funnel(bounds, P, problem.domain_lower, problem.domain_upper, h, js, progress=tick)
+    out["P"] = P.tolist()
+    return out
 
 
 def _attempt(rec: dict, funnel: dict) -> dict:

@@ -87,6 +87,15 @@ class VerificationSettings:
     the candidate's share [-]."""
     funnel_refutation_neighbours: int = 256
     """quadratic_funnel: states drawn around each refuting state for the next SDP [-]."""
+    jacobian_boxes: int = 4000
+    """Boxes for the Jacobian funnel of each quadratic candidate (jacobian.py: a second
+    proof of {V <= c}, from bounds of the closed loop's Jacobian, with a decay rate and a
+    time bound into the tolerances); 0: off. A count, so that it proves the same level on
+    any machine; its wall time comes out of the candidate's share when the budget is wall
+    time [-]."""
+    jacobian_decay_fraction: float = 0.1
+    """The Jacobian funnel's decay rate alpha as a share of the linearisation's own for the
+    candidate [-]: smaller proves larger sets, with a longer time bound."""
     seed: int = 7
 
     def validate(self) -> None:
@@ -119,6 +128,9 @@ class VerificationSettings:
             ("funnel_refutations", int(self.funnel_refutations) == self.funnel_refutations
              and self.funnel_refutations >= 0, "must be an integer >= 0"),
             ("funnel_refutation_neighbours", self.funnel_refutation_neighbours >= 0, "must be >= 0"),
+            ("jacobian_boxes", int(self.jacobian_boxes) == self.jacobian_boxes and self.jacobian_boxes >= 0,
+             "must be an integer >= 0 (0: no Jacobian funnel)"),
+            ("jacobian_decay_fraction", 0 < self.jacobian_decay_fraction < 1, "must be in (0, 1)"),
         ])
 
 
