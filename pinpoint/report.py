@@ -406,15 +406,18 @@ def jacobian_section(ver: dict) -> list:
          "V̇ ≤ −2αV + 2β√V in the whole set (β bounds the target's float64 residual). So {V ≤ c} is invariant and "
          "every trajectory from it enters the landing tolerances' box within the time bound given.", "",
          "| candidate | sound | level c | tolerance box × k inside | decay rate α [1/s] | time into the "
-         "tolerances' box ≤ [s] | boxes (passed) | seconds | why not |",
-         "|---|---|---|---|---|---|---|---|---|"]
+         "tolerances' box ≤ [s] | from the branch and bound's set ≤ [s] | boxes (passed) | seconds | why not |",
+         "|---|---|---|---|---|---|---|---|---|---|"]
     for name, j in recs.items():
         L.append(f"| {CANDIDATE_NAMES.get(name, name)} | {'**yes**' if j.get('sound') else 'no'} "
                  f"| {_f(j.get('level'))} | {_f(j.get('tolerance_box_multiple'), '{:.3g}')} "
                  f"| {_f(j.get('decay_rate'), '{:.3g}')} | {_f(j.get('time_to_tolerances'), '{:.3g}')} "
+                 f"| {_f(ver[name].get('landing_time_bound'), '{:.3g}')} "
                  f"| {j.get('boxes', 0)} ({j.get('passed', 0)}) | {_f(j.get('seconds'), '{:.0f}')} "
                  f"| {j.get('reason') or ''} |")
-    return L + [""]
+    return L + ["", "The last time column: from the branch and bound's proved set {V ≤ c} ∩ D_c (table above), its "
+                "level-wise bound on V̇ down to the Jacobian funnel's level, then the funnel's own bound, where both "
+                "proofs hold for the same P.", ""]
 
 
 def reach_sentence(lander: str, reach: dict) -> str:

@@ -129,6 +129,8 @@ def test_the_lqr_candidate_is_verified_on_a_policy_that_follows_the_law():
     jac = out["jacobian"]
     assert jac["sound"] and jac["level"] > jac["tolerance_level"] and jac["time_to_tolerances"] > 0
     assert np.allclose(jac["P"], law.S) and jac["boxes"] <= 1500 + 256
+    # Both proofs hold for S: a landing-time bound from the branch and bound's set.
+    assert out["landing_time_bound"] is not None and 0 < out["landing_time_bound"] < np.inf
     refused = verify_lander(policy, V, s, tol, spec.domain_lower, spec.domain_upper, progress=False,
                             log=lambda m: None)["quadratic_lqr"]
     assert not refused["sound"] and "terminal law" in refused["reason"]
@@ -148,3 +150,40 @@ def test_nnlf_step1_is_not_reused_across_a_change_of_the_terminal_law():
     law = terminal_law(point_mass_spec(), LandingTolerances(), s.terminal_law)
     on = _nnlf_expert_key(s, SimpleNamespace(data_key="d", terminal_key=None, law=law))
     assert off != on and on["terminal_law"]["box_multiple"] == 4.0
+
+
+def test_the_policys_forward_jacobian_is_autograds():
+    from controllers.policy import PolicyNetwork
+
+    spec = rigid_body_spec()
+    torch.manual_seed(3)
+    p = PolicyNetwork(spec.name, (20, 12, 9), np.full(6, 0.3), np.linspace(0.5, 3, 6), spec.hover_thrust, [4.0, 2.0])
+    x = torch.randn(9, 6)
+    J = p.jacobian(x)
+    Ja = torch.stack([torch.autograd.functional.jacobian(lambda y: p(y[None])[0], xi) for xi in x])
+    assert J.shape == (9, 2, 6) and torch.allclose(J, Ja, atol=1e-6, rtol=1e-5)
+
+
+def test_the_slope_match_brings_the_networks_jacobian_closer_to_the_laws():
+    from controllers.policy import PolicyNetwork
+
+    spec = point_mass_spec()
+    errors = []
+    for slope_weight in (0.0, 5.0):
+        law = TerminalLaw(spec, LandingTolerances(), TerminalLawSettings(box_multiple=10.0, slope_weight=slope_weight))
+        torch.manual_seed(0)
+        policy = PolicyNetwork("point-mass", (32, 32), np.zeros(6), np.full(6, 2.0), spec.hover_thrust, np.full(3, 5.0))
+        opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
+        gen = torch.Generator().manual_seed(1)
+        for _ in range(300):
+            loss = law.loss(policy, gen)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        X = (torch.rand(2000, 6, generator=torch.Generator().manual_seed(5)) * 2 - 1) * torch.as_tensor(
+            law.half_widths, dtype=torch.float32)
+        K, h = (torch.as_tensor(v, dtype=torch.float32) for v in (law.K, law.half_widths))
+        with torch.no_grad():
+            J = policy.jacobian(X)
+        errors.append(float(((((J + K) * h) ** 2).sum((1, 2)) / ((K * h) ** 2).sum()).mean().sqrt()))
+    assert errors[1] < 0.92 * errors[0]

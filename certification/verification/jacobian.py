@@ -608,14 +608,25 @@ def prove_jacobian_funnel(bounds: ClosedLoopBounds, S: np.ndarray, domain_lower:
     k = _sqrt_down(Fraction(c) / corner_max)
     rec["tolerance_box_multiple"] = float(k)
     rec["contains_tolerance_box"] = bool(Fraction(c) >= corner_max)
-    rec["tolerance_level"] = float(rho_tol)
-    b = beta / alpha * (1 + 1e-12)  # the time bound grows with b: rounded up
-    sr = _sqrt_down(rho_tol)
-    if Fraction(c) <= rho_tol:
-        rec["time_to_tolerances"] = 0.0
-    elif sr > b * (1 + 1e-9):
-        rec["time_to_tolerances"] = _up(math.log((_sqrt_up(Fraction(c)) - b) / (sr - b)) / alpha * (1 + 1e-12))
+    rec["tolerance_level"] = float(_down(float(rho_tol)))
+    rec["time_to_tolerances"] = time_to_tolerances(rec, c)
     return done()
+
+
+def time_to_tolerances(rec: dict, level: float) -> Optional[float]:
+    """The proved bound [s] from any state of {V <= level} into the tolerances' box, for a
+    sound record and level <= its level: (1/alpha) ln((sqrt(level) - b)/(sqrt(rho_tol) - b)),
+    b = beta / alpha, rounded up (None when rho_tol is not above the residual's level)."""
+    if not rec.get("sound") or not level <= rec["level"]:
+        raise ValueError("time_to_tolerances: the level must be at most a sound record's level")
+    alpha, rho_tol = rec["decay_rate"], Fraction(rec["tolerance_level"])
+    b = rec["beta"] / alpha * (1 + 1e-12)  # the bound grows with b: rounded up
+    sr = _sqrt_down(rho_tol)
+    if Fraction(level) <= rho_tol:
+        return 0.0
+    if not sr > b * (1 + 1e-9):
+        return None
+    return _up(math.log((_sqrt_up(Fraction(level)) - b) / (sr - b)) / alpha * (1 + 1e-12))
 
 
 def _cover(bounds: ClosedLoopBounds, S: np.ndarray, q: list, alpha: float, c: float, settings: JacobianSettings,
@@ -655,27 +666,29 @@ def _cover(bounds: ClosedLoopBounds, S: np.ndarray, q: list, alpha: float, c: fl
                 if not centre_ok:  # no box around this state passes: the level stays below V there
                     rec["refuted"] += 1
                     c = min(c, float(t[2] @ S @ t[2]) * (1 - 1e-9))
-                    if not t[0] < c:
+                    if t[0] > c:  # the box lies outside {V <= c} now
                         continue
                 k = int(np.argmax(t[3] / half))
                 for sgn in (-1.0, 1.0):
                     ctr, hw = t[2].copy(), t[3].copy()
                     hw[k] *= 0.5
                     ctr[k] += sgn * hw[k]
+                    # The rounded centre must not leave a hole between the halves: widen.
+                    hw[k] += 4 * U * (abs(ctr[k]) + hw[k]) + TINY
                     children.append((ctr, hw))
             if children:
                 cc = torch.as_tensor(np.array([ch[0] for ch in children]), dtype=DTYPE)
                 cr = torch.as_tensor(np.array([ch[1] for ch in children]), dtype=DTYPE)
                 for (ctr, hw), v in zip(children, _quadratic_lower(S_t, cc, cr)):
-                    if v < c:
+                    if v <= c:  # a child with V > c everywhere does not meet {V <= c}
                         heapq.heappush(heap, (float(v), counter, ctr, hw))
                         counter += 1
         if progress:
             progress(rec["boxes"])
     rec["boxes_open"] = sum(1 for t in heap if t[0] < c)
-    if heap and heap[0][0] < c:  # the budget ran out: the level drops below every box left open
-        c = _down(heap[0][0])
-    return max(c, 0.0), c >= aim
+    if heap:  # the level drops strictly below every box not proved (the budget ran out, or V_lo = c)
+        c = min(c, _down(heap[0][0]))
+    return max(c, 0.0), c >= aim * (1 - 1e-12)
 
 
 def _sampled_cap(bounds: ClosedLoopBounds, S: np.ndarray, alpha: float, c_top: float, seed: int,

@@ -15,8 +15,8 @@ import torch
 from certification.lyapunov import NeuralLyapunov, QuadraticLyapunov
 from certification.verification.candidates import funnel_quadratic, lyapunov_equation_P, sdp_candidate
 from certification.verification.graph import CandidateGraph, ClosedLoopBounds
-from certification.verification.search import (CLOCK, CandidateProblem, _branching_map, _scaled, v_at_most,
-                                               verify_candidate)
+from certification.verification.search import (CLOCK, CandidateProblem, _branching_map, _scaled, reach_time,
+                                               v_at_most, verify_candidate)
 from certification.verification.settings import VerificationSettings
 from controllers.policy import PolicyNetwork
 from landers.spec import LandingTolerances
@@ -265,6 +265,7 @@ def _verify_lander(policy, nnlf, settings, tolerances, domain_lower, domain_uppe
             rec["funnel_sdp"] = {"ratio": funnel["ratio"], "rounds": funnel["rounds"]}
         if jacobian is not None:
             rec["jacobian"] = jacobian
+            rec["landing_time_bound"] = landing_time_bound(rec, jacobian)
         rec["budget_seconds"] = per
         rec["budget_kind"] = f"boxes ({settings.boxes_per_minute} per budget minute)" if by_boxes else "wall time"
         rec["wall_seconds"] = time.perf_counter() - wall
@@ -274,6 +275,27 @@ def _verify_lander(policy, nnlf, settings, tolerances, domain_lower, domain_uppe
             f"inner {rec.get('inner_level', float('nan')):.3g}, {rec['boxes']} boxes in {rec['seconds']:.0f} s")
     return {name: out[name] for name in settings.candidates}
 
+
+
+def landing_time_bound(rec: dict, jacobian: dict) -> Optional[float]:
+    """Seconds from the branch and bound's proved set {V <= c} ∩ D_c into the landing
+    tolerances' box, when both proofs hold for the same P: within the Jacobian funnel's
+    level c_J its own bound, and from c down to c_J (when c > c_J >= rho) the branch and
+    bound's level-wise bound on V_dot, then the Jacobian's. None when either is missing."""
+    from certification.verification.jacobian import time_to_tolerances
+
+    if not (rec.get("sound") and jacobian.get("sound")) or rec.get("P") is None:
+        return None
+    if not np.array_equal(np.asarray(rec["P"]), np.asarray(jacobian["P"])):
+        return None  # the funnel quadratic's last attempt may differ from the P the Jacobian proved
+    c, c_j = rec["level"], jacobian["level"]
+    if c <= c_j:
+        return time_to_tolerances(jacobian, c)
+    bins = rec.get("time_bins")
+    tail = jacobian.get("time_to_tolerances")
+    if bins is None or tail is None or c_j < rec["inner_level"]:
+        return None
+    return reach_time(c_j, c, np.asarray(bins["edges"]), np.asarray(bins["worst_vdot"])) + tail
 
 
 def _fmt(x) -> str:

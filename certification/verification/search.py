@@ -453,7 +453,7 @@ def _verify_candidate(problem, settings, budget_seconds, checkpoint, progress, l
                     "verified_boxes": int(search.verified), "counterexample": search.counterexample,
                     "reach_time_simple": float((c - rho) / delta),
                     "reach_time_bound": float(reach_time(rho, c, edges, search.bins)), "round": int(state["round"]),
-                    "converged": done}
+                    "converged": done, "time_bins": {"edges": edges.tolist(), "worst_vdot": search.bins.tolist()}}
             if search.counterexample is not None:
                 state["counterexample"] = search.counterexample
             log(f"{problem.name}: round {state['round']} aimed at {state['target']:.3g} in {state['scale']:.3g} D, "
