@@ -34,8 +34,8 @@ vector). H - t D^2 is then checked positive definite in exact rational arithmeti
 (Gaussian elimination on fractions), so no eigenvalue solver's accuracy is assumed.
 
 The level search runs in rounds outward: each covers {V <= c_r} afresh, c_r doubling from
-a quarter of the tolerances' level, so that a budget too small for a large set still
-closes a smaller one. Within a round, boxes are kept in a heap by their lower bound of V. A box that fails (*)
+a quarter of the tolerances' level (the last step smaller, as far as the boxes left allow),
+so that a budget too small for a large set still closes a smaller one. Within a round, boxes are kept in a heap by their lower bound of V. A box that fails (*)
 is split; when (*) fails at its centre itself, no box around that state can pass, so the
 level also drops below V there (a choice of the search, not part of the proof). When the box budget is spent,
 the level drops below every box left open. So at the end of a round every box that meets
@@ -75,6 +75,9 @@ class JacobianSettings:
     """The search stops after this wall time even with boxes left, and says so [s]."""
     seed: int = 13
     """The sampled states that cap the level before the cover starts [-]."""
+    order: int = 2
+    """The policy Jacobian's enclosure over a box: 2 second-order forms, 1 affine forms, 0
+    the interval hull (benchmarks/jacobian_funnel.py compares them) [-]."""
 
     def validate(self, section: str = "verification.jacobian") -> None:
         from landers.errors import raise_first_bad
@@ -84,6 +87,7 @@ class JacobianSettings:
             ("decay_fraction", 0 < self.decay_fraction < 1, "must be in (0, 1)"),
             ("batch", isinstance(self.batch, int) and self.batch >= 1, "must be an integer >= 1"),
             ("wall_guard_seconds", self.wall_guard_seconds > 0, "must be > 0"),
+            ("order", self.order in (0, 1, 2), "must be 0 (interval hull), 1 or 2"),
         ])
 
 
@@ -567,7 +571,7 @@ def prove_jacobian_funnel(bounds: ClosedLoopBounds, S: np.ndarray, domain_lower:
     alpha_lin = linear_decay_rate(S, A0)
     rec["linear_decay_rate"] = alpha_lin
     if alpha_lin <= 0:
-        return done(f"x^T S x does not decrease along the linearisation at the target (its decay rate is "
+        return done(f"V = x^T P x does not decrease along the linearisation at the target (its decay rate is "
                     f"{alpha_lin:.3g} 1/s)")
     alpha = settings.decay_fraction * alpha_lin
     rec["decay_rate"] = alpha
@@ -585,18 +589,24 @@ def prove_jacobian_funnel(bounds: ClosedLoopBounds, S: np.ndarray, domain_lower:
     rec["beta"] = beta
     h = np.asarray(tolerance_half_widths, float)
     rho_tol = min(Fraction(float(hi)) ** 2 / qi for hi, qi in zip(h, q))  # {V <= rho_tol} lies in the box
-    # Rounds outward: each covers {V <= c_r} afresh, c_r doubling from a quarter of the
-    # tolerances' level up to the cap, so that a budget too small for the cap still
-    # closes a smaller set (a cover's cost grows with the set's volume, 8 x per round).
+    # Rounds outward: each covers {V <= c_r} afresh, from a quarter of the tolerances' level
+    # up to the cap, so that a budget too small for the cap still closes a smaller set. A
+    # cover's cost grows with the set's volume, c^(n/2): the next level is twice this one
+    # while the boxes left allow that growth, else as large as they do (at least 5 % up).
     cap, c_round, proved = c, min(c, float(rho_tol) / 4), 0.0
     rec["rounds"] = []
     while rec["boxes"] < settings.max_boxes:
+        before = rec["boxes"]
         level, closed = _cover(bounds, S, q, alpha, c_round, settings, rec, t0, progress)
         rec["rounds"].append({"aimed": c_round, "level": level, "closed": closed, "boxes": rec["boxes"]})
         proved = max(proved, level)
         if not closed or c_round >= cap or rec.get("wall_guard_fired"):
             break
-        c_round = min(2.0 * c_round, cap)
+        used = max(rec["boxes"] - before, 1)
+        growth = min(2.0, ((settings.max_boxes - rec["boxes"]) / used) ** (2.0 / n))
+        if growth < 1.05:
+            break
+        c_round = min(growth * c_round, cap)
     c = proved
     if c <= 0 or not math.sqrt(c) > beta / alpha:
         return done("no cover closed around the target within verification.jacobian.max_boxes "
@@ -651,7 +661,11 @@ def _cover(bounds: ClosedLoopBounds, S: np.ndarray, q: list, alpha: float, c: fl
         zc = torch.as_tensor(np.array([t[2] for t in take]), dtype=DTYPE)
         zr = torch.as_tensor(np.array([t[3] for t in take]), dtype=DTYPE)
         with torch.no_grad():
-            Jc, G, Jr = closed_loop_jacobian_form(bounds, zc - zr, zc + zr)
+            if settings.order:
+                Jc, G, Jr = closed_loop_jacobian_form(bounds, zc - zr, zc + zr, settings.order)
+            else:
+                Jc, Jr = closed_loop_jacobian_hull(bounds, zc - zr, zc + zr)
+                G = torch.zeros(len(take), 0, *Jc.shape[1:], dtype=DTYPE)
         rec["boxes"] += len(take)
         ok = condition_holds(S, alpha, Jc.numpy(), Jr.numpy(), G=G.numpy())
         rec["passed"] += int(ok.sum())
