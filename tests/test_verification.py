@@ -192,7 +192,7 @@ def test_without_the_bump_the_level_is_higher_and_a_growing_candidate_fails(plan
     # A box budget (12 s at 1,000 boxes per second of budget), so the shares below do not
     # depend on the machine's load.
     out = verify_lander(clean, None, VerificationSettings(candidates=("quadratic_lyapunov", "quadratic_half"),
-                                                          budget_minutes=0.2, boxes_per_minute=60000, check_samples=0,
+                                                          jacobian_boxes=0, budget_minutes=0.2, boxes_per_minute=60000, check_samples=0,
                                                           sample_states=1000),
                         LandingTolerances(), clean.spec.domain_lower, clean.spec.domain_upper, progress=False,
                         log=lambda m: None)
@@ -630,7 +630,7 @@ def test_a_box_budget_proves_the_same_levels_twice():
     candidates prove the same levels with the same box counts, whatever the load."""
     policy = _pd_policy(bump=0.0)
     s = VerificationSettings(candidates=("quadratic_lyapunov",), budget_minutes=0.1, boxes_per_minute=60000,
-                             check_samples=0, sample_states=1000, processes=1)
+                             jacobian_boxes=0, check_samples=0, sample_states=1000, processes=1)
     runs = [verify_lander(policy, None, s, LandingTolerances(), policy.spec.domain_lower, policy.spec.domain_upper,
                           progress=False, log=lambda m: None)["quadratic_lyapunov"] for _ in range(2)]
     assert runs[0]["sound"] and runs[0]["budget_kind"].startswith("boxes")
@@ -650,7 +650,7 @@ def test_a_well_damped_loop_gets_a_proved_funnel_around_the_tolerances_box():
     pol = _pd_policy()
     spec = pol.spec
     s = VerificationSettings(candidates=("quadratic_funnel",), budget_minutes=0.3, boxes_per_minute=60000,
-                             check_samples=20000, sample_states=2000, funnel_check_samples=50000)
+                             jacobian_boxes=0, check_samples=20000, sample_states=2000, funnel_check_samples=50000)
     h = tolerance_half_widths(spec, LandingTolerances())
     f = funnel_quadratic(pol, h, s)
     assert f["P"] is not None and 6.0 <= f["ratio"] < 10.0 and f["rounds"][-1]["violations"] == 0
@@ -679,7 +679,7 @@ def test_the_funnel_quadratic_of_a_loop_with_a_planted_violation_is_refuted():
     A = closed_loop_jacobian(pol, pol.spec).numpy()
     assert np.linalg.eigvals(A).real.max() > 0  # the planted term makes the target unstable
     s = VerificationSettings(candidates=("quadratic_funnel",), budget_minutes=0.1, boxes_per_minute=60000,
-                             check_samples=0, sample_states=1000, funnel_check_samples=20000, funnel_rounds=2)
+                             jacobian_boxes=0, check_samples=0, sample_states=1000, funnel_check_samples=20000, funnel_rounds=2)
     f = funnel_quadratic(pol, h, s)
     assert f["P"] is None and "no solution" in f["reason"]
     rec = verify_lander(pol, None, s, LandingTolerances(), pol.spec.domain_lower, pol.spec.domain_upper,

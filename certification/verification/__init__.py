@@ -36,6 +36,8 @@ The package's modules name its parts:
   candidate's value and derivative) and the pool that bounds boxes on several processes;
 - :mod:`.candidates`: the quadratic candidates (Lyapunov equation, SDP, the funnel);
 - :mod:`.search`: the branch and bound for (a)-(c) on one candidate;
+- :mod:`.jacobian`: the Jacobian funnel, a second proof for quadratic candidates (an
+  invariant set with a decay rate, from bounds of the closed loop's Jacobian);
 - :mod:`.lander`: every candidate of one lander, the proved sets' sizes and their
   sampled cross-check;
 - :mod:`.reach`: the reach certificate (a learned time to go W, its proof and the

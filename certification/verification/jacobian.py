@@ -31,15 +31,16 @@ its rounding, N = |S| Jr + Jr^T |S| (so |2 x^T S Delta x| <= |x|^T N |x| for |De
 Jr), and D^2 = diag(H): x^T (H - N - E) x >= x^T (H - t D^2) x for every t >= the spectral
 radius of D^-1 (N + E) D^-1 (bounded by the Collatz-Wielandt quotient of any positive
 vector). H - t D^2 is then checked positive definite in exact rational arithmetic
-(Gaussian elimination on fractions), so no eigenvalue solver's accuracy is assumed.
+(fraction-free elimination on exact integers), so no eigenvalue solver's accuracy is assumed.
 
 The level search runs in rounds outward: each covers {V <= c_r} afresh, c_r doubling from
 a quarter of the tolerances' level (the last step smaller, as far as the boxes left allow),
-so that a budget too small for a large set still closes a smaller one. Within a round, boxes are kept in a heap by their lower bound of V. A box that fails (*)
-is split; when (*) fails at its centre itself, no box around that state can pass, so the
-level also drops below V there (a choice of the search, not part of the proof). When the box budget is spent,
-the level drops below every box left open. So at the end of a round every box that meets
-its E_c has passed: the level proved is the largest of the rounds' levels.
+so that a budget too small for a large set still closes a smaller one. Within a round,
+boxes are kept in a heap by their lower bound of V. A box that fails (*) is split; when
+(*) fails at its centre itself, no box around that state can pass, so the level also
+drops below V there (a choice of the search, not part of the proof). When the box budget
+is spent, the level drops below every box left open. So at the end of a round every box
+that meets its E_c has passed: the level proved is the largest of the rounds' levels.
 """
 
 from __future__ import annotations
@@ -61,11 +62,12 @@ from certification.verification.graph import ClosedLoopBounds
 
 @dataclasses.dataclass
 class JacobianSettings:
-    """The Jacobian funnel of the quadratic candidates (YAML ``verification.jacobian``)."""
+    """What prove_jacobian_funnel does; the verify stage fills max_boxes, decay_fraction and
+    seed from ``verification.jacobian_boxes``, ``jacobian_decay_fraction`` and ``seed``."""
 
-    max_boxes: int = 20000
+    max_boxes: int = 4000
     """Boxes bounded per candidate (the work, so the same on any machine) [-]."""
-    decay_fraction: float = 0.25
+    decay_fraction: float = 0.1
     """alpha as a share of the linearisation's own decay rate for S (the largest alpha
     with S A + A^T S + 2 alpha S <= 0 at the target) [-]: a larger share gives a shorter
     time bound and a smaller proved level."""
@@ -706,7 +708,7 @@ def _cover(bounds: ClosedLoopBounds, S: np.ndarray, q: list, alpha: float, c: fl
 
 
 def _sampled_cap(bounds: ClosedLoopBounds, S: np.ndarray, alpha: float, c_top: float, seed: int,
-                 directions: int = 1024, radii: int = 40) -> float:
+                 directions: int = 512, radii: int = 32) -> float:
     """The least V, times 0.999, of the sampled states (rays uniform in the whitened
     coordinates, radii geometric up to V = c_top) where (*) fails at the state itself; c_top
     when none does. A sample decides nothing proved: it only says where no cover can pass."""
@@ -750,7 +752,8 @@ def _quadratic_lower(S: torch.Tensor, zc: torch.Tensor, zr: torch.Tensor) -> np.
     y_lo = (c.abs() - r).clamp_min(0.0)
     xa = zc.abs() + zr
     rest = torch.einsum("bi,ij,bj->b", xa, E, xa) * (1 + 4 * g)
-    return ((y_lo * y_lo).sum(1) * (1 - 4 * g) - rest).numpy()
+    v = ((y_lo * y_lo).sum(1) * (1 - 4 * g) - rest).numpy()
+    return np.nan_to_num(v, nan=-np.inf)  # fail closed: a box with no bound is kept
 
 
 U = 2.0 ** -53
