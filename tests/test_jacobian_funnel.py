@@ -5,6 +5,7 @@ against Drake's linearisation, and what it proves against simulated landings."""
 import numpy as np
 import pytest
 import torch
+from conftest import fit_to_law
 
 from certification.lyapunov import QuadraticLyapunov
 from certification.verification.graph import CandidateGraph, ClosedLoopBounds
@@ -31,6 +32,37 @@ def test_exact_definiteness_reads_the_float_matrix_exactly():
         lam = np.linalg.eigvalsh(M).min()
         if abs(lam) > 1e-8:
             assert positive_definite_exact(M) == (lam > 0)
+
+
+def test_the_definiteness_condition_holds_at_every_vertex_of_the_set_it_passes():
+    """condition_holds against samples: wherever it proves S J + J^T S + 2 alpha S < 0 for
+    every J = Jc + sum_d G_d s_d + Delta (|s_d| <= 1, |Delta| <= Jr), the largest
+    eigenvalue (convex in J, so largest at a vertex) is negative at random vertices; and a
+    planted J in the set that breaks the condition is refused."""
+    from certification.verification.jacobian import condition_holds
+
+    rng = np.random.default_rng(4)
+    n, d, cases, passed = 3, 2, 400, 0
+    A = rng.normal(size=(cases, n, n))
+    S = np.eye(n) + 0.3 * (A[0] @ A[0].T)
+    Jc = -2.0 * np.eye(n)[None] + 0.5 * rng.normal(size=(cases, n, n))
+    scale = rng.uniform(0.0, 1.0, (cases, 1, 1))
+    Jr = scale * rng.uniform(0, 1, (cases, n, n))
+    G = scale[:, None] * rng.normal(size=(cases, d, n, n))
+    ok = condition_holds(S, 0.1, Jc, Jr, G=G)
+    for k in np.nonzero(ok)[0]:
+        passed += 1
+        for _ in range(200):
+            J = (Jc[k] + np.einsum("d,dij->ij", rng.choice([-1.0, 1.0], d), G[k])
+                 + rng.choice([-1.0, 1.0], (n, n)) * Jr[k])
+            assert np.linalg.eigvalsh(S @ J + J.T @ S + 0.2 * S).max() < 0
+    assert 20 < passed < cases  # both outcomes occur
+    planted = np.zeros((1, n, n))
+    planted[0, 0, 0] = 2.5  # J = Jc + Delta with Jc = -2 I: +0.5 on the first axis
+    assert not condition_holds(np.eye(n), 0.0, -2.0 * np.eye(n)[None], planted)[0]
+    assert not condition_holds(np.eye(n), 0.0, -2.0 * np.eye(n)[None], np.zeros((1, n, n)),
+                               G=planted[:, None])[0]
+    assert condition_holds(np.eye(n), 0.0, -2.0 * np.eye(n)[None], 0.2 * np.ones((1, n, n)))[0]
 
 
 def _bounds(policy, P):
@@ -93,13 +125,7 @@ def law_policy():
     law = TerminalLaw(spec, LandingTolerances(), TerminalLawSettings(box_multiple=4.0, batch=512, slope_weight=1.0))
     torch.manual_seed(0)
     policy = PolicyNetwork("point-mass", (16,), np.zeros(6), np.full(6, 2.0), spec.hover_thrust, np.full(3, 5.0))
-    opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
-    gen = torch.Generator().manual_seed(1)
-    for _ in range(800):
-        loss = law.loss(policy, gen)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+    fit_to_law(policy, law, 800)
     return policy, law
 
 

@@ -6,6 +6,7 @@ import itertools
 import numpy as np
 import pytest
 import torch
+from conftest import fit_to_law
 
 from controllers.terminal_law import TerminalLaw, TerminalLawSettings, terminal_law
 from landers.errors import InputError
@@ -111,13 +112,7 @@ def test_the_lqr_candidate_is_verified_on_a_policy_that_follows_the_law():
     law = TerminalLaw(spec, tol, TerminalLawSettings(box_multiple=4.0, batch=512))
     torch.manual_seed(0)
     policy = PolicyNetwork("point-mass", (16,), np.zeros(6), np.full(6, 2.0), spec.hover_thrust, np.full(3, 5.0))
-    opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
-    gen = torch.Generator().manual_seed(1)
-    for _ in range(800):
-        loss = law.loss(policy, gen)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+    fit_to_law(policy, law, 800)
     V = NeuralLyapunov(6, layers=(8, 8, 8))
     s = VerificationSettings(candidates=("quadratic_lqr",), budget_minutes=0.2, boxes_per_minute=120000,
                              check_samples=5000, processes=1, jacobian_boxes=1500)
@@ -173,13 +168,7 @@ def test_the_slope_match_brings_the_networks_jacobian_closer_to_the_laws():
         law = TerminalLaw(spec, LandingTolerances(), TerminalLawSettings(box_multiple=10.0, slope_weight=slope_weight))
         torch.manual_seed(0)
         policy = PolicyNetwork("point-mass", (32, 32), np.zeros(6), np.full(6, 2.0), spec.hover_thrust, np.full(3, 5.0))
-        opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
-        gen = torch.Generator().manual_seed(1)
-        for _ in range(300):
-            loss = law.loss(policy, gen)
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
+        fit_to_law(policy, law, 300)
         X = (torch.rand(2000, 6, generator=torch.Generator().manual_seed(5)) * 2 - 1) * torch.as_tensor(
             law.half_widths, dtype=torch.float32)
         K, h = (torch.as_tensor(v, dtype=torch.float32) for v in (law.K, law.half_widths))

@@ -55,8 +55,8 @@ from typing import Callable, Optional
 import numpy as np
 import torch
 
-from certification.verification.enclosures import (DTYPE, ELEMENTWISE_MARGIN, TINY, AffineForm, EnclosureMath,
-                                                   TaylorForm, _gamma)
+from certification.verification.enclosures import (DTYPE, ELEMENTWISE_MARGIN, TINY, U_ROUND as U, AffineForm,
+                                                   EnclosureMath, TaylorForm, _gamma)
 from certification.verification.graph import ClosedLoopBounds
 
 
@@ -98,18 +98,27 @@ def _fractions(M: np.ndarray) -> list:
     return [[Fraction(float(v)) for v in row] for row in M]
 
 
-def _integer_matrix(M: np.ndarray) -> list:
-    """M's float64 entries times one power of two, as exact Python integers."""
-    ratios = [[float(v).as_integer_ratio() for v in row] for row in M]
-    den = max(d for row in ratios for _, d in row)  # every denominator is a power of two
-    return [[num * (den // d) for num, d in row] for row in ratios]
-
-
-def positive_definite_exact(M: np.ndarray) -> bool:
-    """Whether the symmetric float64 matrix M, read exactly, is positive definite: its
-    leading principal minors, by fraction-free (Bareiss) elimination on integers, are all
-    > 0. No rounding anywhere."""
-    return _bareiss_positive(_integer_matrix(np.asarray(M, float)))
+def positive_definite_exact(M) -> bool:
+    """Whether the symmetric matrix M (float64 entries, or fractions), read exactly, is
+    positive definite: its leading principal minors, by fraction-free (Bareiss) elimination
+    on integers, are all > 0. No rounding anywhere."""
+    A = M if isinstance(M, list) else _fractions(np.asarray(M, float))
+    den = max(v.denominator for row in A for v in row)  # powers of two: the largest is a common multiple
+    A = [[int(v * den) for v in row] for row in A]
+    n = len(A)
+    prev = 1
+    for k in range(n):
+        p = A[k][k]  # the (k+1)-th leading principal minor, times a positive scale
+        if p <= 0:
+            return False
+        row_k = A[k]
+        for i in range(k + 1, n):
+            row_i = A[i]
+            a_ik = row_i[k]
+            for j in range(k + 1, n):
+                row_i[j] = (row_i[j] * p - a_ik * row_k[j]) // prev
+        prev = p
+    return True
 
 
 def inverse_diagonal_exact(S: np.ndarray) -> list:
@@ -329,6 +338,18 @@ def _tanh_slope(lo: torch.Tensor, hi: torch.Tensor) -> tuple[torch.Tensor, torch
     return s_lo.clamp_min(0.0), s_hi
 
 
+def _saturation_and_dynamics(bounds: ClosedLoopBounds, x_lo, x_hi, y_lo, y_hi):
+    """For the policy's unclipped thrust in [y_lo, y_hi] over each box: (the thrusts that
+    stay strictly inside their limits, those that stay outside them, and the midpoint and
+    radius of [∂f/∂x, ∂f/∂u] over the box's states and clipped thrusts)."""
+    lower, upper = bounds.u_lo[None], bounds.u_hi[None]
+    inside = (y_lo > lower) & (y_hi < upper)
+    outside = (y_hi < lower) | (y_lo > upper)
+    u_lo = torch.minimum(torch.maximum(y_lo, lower), upper)
+    u_hi = torch.minimum(torch.maximum(y_hi, lower), upper)
+    return (inside, outside, *_mid_rad(*dynamics_jacobian(bounds.spec, x_lo, x_hi, u_lo, u_hi)))
+
+
 def closed_loop_jacobian_hull(bounds: ClosedLoopBounds, lo: torch.Tensor, hi: torch.Tensor):
     """(Jc, Jr) [B, n_x, n_x]: every generalised Jacobian of x -> f(x, clip(pi(x))) over each
     box [lo, hi] (state units) lies in [Jc - Jr, Jc + Jr]."""
@@ -350,16 +371,10 @@ def closed_loop_jacobian_hull(bounds: ClosedLoopBounds, lo: torch.Tensor, hi: to
             h = z.tanh()
         else:
             y_lo, y_hi = z.bounds()
-    L, U = bounds.u_lo[None], bounds.u_hi[None]
-    inside = (y_lo > L) & (y_hi < U)
-    outside = (y_hi < L) | (y_lo > U)
+    inside, outside, Fc, Fr = _saturation_and_dynamics(bounds, x_lo, x_hi, y_lo, y_hi)
     g_lo = torch.where(inside, 1.0, 0.0).to(DTYPE)
     g_hi = torch.where(outside, 0.0, 1.0).to(DTYPE)
     Juc, Jur = _scale_rows(*_mid_rad(g_lo, g_hi), Mc, Mr)  # [B, n_u, n_x]
-    u_lo = torch.minimum(torch.maximum(y_lo, L), U)
-    u_hi = torch.minimum(torch.maximum(y_hi, L), U)
-    f_lo, f_hi = dynamics_jacobian(spec, x_lo, x_hi, u_lo, u_hi)
-    Fc, Fr = _mid_rad(f_lo, f_hi)
     Pc, Pr = _product(Fc[:, :, n:], Fr[:, :, n:], Juc, Jur)
     c = Fc[:, :, :n] + Pc
     r = Fr[:, :, :n] + Pr
@@ -379,7 +394,7 @@ def closed_loop_jacobian_form(bounds: ClosedLoopBounds, lo: torch.Tensor, hi: to
     n, m = spec.num_states, spec.num_controls
     zc, zr = 0.5 * (lo + hi), 0.5 * (hi - lo)
     x, x_lo, x_hi = bounds._state(zc, zr, torch.eye(n, dtype=DTYPE), order)
-    B, d = zc.shape[0], x.d
+    d = x.d
     h, slopes = x, []
     for W, b in bounds.layers[:-1]:
         h, slope = h.matmul(W, b).tanh_and_slope()
@@ -400,9 +415,7 @@ def closed_loop_jacobian_form(bounds: ClosedLoopBounds, lo: torch.Tensor, hi: to
     C = torch.stack(coefs, -1)  # [B, 1 + d, m, n]
     R = torch.stack(rads, -1)  # [B, m, n]
     # The saturation: rows that may touch a bound become intervals times [0, 1].
-    L, U = bounds.u_lo[None], bounds.u_hi[None]
-    inside = (y_lo > L) & (y_hi < U)
-    outside = (y_hi < L) | (y_lo > U)
+    inside, outside, Fc, Fr = _saturation_and_dynamics(bounds, x_lo, x_hi, y_lo, y_hi)
     e_lo = C[:, 0] - C[:, 1:].abs().sum(1) - R
     e_hi = C[:, 0] + C[:, 1:].abs().sum(1) + R
     e_lo, e_hi = _widen(torch.minimum(e_lo, torch.zeros_like(e_lo)), torch.maximum(e_hi, torch.zeros_like(e_hi)))
@@ -412,10 +425,6 @@ def closed_loop_jacobian_form(bounds: ClosedLoopBounds, lo: torch.Tensor, hi: to
     Juc = torch.where(keep, C[:, 0], torch.where(maybe, mc, torch.zeros_like(mc)))
     JuG = torch.where(keep[:, None], C[:, 1:], torch.zeros_like(C[:, 1:]))
     Jur = torch.where(keep, R, torch.where(maybe, mr, torch.zeros_like(mr)))
-    u_lo = torch.minimum(torch.maximum(y_lo, L), U)
-    u_hi = torch.minimum(torch.maximum(y_hi, L), U)
-    f_lo, f_hi = dynamics_jacobian(spec, x_lo, x_hi, u_lo, u_hi)
-    Fc, Fr = _mid_rad(f_lo, f_hi)
     Fxc, Fxr, Fuc, Fur = Fc[:, :, :n], Fr[:, :, :n], Fc[:, :, n:], Fr[:, :, n:]
     gm = _gamma(m)
     Jc = Fxc + Fuc @ Juc
@@ -501,34 +510,10 @@ def condition_holds(S: np.ndarray, alpha: float, Jc: np.ndarray, Jr: np.ndarray,
 
 def _exact_margin(H: np.ndarray, t: float, d: np.ndarray) -> bool:
     """H - t diag(d) positive definite, H, t and d read exactly."""
-    n = len(H)
-    A = [[Fraction(float(v)) for v in row] for row in H]
-    tf = Fraction(t)
-    for i in range(n):
-        A[i][i] -= tf * Fraction(float(d[i]))
-    den = 1
-    for row in A:
-        for v in row:
-            den = max(den, v.denominator)  # powers of two: the largest is a common multiple
-    ints = [[int(v * den) for v in row] for row in A]
-    return _bareiss_positive(ints)
-
-
-def _bareiss_positive(A: list) -> bool:
-    n = len(A)
-    prev = 1
-    for k in range(n):
-        p = A[k][k]
-        if p <= 0:
-            return False
-        row_k = A[k]
-        for i in range(k + 1, n):
-            row_i = A[i]
-            a_ik = row_i[k]
-            for j in range(k + 1, n):
-                row_i[j] = (row_i[j] * p - a_ik * row_k[j]) // prev
-        prev = p
-    return True
+    A = _fractions(H)
+    for i in range(len(A)):
+        A[i][i] -= Fraction(t) * Fraction(float(d[i]))
+    return positive_definite_exact(A)
 
 
 def linear_decay_rate(S: np.ndarray, A: np.ndarray) -> float:
@@ -755,5 +740,3 @@ def _quadratic_lower(S: torch.Tensor, zc: torch.Tensor, zr: torch.Tensor) -> np.
     v = ((y_lo * y_lo).sum(1) * (1 - 4 * g) - rest).numpy()
     return np.nan_to_num(v, nan=-np.inf)  # fail closed: a box with no bound is kept
 
-
-U = 2.0 ** -53
