@@ -42,7 +42,7 @@ from certification.verification import VerificationSettings, verify_lander  # no
 from controllers.terminal_law import terminal_law  # noqa: E402
 from pinpoint.settings import settings_from_record  # noqa: E402
 from certification.verification.graph import CandidateGraph, ClosedLoopBounds  # noqa: E402
-from certification.verification.reach import (ReachSettings, certify_reach, prove_reach, target_box,  # noqa: E402
+from certification.verification.reach import (ReachSettings, certify_reach, funnel_target, prove_reach, target_box,  # noqa: E402
                                               train_time_to_go, time_to_target)
 from controllers.policy import PolicyNetwork  # noqa: E402
 from landers.spec import LandingTolerances  # noqa: E402
@@ -63,7 +63,7 @@ def pilot_rate(policy, settings: ReachSettings, tolerances) -> float:
     domain = (spec.domain_lower, spec.domain_upper)
     X0 = np.random.default_rng(0).uniform(*domain, (64, spec.num_states))
     X, y = time_to_target(policy, X0, G, settings.horizon, settings.step)
-    W, _ = train_time_to_go(policy, dataclasses.replace(settings, epochs=20), X, y, G, domain)
+    W, _ = train_time_to_go(policy, dataclasses.replace(settings, epochs=20), X, y, G, domain)  # G: a box target
     bounds = ClosedLoopBounds(CandidateGraph(W), policy, spec, torch.eye(spec.num_states, dtype=torch.float64))
     bounds.start_pool(settings.processes or torch.get_num_threads())
     try:
@@ -128,7 +128,7 @@ def _run_rows(run: Path, args, notes: list) -> list:
                                 terminal_S=None if law is None else law.S)
             boxes = int(rate * 60 * minutes / 2 / reach.rounds)
             rec = certify_reach(policy, dataclasses.replace(reach, max_boxes=max(boxes, 100)), tol, progress=False,
-                                scheduler=args.scheduler)
+                                scheduler=args.scheduler, target=funnel_target(target_box(spec, tol), ver))
             wall = time.perf_counter() - wall
         for name, v in ver.items():
             rows.append([run.name, law_settings.box_multiple if law is not None else 0.0, fuel, args.lander, minutes,

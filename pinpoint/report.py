@@ -437,21 +437,27 @@ def reach_sentence(lander: str, reach: dict) -> str:
 
 def reach_section(lander: str, reach: dict) -> list:
     """The report's "Reach certificate" subsection."""
+    target = reach.get("target") or {"name": "the landing tolerances' box"}
+    funnel = "P" in target
     rows = [("sound (some level w > 0 proved)", "**yes**" if reach.get("sound") else "no"),
+            ("target W brings the states into", target["name"]
+             + (f" {{xᵀPx ≤ {target['level']:.4g}}}, into G within {target['funnel_time']:.3g} s" if funnel else "")),
             ("level w of W proved [W units: time to go / time scale]", _f(reach.get("level"))),
-            ("ε, the proved decrease of W outside the target box [W/s]", _f(reach.get("epsilon"))),
+            ("ε, the proved decrease of W outside the target [W/s]", _f(reach.get("epsilon"))),
             ("proved sub-boxes of the initial-condition box", reach.get("proved_boxes")),
             ("their share of the box's volume (sound)", _pct(reach.get("proved_volume_fraction"))),
             ("share of uniform draws of the box in {W ≤ w} (sampled)",
              f"{_pct(reach.get('sampled_fraction'))} of {reach.get('sampled_states', 0):,}"),
-            ("landing-time bound from the proved sub-boxes, max W / ε [s]", _f(reach.get("time_bound"))),
+            ("time into the target from the proved sub-boxes, max W / ε [s]", _f(reach.get("time_to_target"))),
+            ("landing-time bound into G from the proved sub-boxes [s]", _f(reach.get("time_bound"))),
             ("seconds", _f(reach.get("seconds"), "{:.0f}")),
             ("proved sub-boxes file", reach.get("boxes_file") or "—")]
     for rd in reach.get("rounds", []):
         rows.append((f"round {rd['round']}: level, boxes bounded, boxes left open",
                      f"{_f(rd['level'])}, {rd['boxes']}, {rd['open']}"))
+    then = (" and then, inside the funnel (invariant), G within the funnel's own bound" if funnel else "")
     return [*_value_table("Reach certificate (sound bounds on the true closed loop)", rows)[:-1],
-            "", "W is a learned time to go; proved: Ẇ ≤ −ε on {W ≤ w} ∩ D outside the target box G (the landing "
-            "tolerances' inscribed box), W > w on D's boundary boxes, and W ≤ w on each proved sub-box, so every "
-            "trajectory from those sub-boxes enters G within max W / ε seconds.", "",
+            "", "W is a learned time to go; proved: Ẇ ≤ −ε on {W ≤ w} ∩ D outside the target, W > w on D's "
+            "boundary boxes, and W ≤ w on each proved sub-box, so every trajectory from those sub-boxes enters the "
+            f"target within max W / ε seconds{then}. G is the landing tolerances' inscribed box.", "",
             reach_sentence(lander, reach), ""]

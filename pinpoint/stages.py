@@ -723,6 +723,7 @@ def stage_reach(run: Run, lander: str, s: StudySettings, log: Log = print, sched
     reach_boxes.json. Its budget is a count of boxes (``max_boxes`` overrides
     reach.max_boxes), so a rerun repeats it."""
     from certification.verification import certify_reach
+    from certification.verification.reach import funnel_target, target_box
 
     d = run.lander_dir(lander)
     _require_policy(d)
@@ -732,12 +733,18 @@ def stage_reach(run: Run, lander: str, s: StudySettings, log: Log = print, sched
 
     def fn():
         policy = PolicyNetwork.load(d / "policy.pt")
-        rec = certify_reach(policy, rs, tolerances, folder=d, log=log, scheduler=scheduler)
+        target = None
+        if rs.target == "funnel":
+            target = funnel_target(target_box(policy.spec, tolerances), read_json(d / "verification.json", {}))
+            log(f"[{lander}] reach target: {target.name}")
+        rec = certify_reach(policy, rs, tolerances, folder=d, log=log, scheduler=scheduler, target=target)
         write_json_atomic(d / "reach.json", rec)
         return {}
 
     key = {"train": _final_key(run, lander), "reach": dataclasses.asdict(rs),
            "tolerances": dataclasses.asdict(tolerances)}
+    if rs.target == "funnel":
+        key["verify"] = run.key(lander, "verify")
     run.stage(lander, "reach", key, ["reach.json", "reach_boxes.json", "reach_W.pt"], fn, log)
     run.update_report(lander, "reach", read_json(d / "reach.json"))
 

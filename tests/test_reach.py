@@ -9,8 +9,8 @@ import torch
 
 from certification.lyapunov import NeuralLyapunov
 from certification.verification.graph import CandidateGraph, ClosedLoopBounds
-from certification.verification.reach import (ReachSettings, certify_reach, prove_reach, read_boxes, target_box,
-                                              time_to_target)
+from certification.verification.reach import (ReachSettings, ReachTarget, certify_reach, funnel_target, prove_reach,
+                                              read_boxes, required_rate, target_box, time_bound, time_to_target)
 from controllers.policy import PolicyNetwork
 from landers.errors import InputError
 from landers.spec import LandingTolerances, get_spec
@@ -132,7 +132,8 @@ def test_certify_reach_writes_its_record(pd_policy, tmp_path):
         x = np.random.default_rng(4).uniform(spec.domain_lower, spec.domain_upper, (20000, 6))
         v, vd = bounds.true_values(x)
         keep = (v <= rec["level"]) & ~np.all((x >= G[0]) & (x <= G[1]), 1)
-        assert np.all(vd[keep] <= -rec["epsilon"])
+        assert np.all(vd[keep] <= -required_rate(v[keep], rec["epsilon"], rec["knee"]))
+        assert np.all(v[keep] >= rec["floor"])
 
 
 def test_reach_settings_name_the_field():
@@ -173,3 +174,93 @@ def test_reach_level_stops_below_states_that_decrease_too_slowly(pd_policy):
     assert slow.any() and v[slow].min() < 0.1  # the planted region exists, below D's boundary level
     keep = outside & (v <= r["level"])
     assert np.all(vd[keep] <= -eps)
+
+
+def test_funnel_target_boxes_inside_is_sound():
+    """A box is called inside {x^T P x <= c} only when it is: every vertex and random
+    state of it has x^T P x <= c; boxes just past the ellipsoid's axis are refused, and
+    the test agrees with the exact answer (the vertex maximum) away from the boundary."""
+    rng = np.random.default_rng(7)
+    A = rng.normal(size=(6, 6))
+    P = A @ A.T + 0.5 * np.eye(6)
+    c = 0.3
+    target = ReachTarget(target_box(get_spec("point-mass"), LandingTolerances()), P, c, 2.0, name="test funnel")
+    h = target.half_widths()
+    d = rng.normal(size=(4000, 6))
+    centre = d * np.sqrt(c * rng.uniform(0, 1, (4000, 1)) / np.einsum("bi,ij,bj->b", d, P, d)[:, None])
+    half = rng.uniform(0, 1, (4000, 6)) * h * 0.15
+    lo, hi = centre - half, centre + half
+    inside = target.boxes_inside(lo, hi)
+    assert 100 < inside.sum() < 3900  # both outcomes occur
+    corners = np.array(np.meshgrid(*[[0, 1]] * 6, indexing="ij")).reshape(6, -1).T.astype(bool)
+    X = np.where(corners[None], hi[:, None], lo[:, None])
+    vmax = np.einsum("bki,ij,bkj->bk", X, P, X).max(1)
+    assert np.all(vmax[inside] <= c)
+    clear = np.abs(vmax - c) > 1e-9 * c
+    assert np.array_equal(inside[clear], (vmax <= c)[clear])
+    x = rng.uniform(lo[inside], hi[inside])
+    assert np.all(target.contains(torch.as_tensor(x)).numpy())
+    # The axis of the ellipsoid: a box reaching a hair past it is refused.
+    e = np.zeros(6)
+    e[0] = np.sqrt(c / P[0, 0])
+    assert not target.boxes_inside(e[None] * (1 + 1e-12), e[None] * (1 + 1e-12))[0]
+    assert target.boxes_inside(e[None] * (1 - 1e-9), e[None] * (1 - 1e-9))[0]
+
+
+def test_funnel_target_takes_the_largest_sound_funnel():
+    G = target_box(get_spec("point-mass"), LandingTolerances())
+    P = np.eye(6)
+    rec = {"a": {"jacobian": {"sound": True, "level": 0.1, "time_to_tolerances": 3.0, "tolerance_box_multiple": 0.5,
+                              "P": P.tolist()}},
+           "b": {"jacobian": {"sound": True, "level": 0.2, "time_to_tolerances": 4.0, "tolerance_box_multiple": 0.9,
+                              "P": (2 * P).tolist()}},
+           "c": {"jacobian": {"sound": False, "level": 1.0, "time_to_tolerances": 1.0, "tolerance_box_multiple": 5.0,
+                              "P": P.tolist()}},
+           "d": {"jacobian": None}}
+    t = funnel_target(G, rec)
+    assert t.is_funnel and t.level == 0.2 and t.funnel_time == 4.0 and "b" in t.name
+    assert not funnel_target(G, {"c": rec["c"], "d": rec["d"]}).is_funnel
+    assert not funnel_target(G, {}).is_funnel
+
+
+def test_time_bound_integrates_the_rate_asked():
+    """time_bound is the time of y' = -required_rate(y) from w0 down to the floor (here
+    integrated by small Euler steps, which from above overestimate nothing: the rate
+    only falls with y), and it grows with w0 and as the floor falls."""
+    eps, knee, floor = 0.025, 0.1, 1e-4
+    for w0 in (0.05, 0.1, 0.3):
+        y, t, dt = w0, 0.0, 1e-3
+        while y > floor:
+            y -= dt * float(required_rate(np.array(y), eps, knee))
+            t += dt
+        assert abs(time_bound(w0, eps, knee, floor) - t) < 0.01 * t + 2 * dt
+    assert time_bound(0.3, eps, knee, floor) > time_bound(0.1, eps, knee, floor)
+    assert time_bound(0.1, eps, knee, 1e-6) > time_bound(0.1, eps, knee, floor)
+    assert time_bound(0.1, eps, knee, 0.0) is None
+    assert time_bound(0.3, eps, 0.0, 0.0) == pytest.approx(12.0)
+
+
+def test_reach_with_the_knee_stops_below_states_that_decrease_too_slowly(pd_policy):
+    """Below the knee the rate asked is epsilon W / knee. For the Lyapunov-equation W,
+    W_dot / W runs from -4 to -0.6 1/s by direction; asking 1.2 1/s plants slow
+    directions outside the target (here the box +-0.2). A level and a floor are proved;
+    every sampled state of D outside the target with W <= that level decreases at the
+    rate asked and has W >= the floor; and slow states exist below D's boundary level
+    (a prover that accepted any rate includes them: checked by hand)."""
+    spec = pd_policy.spec
+    W = _lyapunov_w(pd_policy)
+    bounds = ClosedLoopBounds(CandidateGraph(W), pd_policy, spec, torch.eye(6, dtype=torch.float64))
+    G = (-np.full(6, 0.2), np.full(6, 0.2))
+    D = (-np.ones(6), np.ones(6))
+    eps, knee = 1.2, 1.0
+    r = prove_reach(bounds, D, G, eps, 30000, progress=False, first_level=1e-3, knee=knee)
+    assert r["level"] > 0 and 0 < r["floor"] <= r["level"]
+    rng = np.random.default_rng(5)
+    x = np.concatenate([rng.uniform(*D, (200000, 6)) * rng.uniform(0, 1, (200000, 1)) ** 3,
+                        rng.uniform(1.2 * G[0], 1.2 * G[1], (200000, 6))])  # and just outside the target
+    v, vd = bounds.true_values(x)
+    outside = ~np.all((x >= G[0]) & (x <= G[1]), 1)
+    slow = outside & (vd > -required_rate(v, eps, knee))
+    assert slow.any() and v[slow].min() < 0.1
+    keep = outside & (v <= r["level"])
+    assert np.all(vd[keep] <= -required_rate(v[keep], eps, knee)) and np.all(v[keep] >= r["floor"])

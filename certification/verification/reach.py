@@ -1,31 +1,38 @@
 """The reach certificate: a learned time to go W, proved by branch and bound to bring
-states of the initial-condition box into the landing tolerances.
+states of the initial-condition box into a target around the landing point.
 
-W is a Richards-shaped network (``NeuralLyapunov``: W >= 0 everywhere), fitted to the
-closed loop's time to enter the target box G (the landing tolerances' inscribed box)
-divided by ``ReachSettings.time_scale``. What is proved, with bounds sound in floating
-point and no sample, for a level w and a rate epsilon > 0:
+The target (:class:`ReachTarget`) is the verify stage's largest sound Jacobian funnel F =
+{x^T P x <= c}, invariant and landing in the tolerances' box G within its own time bound,
+or G itself when none was proved. W is a Richards-shaped network (``NeuralLyapunov``: W >=
+0 everywhere), fitted to the closed loop's time to enter the target divided by
+``ReachSettings.time_scale``. What is proved, with bounds sound in floating point and no
+sample, for a level w, a rate epsilon > 0 and a knee k >= 0:
 
-(i)   W_dot = dW/dx f(x, clip(pi(x))) <= -epsilon wherever W(x) <= w, x in D, x not in G;
+(i)   W_dot = dW/dx f(x, clip(pi(x))) <= -epsilon min(1, W / k) wherever W(x) <= w, x in
+      D, x not in the target, and there W >= m > 0 (the least lower bound of W over the
+      boxes proved decreasing);
 (ii)  W > w on every box of the search that touches the boundary of D;
 (iii) every proved sub-box B of the initial-condition box has max_B W <= w.
 
-Then a trajectory of the true closed loop from a state x0 in B keeps W(x(t)) <=
-W(x0) - epsilon t while it is outside G, so it cannot leave D (ii) and, since W >= 0,
-it enters G, inside the landing tolerances, within max_B W / epsilon <= w / epsilon
-seconds. Staying there afterwards is the funnel's claim (the V candidates), not this one.
+Then a trajectory of the true closed loop from a state x0 in B keeps W(x(t)) nonincreasing
+while it is outside the target, so it cannot leave D (ii), and W falls at least as fast as
+y' = -epsilon min(1, y / k): it enters the target within :func:`time_bound` (max_B W) =
+(max_B W - k)^+ / epsilon + (k / epsilon) ln(min(max_B W, k) / m) seconds, and G within the
+funnel's bound after that. Below the knee the rate asked is proportional to W: near the
+target W is quadratic-like and its rate vanishes with it.
 
 The search (:func:`prove_reach`) is best-first on W's lower bound: a box limits the
-level while it is neither inside G nor proved decreasing (or while it touches D's
-boundary), and the level proved is the least lower bound of W over those boxes, so a
-search stopped by its budget still proves the largest level it reached. Its budget is a
-count of boxes, so a run repeats its result on any machine.
+level while it is neither inside the target nor proved decreasing (or while it touches
+D's boundary), and the level proved is the least lower bound of W over those boxes, so
+a search stopped by its budget still proves the largest level it reached. Its budget is
+a count of boxes, so a run repeats its result on any machine.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import time
 from pathlib import Path
 from typing import Callable, Optional
@@ -34,7 +41,7 @@ import numpy as np
 import torch
 
 from certification.lyapunov import NeuralLyapunov
-from certification.verification.enclosures import DTYPE
+from certification.verification.enclosures import DTYPE, _gamma
 from certification.verification.graph import CandidateGraph, ClosedLoopBounds, _evaluate_np
 from certification.verification.search import box_from_bounds
 from controllers.files import write_json_atomic
@@ -51,27 +58,38 @@ class ReachSettings:
 
     enabled: bool = True
     """Whether 'pinpoint run' trains and proves W (the ``reach`` stage)."""
+    target: str = "funnel"
+    """Where W brings the states: "funnel", the verify stage's sound Jacobian funnel that
+    holds the largest multiple of the tolerances' box (invariant, and into G within its
+    own time bound), or G when it proved none; "tolerances": G, the tolerances' box."""
     layers: tuple = (32, 32)
     """W's tanh layer widths after the 6 states (Richards form, no biases) [-]."""
     time_scale: float = 10.0
-    """W is fitted to (time to enter G) / time_scale [s]: W's unit."""
+    """W is fitted to (time to enter the target) / time_scale [s]: W's unit."""
     horizon: float = 30.0
-    """Simulated time for the labels [s]; a state that has not entered G by then is
-    labelled horizon (W is pushed above the level there)."""
+    """Simulated time for the labels [s]; a state that has not entered the target by
+    then is labelled horizon (W is pushed above the level there)."""
     step: float = 0.05
     """RK4 step of the label simulations [s] (torch, float64, the clipped policy)."""
     starts: int = 1024
     """Label trajectories per round, from D and the initial-condition box, half each."""
     offset: float = 1.0
-    """Added to the label of every state outside G [s]: W then rises by offset /
-    time_scale across G's faces, where a Richards-shaped W would otherwise be flat
-    (W ~ x^T Q x near the target) and decrease too slowly for (i)."""
+    """Added to the label of every state outside the target [s]: W then rises by about
+    offset / time_scale across the target's boundary."""
     epochs: int = 400
     """Adam steps per round of W's training [-]."""
+    knee: float = 0.1
+    """W's level below which the decrease proved is proportional, W_dot <= -epsilon W /
+    knee, rather than W_dot <= -epsilon [W units]: near the target W is quadratic-like
+    and its rate vanishes with it, so a uniform rate cannot hold there. The time bound
+    then adds (knee / epsilon) ln(knee / m), m W's proved least value outside the
+    target in {W <= w}. 0: the uniform rate everywhere."""
+    first_level: float = 1e-5
+    """The first level of W the search tries; each next is 1.5 x the last [W units]. W
+    is quadratic-like and small near the target, so the ladder starts low."""
     epsilon_fraction: float = 0.25
-    """epsilon = epsilon_fraction / time_scale [W per s]: the decrease proved in (i); W
-    is trained for twice that margin. The time bound is then at most
-    time_scale / epsilon_fraction times W's level, in seconds."""
+    """epsilon = epsilon_fraction / time_scale [W per s]: the decrease proved in (i)
+    above the knee; W is trained for twice that margin."""
     max_boxes: int = 30000
     """Boxes bounded by each round's search of D (the budget: a count, so a run repeats
     its result on any machine) [-]."""
@@ -99,6 +117,9 @@ class ReachSettings:
             ("step", 0 < self.step <= 0.1, "must be in (0, 0.1] [s]"),
             ("starts", self.starts >= 16, "must be >= 16"),
             ("epochs", self.epochs >= 1, "must be >= 1"),
+            ("target", self.target in ("funnel", "tolerances"), "must be 'funnel' or 'tolerances'"),
+            ("knee", self.knee >= 0, "must be >= 0 [W units] (0: the uniform rate)"),
+            ("first_level", self.first_level > 0, "must be > 0 [W units]"),
             ("epsilon_fraction", 0 < self.epsilon_fraction < 1, "must be in (0, 1)"),
             ("max_boxes", self.max_boxes >= 1, "must be >= 1"),
             ("ic_boxes", self.ic_boxes >= 1, "must be >= 1"),
@@ -120,15 +141,100 @@ def target_box(spec: LanderSpec, tolerances: LandingTolerances) -> tuple[np.ndar
     return np.asarray(lo, float), np.asarray(hi, float)
 
 
-def time_to_target(policy: PolicyNetwork, X0: np.ndarray, G: tuple, horizon: float, step: float,
+class ReachTarget:
+    """The set the reach certificate brings states into: the landing tolerances' box G,
+    or a proved invariant funnel F = {x^T P x <= c} (a sound Jacobian funnel of the
+    verify stage, which brings every state of it into G within ``funnel_time`` s and
+    keeps it in F). F is the better target: its boundary is crossed inwards only, so
+    the time to enter it is continuous, where the time to enter G jumps across G's
+    faces at the states whose flow leaves G."""
+
+    def __init__(self, G: tuple, P: Optional[np.ndarray] = None, level: float = 0.0, funnel_time: float = 0.0,
+                 name: str = "the landing tolerances' box"):
+        self.G = (np.asarray(G[0], float), np.asarray(G[1], float))
+        self.P = None if P is None else np.asarray(P, float)
+        self.level, self.funnel_time, self.name = float(level), float(funnel_time), name
+        if self.P is not None:
+            if not (self.level > 0 and np.all(np.linalg.eigvalsh(self.P) > 0)):
+                raise ValueError("ReachTarget: a funnel needs P > 0 and a level > 0")
+            self._Pabs = np.abs(self.P)
+
+    @classmethod
+    def of(cls, target) -> "ReachTarget":
+        """A ReachTarget from itself or from a box (lower, upper)."""
+        return target if isinstance(target, ReachTarget) else cls(target)
+
+    @property
+    def is_funnel(self) -> bool:
+        return self.P is not None
+
+    def half_widths(self) -> np.ndarray:
+        """The target's size per state [state units]: F's bounding box, or G's (G's
+        unbounded sides read as 1)."""
+        if self.is_funnel:
+            return np.sqrt(self.level * np.diag(np.linalg.inv(self.P)))
+        h = np.minimum(np.abs(self.G[0]), np.abs(self.G[1]))
+        return np.where(np.isfinite(h) & (h < 1e300), h, 1.0)
+
+    def contains(self, x: torch.Tensor) -> torch.Tensor:
+        """Whether each state x [B, n] lies in the target (sampled labels only)."""
+        if self.is_funnel:
+            P = torch.as_tensor(self.P, dtype=x.dtype)
+            return ((x @ P) * x).sum(-1) <= self.level
+        lo, hi = (torch.as_tensor(a, dtype=x.dtype) for a in self.G)
+        return torch.all((x >= lo) & (x <= hi), -1)
+
+    def boxes_inside(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """Whether each box [lo, hi] [B, n] lies in the target, soundly: G's test is
+        exact; F's takes x^T P x at the box's 2^n vertices (a convex function's maximum
+        over a box is at one of them) plus a bound of its float64 rounding."""
+        if not self.is_funnel:
+            return np.all((lo >= self.G[0]) & (hi <= self.G[1]), 1)
+        n = lo.shape[1]
+        corners = np.array(np.meshgrid(*[[0, 1]] * n, indexing="ij")).reshape(n, -1).T.astype(bool)  # [2^n, n]
+        out = np.ones(len(lo), bool)
+        for start in range(0, len(lo), 4096):
+            l, h = lo[start:start + 4096], hi[start:start + 4096]
+            X = np.where(corners[None], h[:, None, :], l[:, None, :])  # [b, 2^n, n]
+            v = np.einsum("bki,ij,bkj->bk", X, self.P, X)
+            err = 4.0 * _gamma(n) * np.einsum("bki,ij,bkj->bk", np.abs(X), self._Pabs, np.abs(X))
+            v_hi = np.max(v + err, 1)
+            out[start:start + 4096] = np.isfinite(v_hi) & (v_hi <= self.level)
+        return out
+
+    def describe(self) -> dict:
+        d = {"name": self.name, "tolerances_box": {"lower": self.G[0].tolist(), "upper": [float(v) for v in self.G[1]]}}
+        if self.is_funnel:
+            d.update({"P": self.P.tolist(), "level": self.level, "funnel_time": self.funnel_time})
+        return d
+
+
+def funnel_target(G: tuple, verification: Optional[dict]) -> ReachTarget:
+    """The reach target from a verify stage's record: the sound Jacobian funnel that
+    contains the largest multiple of the tolerances' box (its whole set is invariant
+    and lands in G within its time bound), else G itself."""
+    best = None
+    for name, rec in (verification or {}).items():
+        j = (rec.get("jacobian") if isinstance(rec, dict) else None) or {}
+        if j.get("sound") and j.get("level", 0) > 0 and j.get("time_to_tolerances") is not None:
+            if best is None or j.get("tolerance_box_multiple", 0) > best[1].get("tolerance_box_multiple", 0):
+                best = (name, j)
+    if best is None:
+        return ReachTarget(G)
+    name, j = best
+    return ReachTarget(G, np.asarray(j["P"], float), float(j["level"]), float(j["time_to_tolerances"]),
+                       name=f"the Jacobian funnel of {name}")
+
+
+def time_to_target(policy: PolicyNetwork, X0: np.ndarray, target, horizon: float, step: float,
                    record_every: float = 0.2) -> tuple[np.ndarray, np.ndarray]:
     """Simulate the clipped policy's closed loop (torch, float64, RK4) from X0 [N, n_x]
-    and label the states passed every ``record_every`` s with their time to enter G [s]
-    (``horizon`` where the trajectory had not entered it by the horizon). Returns (states
-    [M, n_x], labels [M])."""
+    and label the states passed every ``record_every`` s with their time to enter the
+    target [s] (a ReachTarget, or a box (lower, upper)); ``horizon`` where the trajectory
+    had not entered it by the horizon. Returns (states [M, n_x], labels [M])."""
     spec = policy.spec
     p64 = in_dtype(policy, DTYPE)
-    g_lo, g_hi = (torch.as_tensor(a, dtype=DTYPE) for a in G)
+    target = ReachTarget.of(target)
     x = torch.as_tensor(X0, dtype=DTYPE)
     n_steps = int(round(horizon / step))
     every = max(1, int(round(record_every / step)))
@@ -141,7 +247,7 @@ def time_to_target(policy: PolicyNetwork, X0: np.ndarray, G: tuple, horizon: flo
     with torch.no_grad():
         for k in range(n_steps + 1):
             t = k * step
-            inside = torch.all((x >= g_lo) & (x <= g_hi), 1) & (entered >= horizon)
+            inside = target.contains(x) & (entered >= horizon)
             entered[inside] = t
             if k % every == 0:
                 states.append(x.clone())
@@ -162,23 +268,23 @@ def time_to_target(policy: PolicyNetwork, X0: np.ndarray, G: tuple, horizon: flo
     return S[keep].numpy(), label[keep].numpy()
 
 
-def input_scale(domain: tuple, G: tuple) -> np.ndarray:
-    """W's input scale per state: 1 / sqrt(G's half-width x D's), so that G's faces sit
-    at about 0.1 and D's at about 10 in W's first layer (with 1 / D's half-width, G's
-    faces sat at 0.01, where a tanh network is flat and W decreased too slowly there).
-    Where G is unbounded (the tilt rate) or wider than D, 1 / D's half-width."""
-    d = np.maximum(np.abs(domain[0]), np.abs(domain[1]))
-    g = np.minimum(np.minimum(np.abs(G[0]), np.abs(G[1])), d)  # G's unbounded sides (±DBL_MAX) read as D's
-    return 1.0 / np.sqrt(g * d)
+def input_scale(domain: tuple) -> np.ndarray:
+    """W's input scale per state: 1 / D's half-width, so that W's first layer resolves
+    the whole of D (scaled to the target's size, the states far out saturated it and W
+    could not follow the time to go there). Near the target W is then quadratic-like
+    and small, which the knee's proportional rate allows for."""
+    return 1.0 / np.maximum(np.abs(domain[0]), np.abs(domain[1]))
 
 
 def train_time_to_go(policy: PolicyNetwork, settings: ReachSettings, X: np.ndarray, labels: np.ndarray,
-                     G: tuple, domain: tuple, init: Optional[NeuralLyapunov] = None) -> tuple[NeuralLyapunov, dict]:
-    """Fit W to labels / time_scale (squared error) with a hinge on the decrease
-    W_dot <= -2 epsilon at the states outside G whose label is below the horizon."""
+                     target, domain: tuple, init: Optional[NeuralLyapunov] = None) -> tuple[NeuralLyapunov, dict]:
+    """Fit W to labels / time_scale (squared error) with a hinge on the decrease (i)
+    asks, W_dot <= -2 required_rate(W), relative to that rate, at the states outside the
+    target (a ReachTarget or a box) whose label is below the horizon."""
     spec = policy.spec
+    target = ReachTarget.of(target)
     if init is None:
-        W = NeuralLyapunov(spec.num_states, tuple(settings.layers), input_scale=input_scale(domain, G),
+        W = NeuralLyapunov(spec.num_states, tuple(settings.layers), input_scale=input_scale(domain),
                            seed=settings.seed)
     else:
         W = init
@@ -186,14 +292,12 @@ def train_time_to_go(policy: PolicyNetwork, settings: ReachSettings, X: np.ndarr
     p64 = in_dtype(policy, DTYPE)
     gen = torch.Generator().manual_seed(settings.seed)
     x = torch.as_tensor(X, dtype=DTYPE)
-    g_lo, g_hi = (torch.as_tensor(a, dtype=DTYPE) for a in G)
-    outside = ~torch.all((x >= g_lo) & (x <= g_hi), 1)
+    outside = ~target.contains(x)
     y = (torch.as_tensor(labels, dtype=DTYPE) + settings.offset * outside) / settings.time_scale
     lands = torch.as_tensor(labels < settings.horizon)
     near = torch.as_tensor(labels < 1.0).to(DTYPE)
     with torch.no_grad():
         xdot = torch_dynamics(spec, x, p64.clipped(x))
-    margin = 2.0 * settings.epsilon
     opt = torch.optim.Adam(W.parameters(), lr=3e-3)
     batch = min(len(x), 8192)
     log = []
@@ -204,7 +308,10 @@ def train_time_to_go(policy: PolicyNetwork, settings: ReachSettings, X: np.ndarr
         # The states within a second of G weigh ten times more: there W must rise across
         # G's faces, and they are few among the long trajectories' states.
         hinge_mask = (outside[idx] & lands[idx]).to(DTYPE) * (1.0 + 9.0 * near[idx])
-        hinge = (torch.relu(vd + margin) * hinge_mask).sum() / hinge_mask.sum().clamp(min=1) * settings.time_scale
+        # The hinge is relative to the rate asked: below the knee that rate shrinks with W,
+        # and the states near the target would otherwise weigh nothing.
+        req = required_rate(v, settings.epsilon, settings.knee).clamp(min=1e-12)
+        hinge = (torch.relu(vd / req + 2.0) * hinge_mask).sum() / hinge_mask.sum().clamp(min=1)
         loss = fit + hinge
         opt.zero_grad()
         loss.backward()
@@ -215,28 +322,55 @@ def train_time_to_go(policy: PolicyNetwork, settings: ReachSettings, X: np.ndarr
         v, vd = W.value_and_derivative(x, xdot)
         m = outside & lands
         info = {"states": int(len(x)), "fit_rmse_s": float(((v - y) ** 2).mean().sqrt()) * settings.time_scale,
-                "decrease_share": float((vd[m] <= -settings.epsilon).double().mean()) if m.any() else float("nan"),
+                "decrease_share": float((vd[m] <= -required_rate(v[m], settings.epsilon, settings.knee)).double().mean())
+                if m.any() else float("nan"),
                 "log": log}
     return W.float(), info
 
 
-def prove_reach(bounds: ClosedLoopBounds, domain: tuple, G: tuple, epsilon: float, max_boxes: int,
+def required_rate(w, epsilon: float, knee: float):
+    """The decrease (i) asks of W at value w [W/s]: epsilon, or epsilon w / knee below
+    the knee (numpy arrays or torch tensors)."""
+    if knee <= 0:
+        return torch.full_like(w, epsilon) if isinstance(w, torch.Tensor) else np.full_like(np.asarray(w, float), epsilon)
+    return epsilon * (w / knee).clip(max=1.0)
+
+
+def time_bound(w0: float, epsilon: float, knee: float, floor: float) -> Optional[float]:
+    """[s] from W = w0 into the target, when W_dot <= -required_rate(W) outside it and
+    W >= floor there: the time of y' = -required_rate(y) from w0 down to floor, rounded
+    up (None when no positive floor is proved below the knee)."""
+    if knee <= 0:
+        return w0 / epsilon * (1 + 1e-12)
+    if w0 <= floor:
+        return 0.0
+    if not floor > 0:
+        return None
+    above = max(w0 - knee, 0.0) / epsilon
+    return (above + knee / epsilon * math.log(min(w0, knee) / floor)) * (1 + 1e-12)
+
+
+def prove_reach(bounds: ClosedLoopBounds, domain: tuple, target, epsilon: float, max_boxes: int,
                 batch: int = 512, chunk: int = 128, progress: bool = True, first_level: float = 0.01,
-                growth: float = 1.5) -> dict:
+                growth: float = 1.5, knee: float = 0.0) -> dict:
     """(i) and (ii) by branch and bound over D for a ladder of levels w = first_level,
     first_level * growth, ...: a level is proved when every box of the cover lies inside
-    G, or has W's lower bound above w, or is proved decreasing (W_dot <= -epsilon) and
-    does not touch D's boundary. Boxes undecided at the level are halved along their
-    widest side (relative to D); the boxes set aside by W > w come back at the next
-    level. Stops after ``max_boxes`` boxes. Returns {"level" (the largest proved, 0.0 if
-    none), "boxes", "open", "open_lower", "open_upper" (the boxes undecided at the level
-    tried last), "seconds"}."""
+    the target (a ReachTarget, or a box (lower, upper)), or has W's lower bound above w,
+    or is proved decreasing (W_dot <= -required_rate(W's upper bound), W's lower bound
+    > 0 when ``knee`` > 0) and does not touch D's boundary. Boxes
+    undecided at the level are halved along their widest side (relative to D); the boxes
+    set aside by W > w come back at the next level. Stops after ``max_boxes`` boxes.
+    Returns {"level" (the largest proved, 0.0 if none), "floor" (the least W lower
+    bound of the boxes proved decreasing: W >= floor on {W <= level} outside the
+    target), "boxes", "open", "open_lower", "open_upper" (the boxes undecided at the
+    level tried last), "seconds"}."""
     D_lo, D_hi = (np.asarray(a, float) for a in domain)
-    g_lo, g_hi = (np.asarray(a, float) for a in G)
+    target = ReachTarget.of(target)
     width = D_hi - D_lo
     start = time.perf_counter()
     n = len(D_lo)
     bar = progress_bar(total=max_boxes, desc="reach: boxes of D", enabled=progress, unit="box")
+    floor = [np.inf]
 
     def bound(lo_, hi_, level_):
         """(limits: the box constrains some level, its W lower bound). W's lower bound
@@ -244,14 +378,21 @@ def prove_reach(bounds: ClosedLoopBounds, domain: tuple, G: tuple, epsilon: floa
         c, r = box_from_bounds(lo_, hi_)
         out = _evaluate_np(bounds, c, r, "V_lo", chunk, in_state_coordinates=True)
         w_lo = np.where(np.isfinite(out["V_lo"]), out["V_lo"], -np.inf)  # NaN: fail closed
-        inside_g = np.all((lo_ >= g_lo) & (hi_ <= g_hi), 1)
+        inside_g = target.boxes_inside(lo_, hi_)
         on_edge = np.any((lo_ <= D_lo) | (hi_ >= D_hi), 1)
         decreasing = np.zeros(len(lo_), bool)
         ask = ~inside_g & ~on_edge & (w_lo <= level_)
         if ask.any():
             full = _evaluate_np(bounds, c[ask], r[ask], True, chunk, 0.0, epsilon, in_state_coordinates=True)
-            decreasing[ask] = full["Vd_hi"] <= -epsilon  # False for NaN
             w_lo[ask] = np.maximum(w_lo[ask], np.where(np.isfinite(full["V_lo"]), full["V_lo"], -np.inf))
+            w_hi = np.where(np.isfinite(full["V_hi"]), full["V_hi"], np.inf)
+            # For every x of the box, W(x) <= w_hi, so -required_rate(w_hi) <= -required_rate(W(x)).
+            ok = full["Vd_hi"] <= -required_rate(w_hi, epsilon, knee)  # False for NaN
+            if knee > 0:
+                ok &= w_lo[ask] > 0
+            decreasing[ask] = ok
+            if ok.any():
+                floor[0] = min(floor[0], float(w_lo[ask][ok].min()))
         # A box not asked about (W > level on all of it) is kept as limiting: it is
         # asked again if a later level reaches its bound.
         return ~inside_g & ~decreasing, w_lo
@@ -295,7 +436,7 @@ def prove_reach(bounds: ClosedLoopBounds, domain: tuple, G: tuple, epsilon: floa
     # The level proved is one whose every limiting box has W > level on all of it: every
     # state of D with W <= level lies in G or in a box proved decreasing, off D's boundary.
     open_ = keys <= level
-    return {"level": float(proved), "boxes": int(used), "open": int(open_.sum()), "open_lower": lo[open_].reshape(-1, n),
+    return {"level": float(proved), "floor": float(floor[0]), "boxes": int(used), "open": int(open_.sum()), "open_lower": lo[open_].reshape(-1, n),
             "open_upper": hi[open_].reshape(-1, n), "seconds": time.perf_counter() - start, "level_tried": float(level)}
 
 
@@ -343,8 +484,10 @@ def prove_initial_boxes(bounds: ClosedLoopBounds, box: tuple, level: float, max_
 
 def certify_reach(policy: PolicyNetwork, settings: ReachSettings, tolerances: LandingTolerances,
                   folder: Optional[Path] = None, progress: bool = True, log: Callable[[str], None] = print,
-                  scheduler: Optional[str] = None) -> dict:
-    """Train W and prove (i)-(iii) for ``settings.rounds`` counterexample-guided rounds.
+                  scheduler: Optional[str] = None, target: Optional[ReachTarget] = None) -> dict:
+    """Train W and prove (i)-(iii) for ``settings.rounds`` counterexample-guided rounds,
+    into ``target`` (default: the tolerances' box G; :func:`funnel_target` picks a proved
+    funnel). With a funnel, the landing-time bound adds the funnel's own bound into G.
 
     Writes W to ``folder``/reach_W.pt and the proved sub-boxes of the initial-condition
     box to ``folder``/reach_boxes.json ({"lower": [[...]], "upper": [[...]]}). Returns the
@@ -356,27 +499,28 @@ def certify_reach(policy: PolicyNetwork, settings: ReachSettings, tolerances: La
     domain = (np.asarray(spec.domain_lower, float), np.asarray(spec.domain_upper, float))
     ic = (np.asarray(spec.box_lower, float), np.asarray(spec.box_upper, float))
     G = target_box(spec, tolerances)
+    target = ReachTarget(G) if target is None else target
     if np.any(ic[0] < domain[0]) or np.any(ic[1] > domain[1]):
         raise ValueError(f"{spec.name}: the initial-condition box must lie in D (the reach proof covers D only)")
-    # A third each from D, the initial-condition box and the shell around G (4 x G's box,
-    # the tilt rate, which G leaves free, over D's), where (i) is hardest.
+    # A third each from D, the initial-condition box and the shell around the target (4 x
+    # its box, cut to D's), where (i) is hardest.
     third = settings.starts // 3
-    g_lo, g_hi = np.maximum(G[0], domain[0]), np.minimum(G[1], domain[1])  # G's unbounded sides cut to D
-    shell = (np.maximum(4 * g_lo, domain[0]), np.minimum(4 * g_hi, domain[1]))
+    h = np.minimum(target.half_widths(), domain[1])
+    shell = (np.maximum(-4 * h, domain[0]), np.minimum(4 * h, domain[1]))
     X0 = np.concatenate([rng.uniform(*domain, (settings.starts - 2 * third, spec.num_states)),
                          rng.uniform(*ic, (third, spec.num_states)), rng.uniform(*shell, (third, spec.num_states))])
-    X, y = time_to_target(policy, X0, G, settings.horizon, settings.step)
+    X, y = time_to_target(policy, X0, target, settings.horizon, settings.step)
     W, rounds = None, []
     result = None
     for r in range(settings.rounds):
-        W, info = train_time_to_go(policy, settings, X, y, G, domain, init=W)
+        W, info = train_time_to_go(policy, settings, X, y, target, domain, init=W)
         graph = CandidateGraph(W)
         bounds = ClosedLoopBounds(graph, policy, spec, torch.eye(spec.num_states, dtype=DTYPE))
         processes = settings.processes or torch.get_num_threads()
         bounds.start_pool(processes, scheduler)
         try:
-            result = prove_reach(bounds, domain, G, settings.epsilon, settings.max_boxes, settings.batch_boxes,
-                                 settings.bound_chunk, progress)
+            result = prove_reach(bounds, domain, target, settings.epsilon, settings.max_boxes, settings.batch_boxes,
+                                 settings.bound_chunk, progress, first_level=settings.first_level, knee=settings.knee)
         finally:
             bounds.close_pool()
         rounds.append({"round": r, "level": result["level"], "boxes": result["boxes"], "open": result["open"],
@@ -390,7 +534,7 @@ def certify_reach(policy: PolicyNetwork, settings: ReachSettings, tolerances: La
             olo, ohi = result["open_lower"], result["open_upper"]
             take = rng.choice(len(olo), min(len(olo), settings.starts), replace=False)
             extra = np.concatenate([0.5 * (olo[take] + ohi[take]), rng.uniform(olo[take], ohi[take])])
-            Xe, ye = time_to_target(policy, extra, G, settings.horizon, settings.step)
+            Xe, ye = time_to_target(policy, extra, target, settings.horizon, settings.step)
             X, y = np.concatenate([X, Xe]), np.concatenate([y, ye])
     level = result["level"]
     bounds = ClosedLoopBounds(CandidateGraph(W), policy, spec, torch.eye(spec.num_states, dtype=DTYPE))
@@ -399,9 +543,15 @@ def certify_reach(policy: PolicyNetwork, settings: ReachSettings, tolerances: La
     draws = rng.uniform(*ic, (settings.sampled_states, spec.num_states))
     sampled = float(np.mean(bounds.true_value(draws) <= level)) if level > 0 else 0.0
     eps = settings.epsilon
-    time_bound = float(ic_proof["w_upper"].max() / eps) if len(ic_proof["w_upper"]) else None
+    # From a proved sub-box, the target within time_bound(max W); G within the funnel's
+    # own bound after that (0 when the target is G).
+    floor = result["floor"]
+    reach_time = (time_bound(float(ic_proof["w_upper"].max()), eps, settings.knee, floor)
+                  if len(ic_proof["w_upper"]) else None)
+    landing_bound = None if reach_time is None else reach_time + target.funnel_time
     rec = {"sound": bool(level > 0), "level": float(level), "epsilon": eps, "time_scale": settings.time_scale,
-           "time_bound": time_bound, "proved_boxes": int(len(ic_proof["lower"])),
+           "time_bound": landing_bound, "time_to_target": reach_time, "knee": settings.knee, "floor": floor, "target": target.describe(),
+           "proved_boxes": int(len(ic_proof["lower"])),
            "proved_volume_fraction": float(vol), "sampled_fraction": sampled,
            "sampled_states": int(settings.sampled_states), "ic_boxes_bounded": ic_proof["boxes"],
            "target_box": {"lower": G[0].tolist(), "upper": [float(v) for v in G[1]]},
