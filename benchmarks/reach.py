@@ -55,18 +55,20 @@ def main() -> int:
                 wall = time.perf_counter() - t
                 last = rec["rounds"][-1]
                 rows.append([Path(args.run).name, target.name, knee, boxes, rec["sound"], rec["level"],
-                             rec["floor"] if rec["floor"] < float("inf") else None, last["open"],
-                             last["training"]["decrease_share"], rec["proved_volume_fraction"],
+                             rec["floor"], last["open"],
+                             last["training"]["decrease_share"], rec["shell_fraction"], rec["proved_volume_fraction"],
                              rec["sampled_fraction"], rec["time_bound"], round(wall)])
                 print(rows[-1], flush=True)
     save(args.name, "The reach certificate by target, rate rule and budget", [
         "run", "target", "knee [W]", "boxes per round", "sound", "level w [W]", "floor m [W]",
-        "boxes open (last round)", "decrease share (training states)", "IC box share proved (volume)",
+        "boxes open (last round)", "decrease share (training states)",
+        "shell around the target in {W ≤ w} (sampled)", "IC box share proved (volume)",
         "IC box share in {W ≤ w} (sampled)", "landing-time bound [s]", "wall [s]"], rows,
         notes=["W: ReachSettings' defaults otherwise (2 counterexample-guided rounds, 1000 epochs per round), "
                "one run of this script; the decrease share is the share of W's training states outside the "
                "target, with a label below the horizon, that decrease at the rate asked (twice that is trained "
-               "for). Knee 0: W_dot ≤ −ε everywhere; knee k: W_dot ≤ −ε min(1, W/k). W units: time to go / "
+               "for). Shell: uniform draws of 4 × the target's box, outside the target (0: the level proves "
+               "nothing beyond the target). Knee 0: W_dot ≤ −ε everywhere; knee k: W_dot ≤ −ε min(1, W/k). W units: time to go / "
                "reach.time_scale."])
     return 0
 

@@ -444,11 +444,16 @@ def reach_section(lander: str, reach: dict) -> list:
              + (f" {{xᵀPx ≤ {target['level']:.4g}}}, into G within {target['funnel_time']:.3g} s" if funnel else "")),
             ("level w of W proved [W units: time to go / time scale]", _f(reach.get("level"))),
             ("ε, the proved decrease of W outside the target [W/s]", _f(reach.get("epsilon"))),
+            ("knee k: below it the decrease proved is ε W / k; W's proved floor m outside the target [W]",
+             f"{_f(reach.get('knee'))}; {_f(reach.get('floor'))}"),
             ("proved sub-boxes of the initial-condition box", reach.get("proved_boxes")),
             ("their share of the box's volume (sound)", _pct(reach.get("proved_volume_fraction"))),
             ("share of uniform draws of the box in {W ≤ w} (sampled)",
              f"{_pct(reach.get('sampled_fraction'))} of {reach.get('sampled_states', 0):,}"),
-            ("time into the target from the proved sub-boxes, max W / ε [s]", _f(reach.get("time_to_target"))),
+            ("share of uniform draws of the shell around the target (4 × its box, outside it) in {W ≤ w} "
+             "(sampled; 0: the level proves nothing beyond the target)",
+             f"{_pct(reach.get('shell_fraction'))} of {reach.get('shell_states', 0):,}"),
+            ("time into the target from the proved sub-boxes [s]", _f(reach.get("time_to_target"))),
             ("landing-time bound into G from the proved sub-boxes [s]", _f(reach.get("time_bound"))),
             ("seconds", _f(reach.get("seconds"), "{:.0f}")),
             ("proved sub-boxes file", reach.get("boxes_file") or "—")]
@@ -457,7 +462,8 @@ def reach_section(lander: str, reach: dict) -> list:
                      f"{_f(rd['level'])}, {rd['boxes']}, {rd['open']}"))
     then = (" and then, inside the funnel (invariant), G within the funnel's own bound" if funnel else "")
     return [*_value_table("Reach certificate (sound bounds on the true closed loop)", rows)[:-1],
-            "", "W is a learned time to go; proved: Ẇ ≤ −ε on {W ≤ w} ∩ D outside the target, W > w on D's "
+            "", "W is a learned time to go; proved: Ẇ ≤ −ε min(1, W/k) and W ≥ m on {W ≤ w} ∩ D outside the target, W > w on D's "
             "boundary boxes, and W ≤ w on each proved sub-box, so every trajectory from those sub-boxes enters the "
-            f"target within max W / ε seconds{then}. G is the landing tolerances' inscribed box.", "",
+            f"target within (max W − k)⁺/ε + (k/ε) ln(min(max W, k)/m) seconds{then}. G is the landing tolerances' "
+            "inscribed box.", "",
             reach_sentence(lander, reach), ""]

@@ -120,6 +120,7 @@ def test_certify_reach_writes_its_record(pd_policy, tmp_path):
                             rounds=2, processes=1, sampled_states=2000, horizon=10.0)
     rec = certify_reach(pd_policy, s, LandingTolerances(), folder=tmp_path, progress=False, log=lambda m: None)
     for k in ("sound", "level", "epsilon", "time_bound", "proved_boxes", "proved_volume_fraction", "sampled_fraction",
+              "shell_fraction", "floor", "knee", "target", "time_to_target",
               "seconds", "boxes_file"):
         assert k in rec
     assert rec["boxes_file"] == "reach_boxes.json" and len(rec["rounds"]) == 2
@@ -133,7 +134,8 @@ def test_certify_reach_writes_its_record(pd_policy, tmp_path):
         v, vd = bounds.true_values(x)
         keep = (v <= rec["level"]) & ~np.all((x >= G[0]) & (x <= G[1]), 1)
         assert np.all(vd[keep] <= -required_rate(v[keep], rec["epsilon"], rec["knee"]))
-        assert np.all(v[keep] >= rec["floor"])
+        if keep.any():
+            assert np.all(v[keep] >= rec["floor"])
 
 
 def test_reach_settings_name_the_field():

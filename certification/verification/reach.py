@@ -74,8 +74,9 @@ class ReachSettings:
     starts: int = 1024
     """Label trajectories per round, from D and the initial-condition box, half each."""
     offset: float = 1.0
-    """Added to the label of every state outside the target [s]: W then rises by about
-    offset / time_scale across the target's boundary."""
+    """Added to the label of every state outside the target [s]: the fit asks W to rise
+    by offset / time_scale across the target's boundary, which a Richards-shaped W,
+    quadratic-like near the target, follows only in part (the knee covers the rest)."""
     epochs: int = 400
     """Adam steps per round of W's training [-]."""
     knee: float = 0.1
@@ -542,6 +543,13 @@ def certify_reach(policy: PolicyNetwork, settings: ReachSettings, tolerances: La
     vol = np.prod(ic_proof["upper"] - ic_proof["lower"], 1).sum() / np.prod(ic[1] - ic[0])
     draws = rng.uniform(*ic, (settings.sampled_states, spec.num_states))
     sampled = float(np.mean(bounds.true_value(draws) <= level)) if level > 0 else 0.0
+    # Whether the level says anything beyond the target: draws of the shell around it
+    # (4 x its box, outside it) that lie in {W <= w}. 0 means the proved set outside the
+    # target is, as far as these draws see, empty.
+    shell_draws = rng.uniform(*shell, (settings.sampled_states, spec.num_states))
+    shell_draws = shell_draws[~target.contains(torch.as_tensor(shell_draws)).numpy()]
+    shell_share = (float(np.mean(bounds.true_value(shell_draws) <= level)) if level > 0 and len(shell_draws)
+                   else 0.0)
     eps = settings.epsilon
     # From a proved sub-box, the target within time_bound(max W); G within the funnel's
     # own bound after that (0 when the target is G).
@@ -550,10 +558,13 @@ def certify_reach(policy: PolicyNetwork, settings: ReachSettings, tolerances: La
                   if len(ic_proof["w_upper"]) else None)
     landing_bound = None if reach_time is None else reach_time + target.funnel_time
     rec = {"sound": bool(level > 0), "level": float(level), "epsilon": eps, "time_scale": settings.time_scale,
-           "time_bound": landing_bound, "time_to_target": reach_time, "knee": settings.knee, "floor": floor, "target": target.describe(),
+           "time_bound": landing_bound, "time_to_target": reach_time, "knee": settings.knee,
+           "floor": floor if math.isfinite(floor) else None,  # None: no box needed the decrease
+           "target": target.describe(),
            "proved_boxes": int(len(ic_proof["lower"])),
            "proved_volume_fraction": float(vol), "sampled_fraction": sampled,
            "sampled_states": int(settings.sampled_states), "ic_boxes_bounded": ic_proof["boxes"],
+           "shell_fraction": shell_share, "shell_states": int(len(shell_draws)),
            "target_box": {"lower": G[0].tolist(), "upper": [float(v) for v in G[1]]},
            "rounds": rounds, "seconds": time.perf_counter() - start, "boxes_file": None}
     if folder is not None:
