@@ -64,7 +64,7 @@ def main() -> int:
         "boxes open (last round)", "decrease share (training states)",
         "shell around the target in {W ≤ w} (sampled)", "IC box share proved (volume)",
         "IC box share in {W ≤ w} (sampled)", "landing-time bound [s]", "wall [s]"], rows,
-        notes=["W: ReachSettings' defaults otherwise (2 counterexample-guided rounds, 1000 epochs per round), "
+        notes=["W: ReachSettings' defaults otherwise (2 counterexample-guided rounds, 400 epochs per round), "
                "one run of this script; the decrease share is the share of W's training states outside the "
                "target, with a label below the horizon, that decrease at the rate asked (twice that is trained "
                "for). Shell: uniform draws of 4 × the target's box, outside the target (0: the level proves "
