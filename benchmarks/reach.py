@@ -46,7 +46,9 @@ def main() -> int:
     verification = json.loads((d / "verification.json").read_text()) if (d / "verification.json").exists() else {}
     rows = []
     for name in args.targets:
-        target = funnel_target(G, verification) if name == "funnel" else ReachTarget(G)
+        # The largest sound funnel even when it lies inside G (the stage takes it only
+        # when it holds G's whole box), so that the two targets are compared.
+        target = funnel_target(G, verification, containing=False) if name == "funnel" else ReachTarget(G)
         for knee in args.knees:
             for boxes in args.boxes:
                 s = dataclasses.replace(ReachSettings(), max_boxes=boxes, knee=knee)

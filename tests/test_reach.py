@@ -219,9 +219,13 @@ def test_funnel_target_takes_the_largest_sound_funnel():
            "c": {"jacobian": {"sound": False, "level": 1.0, "time_to_tolerances": 1.0, "tolerance_box_multiple": 5.0,
                               "P": P.tolist()}},
            "d": {"jacobian": None}}
-    t = funnel_target(G, rec)
+    t = funnel_target(G, rec, containing=False)
     assert t.is_funnel and t.level == 0.2 and t.funnel_time == 4.0 and "b" in t.name
-    assert not funnel_target(G, {"c": rec["c"], "d": rec["d"]}).is_funnel
+    assert not funnel_target(G, rec).is_funnel  # neither holds the tolerances' whole box
+    rec["a"]["jacobian"]["tolerance_box_multiple"] = 1.2
+    t = funnel_target(G, rec)
+    assert t.is_funnel and "a" in t.name
+    assert not funnel_target(G, {"c": rec["c"], "d": rec["d"]}, containing=False).is_funnel
     assert not funnel_target(G, {}).is_funnel
 
 

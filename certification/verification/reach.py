@@ -60,8 +60,9 @@ class ReachSettings:
     """Whether 'pinpoint run' trains and proves W (the ``reach`` stage)."""
     target: str = "funnel"
     """Where W brings the states: "funnel", the verify stage's sound Jacobian funnel that
-    holds the largest multiple of the tolerances' box (invariant, and into G within its
-    own time bound), or G when it proved none; "tolerances": G, the tolerances' box."""
+    holds the largest multiple of the tolerances' box, when it holds the whole box
+    (invariant, and into G within its own time bound), else G; "tolerances": G, the
+    tolerances' box."""
     layers: tuple = (32, 32)
     """W's tanh layer widths after the 6 states (Richards form, no biases) [-]."""
     time_scale: float = 10.0
@@ -146,9 +147,9 @@ class ReachTarget:
     """The set the reach certificate brings states into: the landing tolerances' box G,
     or a proved invariant funnel F = {x^T P x <= c} (a sound Jacobian funnel of the
     verify stage, which brings every state of it into G within ``funnel_time`` s and
-    keeps it in F). F is the better target: its boundary is crossed inwards only, so
-    the time to enter it is continuous, where the time to enter G jumps across G's
-    faces at the states whose flow leaves G."""
+    keeps it in F). F is the default: its boundary is crossed inwards only, so the time
+    to enter it is continuous, where the time to enter G jumps across G's faces at the
+    states whose flow leaves G (benchmarks/reach.py compares the two)."""
 
     def __init__(self, G: tuple, P: Optional[np.ndarray] = None, level: float = 0.0, funnel_time: float = 0.0,
                  name: str = "the landing tolerances' box"):
@@ -210,14 +211,19 @@ class ReachTarget:
         return d
 
 
-def funnel_target(G: tuple, verification: Optional[dict]) -> ReachTarget:
+def funnel_target(G: tuple, verification: Optional[dict], containing: bool = True) -> ReachTarget:
     """The reach target from a verify stage's record: the sound Jacobian funnel that
-    contains the largest multiple of the tolerances' box (its whole set is invariant
-    and lands in G within its time bound), else G itself."""
+    contains the largest multiple of the tolerances' box (its whole set is invariant and
+    lands in G within its time bound), else G itself. With ``containing`` the funnel must
+    hold the tolerances' whole box: a funnel inside G is reached later than G is (a
+    landing enters G first), and one far inside G may not be entered within the labels'
+    horizon at all."""
     best = None
     for name, rec in (verification or {}).items():
         j = (rec.get("jacobian") if isinstance(rec, dict) else None) or {}
         if j.get("sound") and j.get("level", 0) > 0 and j.get("time_to_tolerances") is not None:
+            if containing and not j.get("tolerance_box_multiple", 0) >= 1:
+                continue
             if best is None or j.get("tolerance_box_multiple", 0) > best[1].get("tolerance_box_multiple", 0):
                 best = (name, j)
     if best is None:
@@ -435,7 +441,8 @@ def prove_reach(bounds: ClosedLoopBounds, domain: tuple, target, epsilon: float,
         keys = np.concatenate([keys[rest], w[lim]])
     bar.close()
     # The level proved is one whose every limiting box has W > level on all of it: every
-    # state of D with W <= level lies in G or in a box proved decreasing, off D's boundary.
+    # state of D with W <= level lies in the target or in a box proved decreasing, off
+    # D's boundary, where W >= floor.
     open_ = keys <= level
     return {"level": float(proved), "floor": float(floor[0]), "boxes": int(used), "open": int(open_.sum()), "open_lower": lo[open_].reshape(-1, n),
             "open_upper": hi[open_].reshape(-1, n), "seconds": time.perf_counter() - start, "level_tried": float(level)}
