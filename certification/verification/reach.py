@@ -328,7 +328,11 @@ def train_time_to_go(policy: PolicyNetwork, settings: ReachSettings, X: np.ndarr
     with torch.no_grad():
         v, vd = W.value_and_derivative(x, xdot)
         m = outside & lands
-        info = {"states": int(len(x)), "fit_rmse_s": float(((v - y) ** 2).mean().sqrt()) * settings.time_scale,
+        # Over the states that land within the horizon: those that do not are labelled
+        # the horizon (W is only pushed up there), and would rule the figure.
+        info = {"states": int(len(x)), "fit_rmse_s": (float(((v - y)[lands] ** 2).mean().sqrt()) * settings.time_scale
+                                                      if lands.any() else float("nan")),
+                "landing_share": float(lands.double().mean()),
                 "decrease_share": float((vd[m] <= -required_rate(v[m], settings.epsilon, settings.knee)).double().mean())
                 if m.any() else float("nan"),
                 "log": log}
@@ -535,7 +539,7 @@ def certify_reach(policy: PolicyNetwork, settings: ReachSettings, tolerances: La
                        "seconds": result["seconds"], "training": {k: v for k, v in info.items() if k != "log"}})
         log(f"[{spec.name}] reach round {r}: W level {result['level']:.4g} proved, {result['open']} boxes open "
             f"after {result['boxes']} ({result['seconds']:.0f} s); W fits the time to go to "
-            f"{info['fit_rmse_s']:.2f} s RMS")
+            f"{info['fit_rmse_s']:.2f} s RMS on the {100 * info['landing_share']:.0f} % of its states that land")
         if r + 1 < settings.rounds and result["open"]:
             # Counterexample-guided: the open boxes' centres (and a random state of each)
             # join the training states, labelled by simulation.
