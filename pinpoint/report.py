@@ -461,9 +461,10 @@ def reach_section(lander: str, reach: dict) -> list:
         rows.append((f"round {rd['round']}: level, boxes bounded, boxes left open",
                      f"{_f(rd['level'])}, {rd['boxes']}, {rd['open']}"))
     then = (" and then, inside the funnel (invariant), G within the funnel's own bound" if funnel else "")
+    bound = ("(max W − k)⁺/ε + (k/ε) ln(min(max W, k)/m)" if (reach.get("knee") or 0) > 0 else "max W / ε")
+    rate = "−ε min(1, W/k) and W ≥ m" if (reach.get("knee") or 0) > 0 else "−ε"
     return [*_value_table("Reach certificate (sound bounds on the true closed loop)", rows)[:-1],
-            "", "W is a learned time to go; proved: Ẇ ≤ −ε min(1, W/k) and W ≥ m on {W ≤ w} ∩ D outside the target, W > w on D's "
+            "", f"W is a learned time to go; proved: Ẇ ≤ {rate} on {{W ≤ w}} ∩ D outside the target, W > w on D's "
             "boundary boxes, and W ≤ w on each proved sub-box, so every trajectory from those sub-boxes enters the "
-            f"target within (max W − k)⁺/ε + (k/ε) ln(min(max W, k)/m) seconds{then}. G is the landing tolerances' "
-            "inscribed box.", "",
+            f"target within {bound} seconds{then}. G is the landing tolerances' inscribed box.", "",
             reach_sentence(lander, reach), ""]
