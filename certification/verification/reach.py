@@ -160,6 +160,8 @@ class ReachTarget:
             if not (self.level > 0 and np.all(np.linalg.eigvalsh(self.P) > 0)):
                 raise ValueError("ReachTarget: a funnel needs P > 0 and a level > 0")
             self._Pabs = np.abs(self.P)
+            n = self.P.shape[0]  # the 2^n vertex pattern of a box, lower (False) or upper (True) per state
+            self._corners = np.array(np.meshgrid(*[[0, 1]] * n, indexing="ij")).reshape(n, -1).T.astype(bool)
 
     @classmethod
     def of(cls, target) -> "ReachTarget":
@@ -193,7 +195,7 @@ class ReachTarget:
         if not self.is_funnel:
             return np.all((lo >= self.G[0]) & (hi <= self.G[1]), 1)
         n = lo.shape[1]
-        corners = np.array(np.meshgrid(*[[0, 1]] * n, indexing="ij")).reshape(n, -1).T.astype(bool)  # [2^n, n]
+        corners = self._corners  # [2^n, n]
         out = np.ones(len(lo), bool)
         for start in range(0, len(lo), 4096):
             l, h = lo[start:start + 4096], hi[start:start + 4096]
@@ -312,8 +314,8 @@ def train_time_to_go(policy: PolicyNetwork, settings: ReachSettings, X: np.ndarr
         idx = torch.randint(len(x), (batch,), generator=gen)
         v, vd = W.value_and_derivative(x[idx], xdot[idx])
         fit = ((v - y[idx]) ** 2).mean()
-        # The states within a second of G weigh ten times more: there W must rise across
-        # G's faces, and they are few among the long trajectories' states.
+        # The states within a second of the target weigh ten times more: there W must rise
+        # across its boundary, and they are few among the long trajectories' states.
         hinge_mask = (outside[idx] & lands[idx]).to(DTYPE) * (1.0 + 9.0 * near[idx])
         # The hinge is relative to the rate asked: below the knee that rate shrinks with W,
         # and the states near the target would otherwise weigh nothing.
