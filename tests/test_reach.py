@@ -209,6 +209,29 @@ def test_funnel_target_boxes_inside_is_sound():
     assert target.boxes_inside(e[None] * (1 - 1e-9), e[None] * (1 - 1e-9))[0]
 
 
+def test_funnel_target_boxes_inside_counts_float_rounding():
+    """States whose float64 x^T P x sits at the level c while the exact value lies above
+    it are outside F, and the box test refuses them: it adds a bound of the rounding.
+    (Taking the float64 value alone accepts every one of them.)"""
+    from fractions import Fraction
+
+    rng = np.random.default_rng(11)
+    A = rng.normal(size=(6, 6))
+    P = A @ A.T + 0.5 * np.eye(6)
+    G = target_box(get_spec("point-mass"), LandingTolerances())
+    found = 0
+    for _ in range(400):
+        x = rng.normal(size=6)
+        X = np.broadcast_to(x, (1, 64, 6))
+        v = float(np.einsum("bki,ij,bkj->bk", X, P, X).max())  # the float64 value, as the test takes it
+        exact = sum(Fraction(x[i]) * Fraction(P[i, j]) * Fraction(x[j]) for i in range(6) for j in range(6))
+        if exact <= Fraction(v):
+            continue
+        found += 1
+        target = ReachTarget(G, P, v, 1.0)  # c: the float value, which x's exact value exceeds
+        assert not target.boxes_inside(x[None], x[None])[0]
+    assert found >= 20
+
 def test_funnel_target_takes_the_largest_sound_funnel():
     G = target_box(get_spec("point-mass"), LandingTolerances())
     P = np.eye(6)
