@@ -140,7 +140,11 @@ def preset(name: str) -> StudySettings:
     The README explains each quick-preset choice with what it measured."""
     if name == "quick":
         s = StudySettings(preset="quick")
-        s.data.trajectories = 180
+        # The point mass: 1,080 box trajectories (seven symmetry images each), cloned in 42
+        # epochs, the optimiser steps of 250 epochs of 180 (its override below). Its clone
+        # of the larger set lands on less fuel, and the exact-Hessian expert solves it in
+        # well under a minute on 2 workers.
+        s.data.trajectories = 1080
         s.data.trajectories_by_lander = {"rigid-body": 360}  # one symmetry image, not seven
         s.data.terminal_trajectories = 60
         s.data.expert.tolerance = 1e-5  # every solution is still validated as at 1e-8
@@ -191,7 +195,13 @@ def preset(name: str) -> StudySettings:
         # count it reaches varies with it.
         # Its NNLF decays slowly near the target, so the verifier starts its first shell at
         # 1/256 of the tolerance bound (at 1/16 the shell does not close in the budget).
-        s.by_lander = {"rigid-body": {"nnlf": {"input_scale": "domain_velocities", "seed": 1},
+        # The point mass skips the rollout refinement and carries a light rollout term in
+        # its co-training: with 1,080 trajectories its clone already lands on the expert's
+        # fuel, and the refinement cost fuel; without any rollout term the co-training
+        # gives up the closed-loop V_dot target. Measured in docs/training.md's table.
+        s.by_lander = {"point-mass": {"imitation": {"max_epochs": 42}, "refinement": {"steps": 0},
+                                      "constrained": {"rollout_weight": 0.15}},
+                       "rigid-body": {"nnlf": {"input_scale": "domain_velocities", "seed": 1},
                                       "local_decay": {"learning_rate": 2e-4, "rollout_share": 0.2,
                                                       "near_target_share": 0.15, "steps": 2000,
                                                       "hard_share": 0.5, "hard_xmc_states": 100000,

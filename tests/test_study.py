@@ -284,7 +284,7 @@ def test_per_lander_trajectory_counts(tmp_path):
     from pinpoint.settings import load_settings, preset
 
     quick = preset("quick")
-    assert quick.data.trajectories_for("point-mass") == 180
+    assert quick.data.trajectories_for("point-mass") == 1080
     assert quick.data.trajectories_for("rigid_body") == 360  # any spelling of the name
     cfg = tmp_path / "c.yaml"
     cfg.write_text("data:\n  trajectories: 12\n")  # one count for every lander

@@ -1,0 +1,93 @@
+"""Training variants of one lander side by side: for each run folder, the data size and the
+policy stages' settings that differ between variants, its own report's sampled targets
+(X_MC, the closed-loop V_dot states, landed, the fuel gap of its Monte Carlo), and the fuel
+gap of its final and its cloned policies on one common set of initial states, so that the
+variants are compared on the same landings.
+
+    python benchmarks/training_variants.py NAME=RUN [NAME=RUN ...] --reference RUN
+                                           [--lander point-mass] [--landings 240]
+
+The common states are the first ``--landings`` test trajectories of the reference run's
+dataset (their expert fuel is in the dataset); every policy lands from them in Drake's
+Simulator, as the study's Monte Carlo does. Writes benchmarks/results/training_variants.json
+(``--name``: another name there).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from benchmarks.record import save  # noqa: E402
+from landers.errors import InputError  # noqa: E402
+
+
+def _gaps(policy: Path, mc, expert, reference) -> np.ndarray:
+    from certification.monte_carlo import run_monte_carlo
+
+    r = run_monte_carlo(policy, policy.parent / "nnlf.pt", mc, workers=2, expert_settings=expert,
+                        reference=reference, progress=False)
+    g = np.array([row["fuel_gap_pct"] for row in r.rows])
+    return g, int(r.summary["landed"])
+
+
+def main() -> int:
+    from certification.monte_carlo import expert_reference_from_dataset
+    from pinpoint.settings import settings_from_record
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("runs", nargs="+", metavar="NAME=RUN", help="a variant's name and its run folder")
+    ap.add_argument("--reference", required=True, help="the run folder whose dataset's test split gives the states")
+    ap.add_argument("--lander", default="point-mass")
+    ap.add_argument("--landings", type=int, default=240, help="common initial states (at most the test split's)")
+    ap.add_argument("--name", default="training_variants", help="the result file's name in benchmarks/results/")
+    args = ap.parse_args()
+    variants = []
+    for item in args.runs:
+        name, sep, path = item.partition("=")
+        if not sep or not (Path(path) / args.lander / "policy.pt").exists():
+            raise InputError(f"argument {item!r}: give NAME=RUN with RUN/{args.lander}/policy.pt")
+        variants.append((name, Path(path)))
+    ref_run = Path(args.reference)
+    ref_settings = settings_from_record(json.loads((ref_run / "settings.json").read_text())).for_lander(args.lander)
+    reference = expert_reference_from_dataset(ref_run / args.lander / "data", args.lander, ref_settings.data.expert)
+    n = min(args.landings, len(reference.fuel))
+    mc = dataclasses.replace(ref_settings.monte_carlo, landings=n, expert_fuel_landings=n)
+    rows = []
+    for name, run in variants:
+        s = settings_from_record(json.loads((run / "settings.json").read_text())).for_lander(args.lander)
+        rep = json.loads((run / "report.json").read_text())[args.lander]
+        cl, xmc, own = rep["certificates"]["nnlf_closed_loop"], rep["certificates"]["nnlf_mc_test"], rep["monte_carlo"]
+        d = run / args.lander
+        final, landed = _gaps(d / "policy.pt", mc, ref_settings.data.expert, reference)
+        clone, _ = _gaps(d / "policy_pretrained.pt", mc, ref_settings.data.expert, reference)
+        final, clone = final[np.isfinite(final)], clone[np.isfinite(clone)]
+        rows.append([name, s.data.trajectories_for(args.lander), s.imitation.max_epochs, s.refinement.steps,
+                     s.constrained.rollout_weight, xmc["fraction"], cl["state_fraction"],
+                     cl["states"] - cl["states_satisfied"], own["landed_fraction"], own["fuel_gap_median_pct"],
+                     own["fuel_gap_p95_pct"], f"{landed}/{n}", float(np.median(final)), float(np.percentile(final, 95)),
+                     float(np.median(clone)), float(np.percentile(clone, 95))])
+        print(rows[-1], flush=True)
+    save(args.name, f"Training variants of the {args.lander}", [
+        "variant", "box trajectories", "cloning epochs", "refinement steps", "co-training rollout weight",
+        "X_MC P(V̇≤0)", "closed-loop states V̇≤0", "states V̇>0", "landed (own MC)", "fuel gap median % (own MC)",
+        "fuel gap p95 % (own MC)", "common states landed", "final policy: fuel gap median % (common)",
+        "final policy: p95 % (common)", "clone: fuel gap median % (common)", "clone: p95 % (common)"], rows,
+        notes=[f"Common states: the first {n} test trajectories of {ref_run}'s dataset, each landed in Drake's "
+               "Simulator by every variant's policy (the final policy.pt and the clone policy_pretrained.pt); the "
+               "fuel gap is against those trajectories' expert fuel. 'Own MC': each run's report (its Monte Carlo's "
+               "60 fuel landings from its own test split, 200 landings for landed and the closed-loop states). "
+               "All shares are sampled estimates."])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
