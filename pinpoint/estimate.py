@@ -16,9 +16,9 @@ SECONDS_PER_SOLVE = {"point-mass": 1.6, "rigid-body": 5.3}
 """Wall seconds per expert solve and worker at IPOPT tol 1e-8 with ``expert.backend:
 drake``; tol 1e-5 halves them."""
 # The exact backend: the point mass's from the data stage of a fresh clone's command 1 at
-# 2 workers (ebe18ef), the rigid body's scaled by the two landers' median solves in
-# benchmarks/expert.py.
-SECONDS_PER_SOLVE_EXACT = {"point-mass": 0.5, "rigid-body": 0.25}
+# 2 workers (c5696a0: 1,080 solves at tol 1e-5), the rigid body's scaled by the two
+# landers' median solves in benchmarks/expert.py.
+SECONDS_PER_SOLVE_EXACT = {"point-mass": 0.16, "rigid-body": 0.08}
 """The same with ``expert.backend: exact``."""
 SECONDS_PER_CLONING_STEP = 1.4e-3  # cloning: per Adam step ...
 SECONDS_PER_CLONING_PAIR = 2.8e-6  # ... plus per pair in it
