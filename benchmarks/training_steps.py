@@ -1,6 +1,7 @@
 """The training stages' inner steps, each beside the implementation it replaced, in one run.
 
-On a run folder's networks (policy_refined.pt, nnlf_step2.pt of RUN/<lander>):
+On a run folder's networks (the policy the co-training starts from, policy_refined.pt, or
+policy_pretrained.pt where the lander skips the refinement, and nnlf_step2.pt of RUN/<lander>):
 - a co-training rollout batch (128 starts, horizons uniform up to the quick datasets'
   longest time to go, the preset's RK4 step), forward and backward on one torch thread:
   every rollout stepped to the longest horizon with the policy's own forward and the
@@ -65,11 +66,13 @@ def main():
     ap.add_argument("--reps", type=int, default=5)
     args = ap.parse_args()
     d = args.run / args.lander
-    for f in ("policy_refined.pt", "nnlf_step2.pt"):
+    start = "policy_refined.pt" if (d / "policy_refined.pt").exists() else "policy_pretrained.pt"
+    for f in (start, "nnlf_step2.pt"):
         if not (d / f).exists():
             print(f"error: {d / f} does not exist; give a run folder made by 'pinpoint run'", file=sys.stderr)
             raise SystemExit(2)
-    policy = PolicyNetwork.load(d / "policy_refined.pt")
+    print(f"policy: {d / start} (the co-training's start)")
+    policy = PolicyNetwork.load(d / start)
     V = NeuralLyapunov.load(d / "nnlf_step2.pt")
     spec = policy.spec
     s = preset("quick").for_lander(spec.name)

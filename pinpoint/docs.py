@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
+import math
 import re
 import sys
 from pathlib import Path
@@ -38,6 +39,10 @@ def _cell(v) -> str:
     if isinstance(v, bool):
         return "yes" if v else "no"
     if isinstance(v, float):
+        if 0.99 <= v < 1.0:
+            # A share near 1 keeps three significant digits of its distance from 1, so
+            # that 0.99897 does not read as 0.999 beside a 0.999 target.
+            return f"{v:.{math.floor(-math.log10(1.0 - v)) + 3}f}".rstrip("0")
         return f"{v:.4g}"
     return str(v).replace("|", "\\|")
 
