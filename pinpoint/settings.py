@@ -195,13 +195,7 @@ def preset(name: str) -> StudySettings:
         # count it reaches varies with it.
         # Its NNLF decays slowly near the target, so the verifier starts its first shell at
         # 1/256 of the tolerance bound (at 1/16 the shell does not close in the budget).
-        # The point mass skips the rollout refinement and carries a light rollout term in
-        # its co-training: with 1,080 trajectories its clone already lands on the expert's
-        # fuel, and the refinement cost fuel; without any rollout term the co-training
-        # gives up the closed-loop V_dot target. Measured in docs/training.md's table.
-        s.by_lander = {"point-mass": {"imitation": {"max_epochs": 42}, "refinement": {"steps": 0},
-                                      "constrained": {"rollout_weight": 0.15}},
-                       "rigid-body": {"nnlf": {"input_scale": "domain_velocities", "seed": 1},
+        s.by_lander = {"rigid-body": {"nnlf": {"input_scale": "domain_velocities", "seed": 1},
                                       "local_decay": {"learning_rate": 2e-4, "rollout_share": 0.2,
                                                       "near_target_share": 0.15, "steps": 2000,
                                                       "hard_share": 0.5, "hard_xmc_states": 100000,
@@ -211,6 +205,12 @@ def preset(name: str) -> StudySettings:
                                       "constrained": {"max_episodes": 200},
                                       "verification": {"inner_level_fraction": 1.0 / 256.0,
                                                        "budget_minutes": 2.0}}}
+        # The point mass skips the rollout refinement and carries a light rollout term in
+        # its co-training: with 1,080 trajectories its clone already lands on the expert's
+        # fuel, and the refinement cost fuel; without any rollout term the co-training
+        # gives up the closed-loop V_dot target. Measured in docs/training.md's table.
+        s.by_lander["point-mass"] = {"imitation": {"max_epochs": 42}, "refinement": {"steps": 0},
+                                     "constrained": {"rollout_weight": 0.15}}
         s.certificates.xmc_test_samples = 100000
         s.monte_carlo.landings = 200
         # A minute and a half of branch and bound for the point mass, shared by the
