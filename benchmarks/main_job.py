@@ -1,7 +1,7 @@
 """Stage times of a run folder, beside the estimate `pinpoint run` printed for it and,
 when given, a baseline run folder.
 
-    python benchmarks/main_job.py RUN [BASELINE_RUN] [--lander point-mass] [--workers 2]
+    python benchmarks/main_job.py RUN [BASELINE_RUN] [--lander point-mass] [--workers 2] [--threads 2]
 
 The seconds come from RUN/<lander>/stages.json, written by each stage as it ends: the time
 it took in the run that last ran it (a campaign that found its files already solved shows
@@ -51,13 +51,14 @@ def background_seconds(records: dict) -> dict:
     return {k: float(v["seconds"]) for k, v in records.items() if v.get("background")}
 
 
-def estimated_seconds(run: Path, lander: str, workers: int) -> dict:
-    """pinpoint/estimate.py's stage seconds for the settings RUN/settings.json records."""
+def estimated_seconds(run: Path, lander: str, workers: int, threads: int = 2) -> dict:
+    """pinpoint/estimate.py's stage seconds for the settings RUN/settings.json records, on
+    ``threads`` torch threads (1 for each lander of `--lander both`)."""
     from pinpoint.estimate import estimate_seconds
     from pinpoint.settings import settings_from_record
 
     s = settings_from_record(_run_json(run / "settings.json"))
-    return estimate_seconds(s.for_lander(lander), lander, workers)
+    return estimate_seconds(s.for_lander(lander), lander, workers, threads)
 
 
 def main():
@@ -66,17 +67,19 @@ def main():
     ap.add_argument("baseline", type=Path, nargs="?")
     ap.add_argument("--lander", default="point-mass")
     ap.add_argument("--workers", type=int, default=2, help="campaign workers the estimate assumes (default 2)")
+    ap.add_argument("--threads", type=int, default=2,
+                    help="torch threads the estimate assumes: 2, or 1 for a lander of --lander both (default 2)")
     ap.add_argument("--wall", type=float, help="the command's measured wall time with its set-up [s], for the table")
     ap.add_argument("--note", action="append", default=[], help="a line for the table's notes (repeatable)")
     ap.add_argument("--name", help="the result file's name (default: main_job_<lander>)")
     ap.add_argument("--result", type=Path, help="write the result file here instead of benchmarks/results/")
     args = ap.parse_args()
-    if args.workers < 1:
-        print("error: --workers must be >= 1", file=sys.stderr)
+    if args.workers < 1 or args.threads < 1:
+        print("error: --workers and --threads must be >= 1", file=sys.stderr)
         raise SystemExit(2)
     records = _records(args.run, args.lander)
     now = stage_seconds(records)
-    est = estimated_seconds(args.run, args.lander, args.workers)
+    est = estimated_seconds(args.run, args.lander, args.workers, args.threads)
     base = stage_seconds(_records(args.baseline, args.lander)) if args.baseline else None
     names = [s for s in ORDER if s in now or (base and s in base)]
     names += sorted(set(now) - set(names))

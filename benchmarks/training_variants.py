@@ -4,13 +4,15 @@ policy stages' settings that differ between variants, its own report's sampled t
 gap of its final and its cloned policies on one common set of initial states, so that the
 variants are compared on the same landings.
 
-    python benchmarks/training_variants.py NAME=RUN [NAME=RUN ...] --reference RUN
-                                           [--lander point-mass] [--landings 240]
+    python benchmarks/training_variants.py NAME=RUN [NAME=RUN ...] [--lander point-mass]
+                                           [--landings 240] [--seed 3024] [--cache DIR]
 
-The common states are the first ``--landings`` test trajectories of the reference run's
-dataset (their expert fuel is in the dataset); every policy lands from them in Drake's
-Simulator, as the study's Monte Carlo does. Writes benchmarks/results/training_variants.json
-(``--name``: another name there).
+The common states are ``--landings`` uniform draws of the initial-condition box by their
+own generator (``--seed``, not a seed any campaign or Monte Carlo of the quick preset
+uses), so no variant trained on them. The expert is solved from each once (its fuel cached
+in ``--cache``), and every policy lands from them in Drake's Simulator, as the study's
+Monte Carlo does. Writes benchmarks/results/training_variants.json (``--name``: another
+name there).
 """
 
 from __future__ import annotations
@@ -30,24 +32,24 @@ from benchmarks.record import save  # noqa: E402
 from landers.errors import InputError  # noqa: E402
 
 
-def _gaps(policy: Path, mc, expert, reference) -> np.ndarray:
+def _gaps(policy: Path, mc, expert, cache: Path) -> np.ndarray:
     from certification.monte_carlo import run_monte_carlo
 
     r = run_monte_carlo(policy, policy.parent / "nnlf.pt", mc, workers=2, expert_settings=expert,
-                        reference=reference, progress=False)
+                        cache_dir=cache, progress=False)
     g = np.array([row["fuel_gap_pct"] for row in r.rows])
     return g, int(r.summary["landed"])
 
 
 def main() -> int:
-    from certification.monte_carlo import expert_reference_from_dataset
     from pinpoint.settings import settings_from_record
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("runs", nargs="+", metavar="NAME=RUN", help="a variant's name and its run folder")
-    ap.add_argument("--reference", required=True, help="the run folder whose dataset's test split gives the states")
     ap.add_argument("--lander", default="point-mass")
-    ap.add_argument("--landings", type=int, default=240, help="common initial states (at most the test split's)")
+    ap.add_argument("--landings", type=int, default=240, help="common initial states")
+    ap.add_argument("--seed", type=int, default=3024, help="their generator's seed")
+    ap.add_argument("--cache", default="runs/training_variants", help="folder of the expert fuel cache")
     ap.add_argument("--name", default="training_variants", help="the result file's name in benchmarks/results/")
     args = ap.parse_args()
     variants = []
@@ -56,19 +58,25 @@ def main() -> int:
         if not sep or not (Path(path) / args.lander / "policy.pt").exists():
             raise InputError(f"argument {item!r}: give NAME=RUN with RUN/{args.lander}/policy.pt")
         variants.append((name, Path(path)))
-    ref_run = Path(args.reference)
-    ref_settings = settings_from_record(json.loads((ref_run / "settings.json").read_text())).for_lander(args.lander)
-    reference = expert_reference_from_dataset(ref_run / args.lander / "data", args.lander, ref_settings.data.expert)
-    n = min(args.landings, len(reference.fuel))
-    mc = dataclasses.replace(ref_settings.monte_carlo, landings=n, expert_fuel_landings=n)
+    if args.landings < 20:
+        raise InputError(f"argument --landings must be >= 20 (a median and a 95th percentile), got {args.landings}")
+    first = settings_from_record(json.loads((variants[0][1] / "settings.json").read_text())).for_lander(args.lander)
+    expert = first.data.expert
+    n = args.landings
+    mc = dataclasses.replace(first.monte_carlo, landings=n, expert_fuel_landings=n, seed=args.seed)
+    cache = Path(args.cache)
+    cache.mkdir(parents=True, exist_ok=True)
     rows = []
     for name, run in variants:
         s = settings_from_record(json.loads((run / "settings.json").read_text())).for_lander(args.lander)
+        if s.data.expert != expert:
+            raise InputError(f"argument {name}={run}: its expert settings differ from the first variant's, so one "
+                             "expert fuel cannot judge both")
         rep = json.loads((run / "report.json").read_text())[args.lander]
         cl, xmc, own = rep["certificates"]["nnlf_closed_loop"], rep["certificates"]["nnlf_mc_test"], rep["monte_carlo"]
         d = run / args.lander
-        final, landed = _gaps(d / "policy.pt", mc, ref_settings.data.expert, reference)
-        clone, _ = _gaps(d / "policy_pretrained.pt", mc, ref_settings.data.expert, reference)
+        final, landed = _gaps(d / "policy.pt", mc, expert, cache)
+        clone, _ = _gaps(d / "policy_pretrained.pt", mc, expert, cache)
         final, clone = final[np.isfinite(final)], clone[np.isfinite(clone)]
         rows.append([name, s.data.trajectories_for(args.lander), s.imitation.max_epochs, s.refinement.steps,
                      s.constrained.rollout_weight, xmc["fraction"], cl["state_fraction"],
@@ -81,11 +89,11 @@ def main() -> int:
         "X_MC P(V̇≤0)", "closed-loop states V̇≤0", "states V̇>0", "landed (own MC)", "fuel gap median % (own MC)",
         "fuel gap p95 % (own MC)", "common states landed", "final policy: fuel gap median % (common)",
         "final policy: p95 % (common)", "clone: fuel gap median % (common)", "clone: p95 % (common)"], rows,
-        notes=[f"Common states: the first {n} test trajectories of {ref_run}'s dataset, each landed in Drake's "
-               "Simulator by every variant's policy (the final policy.pt and the clone policy_pretrained.pt); the "
-               "fuel gap is against those trajectories' expert fuel. 'Own MC': each run's report (its Monte Carlo's "
-               "60 fuel landings from its own test split, 200 landings for landed and the closed-loop states). "
-               "All shares are sampled estimates."])
+        notes=[f"Common states: {n} uniform draws of the initial-condition box (seed {args.seed}, which no run "
+               "trained on), each landed in Drake's Simulator by every variant's policy (the final policy.pt and the "
+               "clone policy_pretrained.pt); the fuel gap is against the expert solved from each. 'Own MC': each "
+               "run's report (its Monte Carlo's 60 fuel landings from its own test split, 200 landings for landed and "
+               "the closed-loop states). All shares are sampled estimates."])
     return 0
 
 

@@ -15,10 +15,10 @@ from pinpoint.settings import StudySettings
 SECONDS_PER_SOLVE = {"point-mass": 1.6, "rigid-body": 5.3}
 """Wall seconds per expert solve and worker at IPOPT tol 1e-8 with ``expert.backend:
 drake``; tol 1e-5 halves them."""
-# The exact backend: the point mass's from the data stage of a fresh clone's command 1 at
-# 2 workers (c5696a0: 1,080 solves at tol 1e-5), the rigid body's scaled by the two
-# landers' median solves in benchmarks/expert.py.
-SECONDS_PER_SOLVE_EXACT = {"point-mass": 0.16, "rigid-body": 0.08}
+# The exact backend, from the data stages of fresh clones at 2 workers and tol 1e-5: the
+# point mass's 1,080 solves of command 1 (c5696a0), the rigid body's 360 of `--lander
+# both` (4ad60b8).
+SECONDS_PER_SOLVE_EXACT = {"point-mass": 0.16, "rigid-body": 0.3}
 """The same with ``expert.backend: exact``."""
 SECONDS_PER_CLONING_STEP = 1.4e-3  # cloning: per Adam step ...
 SECONDS_PER_CLONING_PAIR = 2.8e-6  # ... plus per pair in it
