@@ -14,6 +14,9 @@ counted in boxes at the quick preset's rate, verification.boxes_per_minute, so a
 machine proves the same levels, later), the reach certificate gets the other as a count
 of boxes, converted from the rate of a timed pilot search on this machine. Each budget
 starts from scratch (no checkpoint carried over); its wall time is reported beside it.
+The verifier and the reach certificate otherwise take the run's own settings for the
+lander (settings.json, with the preset's per-lander values, e.g. the rigid body's first
+shell).
 The SOS program's quadratic (candidate quadratic_sdp) comes from the run's sos.json, as
 in the verify stage. Each quadratic candidate also gets its Jacobian funnel
 (certification/verification/jacobian.py) with JACOBIAN_BOXES_PER_MINUTE boxes per
@@ -113,7 +116,10 @@ def _run_rows(run: Path, args, notes: list) -> list:
     law = terminal_law(spec, tol, law_settings) if law_settings is not None else None
     report = json.loads((run / "report.json").read_text()) if (run / "report.json").exists() else {}
     fuel = ((report.get(spec.name) or {}).get("monte_carlo") or {}).get("fuel_gap_median_pct")
-    reach = ReachSettings()
+    # The run's own settings for the lander (the preset's per-lander verification and reach
+    # settings included), with only the budget replaced below.
+    own = study.for_lander(spec.name) if study is not None else None
+    reach = own.reach if own is not None else ReachSettings()
     rate = pilot_rate(policy, reach, tol)
     print(f"{run}: reach search {rate:.0f} boxes/s on this machine")
     notes.append(f"Run folder {run}; reach search rate {rate:.0f} boxes/s (pilot).")
@@ -121,8 +127,9 @@ def _run_rows(run: Path, args, notes: list) -> list:
     for minutes in args.minutes:
         with tempfile.TemporaryDirectory() as tmp:
             wall = time.perf_counter()
-            vs = VerificationSettings(budget_minutes=minutes / 2, boxes_per_minute=BOXES_PER_MINUTE,
-                                      jacobian_boxes=int(JACOBIAN_BOXES_PER_MINUTE * minutes / 2))
+            vs = dataclasses.replace(own.verification if own is not None else VerificationSettings(),
+                                     budget_minutes=minutes / 2, boxes_per_minute=BOXES_PER_MINUTE,
+                                     jacobian_boxes=int(JACOBIAN_BOXES_PER_MINUTE * minutes / 2))
             ver = verify_lander(policy, V, vs, tol, spec.domain_lower, spec.domain_upper, sdp_P,
                                 checkpoint_dir=Path(tmp), progress=False, scheduler=args.scheduler,
                                 terminal_S=None if law is None else law.S)
