@@ -63,3 +63,15 @@ def test_readme_example_runs(tmp_path):
     path = tmp_path / "policy.pt"
     PolicyNetwork("point-mass").save(path)
     exec(compile(code.replace("runs/quick/point-mass/policy.pt", str(path)), "README.md", "exec"), {})
+
+
+def test_a_share_near_one_keeps_its_distance_from_one():
+    """0.99897 misses a 0.999 target; its table cell must not read 0.999 (four significant
+    digits did). Other numbers keep four significant digits."""
+    assert docs._cell(0.99897) == "0.99897"
+    assert docs._cell(0.9999292256) == "0.9999292"
+    assert docs._cell(0.9997) == "0.9997"
+    assert docs._cell(0.99) == "0.99"
+    assert docs._cell(1.0) == "1"
+    assert docs._cell(0.98765) == "0.9877"
+    assert docs._cell(2.3364803766) == "2.336"
