@@ -98,4 +98,8 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except InputError as e:  # bad arguments: one line, exit 2
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
