@@ -32,7 +32,8 @@ from benchmarks.record import save  # noqa: E402
 from landers.errors import InputError  # noqa: E402
 
 
-def _gaps(policy: Path, mc, expert, cache: Path) -> np.ndarray:
+def _gaps(policy: Path, mc, expert, cache: Path) -> tuple[np.ndarray, int]:
+    """Fuel gaps [%] of the landings from mc's states (NaN where none) and the landed count."""
     from certification.monte_carlo import run_monte_carlo
 
     r = run_monte_carlo(policy, policy.parent / "nnlf.pt", mc, workers=2, expert_settings=expert,
