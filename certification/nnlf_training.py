@@ -96,6 +96,10 @@ class ConstrainedSettings:
     learning_rate: float = 1e-3
     validation_samples: int = 100000
     """Fixed validation X_MC for the lambda update and the stopping rule."""
+    validation_pairs: int = 0
+    """Validation pairs for MSE_val, a fixed draw (seeded by ``seed``) of the validation
+    split, scored after every episode [-]; 0: the whole split (the paper's). A policy pass
+    over 10^5 pairs costs more than the V_dot validation over as many X_MC states."""
     stop_after: int = 5
     """Stop after this many consecutive episodes with max V_dot_val < 0 and MSE_val < mse_threshold."""
     mse_threshold: float = 0.5
@@ -129,6 +133,8 @@ class ConstrainedSettings:
             ("learning_rate", self.learning_rate > 0, "must be > 0"),
             ("policy_learning_rate", self.policy_learning_rate >= 0, "must be >= 0"),
             ("validation_samples", self.validation_samples >= 1, "must be >= 1"),
+            ("validation_pairs", int(self.validation_pairs) == self.validation_pairs and self.validation_pairs >= 0,
+             "must be an integer >= 0 (0: the whole validation split)"),
             ("stop_after", self.stop_after >= 1, "must be >= 1"),
             ("mse_threshold", self.mse_threshold > 0, "must be > 0 N^2"),
             ("lambda_initial", self.lambda_initial >= 0, "must be >= 0"),
@@ -535,6 +541,9 @@ def _constrained_training(V, policy, spec, X, U, Xv, Uv, s: ConstrainedSettings,
     stopping_pairs = "validation"
     if len(Xv) == 0:
         Xv, Uv, stopping_pairs = X, U, "training"
+    if 0 < s.validation_pairs < len(Xv):
+        keep = np.sort(np.random.default_rng([s.seed, 98]).choice(len(Xv), s.validation_pairs, replace=False))
+        Xv, Uv = Xv[keep], Uv[keep]
     Xt = torch.as_tensor(X, dtype=torch.float32, device=dev)
     Ut = torch.as_tensor(U, dtype=torch.float32, device=dev)
     Xvt = torch.as_tensor(Xv, dtype=torch.float32, device=dev)

@@ -24,6 +24,8 @@ SECONDS_PER_CLONING_STEP = 1.4e-3  # cloning: per Adam step ...
 SECONDS_PER_CLONING_PAIR = 2.8e-6  # ... plus per pair in it
 SAMPLES_PER_SECOND = 90000.0  # V_dot with gradients (NNLF steps, local decay)
 ONE_THREAD_SLOWDOWN = 2.2  # the same on one torch thread: NNLF step 1 beside the refinement
+CLONING_ONE_THREAD_SLOWDOWN = 1.15  # the cloning on one torch thread against two (its 8 epochs on
+# command 1's 422,400 pairs: 15.3 s against 13.3 s), when NNLF step 1 runs beside it
 CO_TRAINING_SAMPLES_PER_SECOND = 66000.0  # V_dot, the imitation term and both networks' gradients
 EVALUATIONS_PER_SECOND = 270000.0  # V_dot without gradients (local decay's validation and mining)
 ROLLOUTS_PER_SECOND = 1190.0  # with gradients at 0.04 s RK4 steps, one torch thread (shrinking batches;
@@ -36,8 +38,8 @@ def estimate_seconds(s: StudySettings, lander: str, workers: int, threads: int =
     """{stage: seconds on the critical path} for ``lander`` with ``workers`` processes for
     the campaigns and ``threads`` torch threads in the lander's process (1 for each
     lander of `--lander both`). NNLF step 1 (``train.nnlf_expert``) counts only what it
-    adds beside the refinement when it runs there, on the core the refinement leaves idle
-    (pinpoint.stages.start_nnlf_expert)."""
+    adds beside the cloning or the refinement when it runs there, on the core they leave
+    it (pinpoint.stages.stage_train)."""
     rates = SECONDS_PER_SOLVE_EXACT if s.data.expert.backend == "exact" else SECONDS_PER_SOLVE
     per_solve = rates[get_spec(lander).name]
     if s.data.expert.tolerance >= 1e-5:
@@ -52,9 +54,13 @@ def estimate_seconds(s: StudySettings, lander: str, workers: int, threads: int =
     con = s.constrained.max_episodes * s.constrained.samples_per_episode * 2 / CO_TRAINING_SAMPLES_PER_SECOND
     rollouts_per_second = ROLLOUTS_PER_SECOND * s.refinement.time_step / 0.04
     refine = min(s.refinement.steps * s.refinement.batch_size / rollouts_per_second, 60 * s.refinement.max_minutes)
-    beside = s.nnlf_step1_beside_refinement(threads)
-    if beside or threads == 1:
+    beside_cloning = s.nnlf_step1_beside_cloning(threads)
+    beside = not beside_cloning and s.nnlf_step1_beside_refinement(threads)
+    if beside or beside_cloning or threads == 1:
         step1 *= ONE_THREAD_SLOWDOWN
+    if beside_cloning:
+        bc *= CLONING_ONE_THREAD_SLOWDOWN
+        step1 = max(0.0, step1 - min(bc, 60 * s.imitation.max_minutes))
     if beside:
         step1 = max(0.0, step1 - refine)
     if s.constrained.rollout_weight > 0:

@@ -107,7 +107,7 @@ class Run:
         the stage was cached)."""
         done, key = self._cached(lander, name, key_material, outputs, log)
         if done is not None:
-            return StartedStage(lambda: done, lambda: None)
+            return StartedStage(lambda: done, lambda: None, running=False)
         log(f"[{lander}] {name}: running {where}")
         task = start()
 
@@ -153,8 +153,10 @@ class StartedStage:
     """A stage started by :meth:`Run.stage_started`: ``result()`` finishes and records it
     (once; later calls return the same record), ``cancel()`` stops its task unrecorded."""
 
-    def __init__(self, result: Callable[[], dict], cancel: Callable[[], None]):
+    def __init__(self, result: Callable[[], dict], cancel: Callable[[], None], running: bool = True):
         self._result, self._cancel, self._record = result, cancel, None
+        self.running = running
+        """Whether its task runs (False: the stage was cached)."""
 
     def result(self) -> dict:
         if self._record is None:

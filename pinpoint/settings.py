@@ -118,6 +118,14 @@ class StudySettings:
         runs and leaves one of them idle (its rollouts use refinement.rollout_threads)."""
         return self.device == "cpu" and self.refinement.steps > 0 and threads > self.refinement.rollout_threads
 
+    def nnlf_step1_beside_cloning(self, threads: int) -> bool:
+        """Whether NNLF step 1 runs in a background process beside the cloning, for a
+        lander's process with ``threads`` torch threads: on the CPU, when no refinement
+        runs (so none has a core to spare) and there are at least two threads. The
+        cloning then runs on ``threads - 1`` of them: its small batches gain little from
+        a second thread (benchmarks/training_steps.py), where step 1's gain much."""
+        return self.device == "cpu" and self.refinement.steps == 0 and threads >= 2
+
     def validate(self) -> None:
         """Raises InputError naming the first bad setting (section.field)."""
         if self.preset not in PRESETS:
@@ -165,6 +173,7 @@ def preset(name: str) -> StudySettings:
         s.constrained.samples_per_episode = 20000
         s.constrained.batch_size = 4000
         s.constrained.validation_samples = 20000
+        s.constrained.validation_pairs = 20000  # MSE_val on as many validation pairs
         s.constrained.max_minutes = 30.0
         s.refinement.steps = 600
         # RK4 at 0.08 s halves the rollouts' cost (they are most of the refinement and the

@@ -206,7 +206,10 @@ def load_training_pairs(run: Run, lander: str, s: StudySettings, data: Path, ter
 
 
 def stage_imitation(run: Run, lander: str, s: StudySettings, pairs: TrainingPairs, log: Log = print) -> dict:
-    """Behavioral cloning -> policy_pretrained.pt, bc_log.json."""
+    """Behavioral cloning -> policy_pretrained.pt, bc_log.json (on this process's torch
+    threads, which the record gives)."""
+    import torch
+
     d = run.lander_dir(lander)
 
     def fn():
@@ -215,7 +218,7 @@ def stage_imitation(run: Run, lander: str, s: StudySettings, pairs: TrainingPair
         res.policy.save(d / "policy_pretrained.pt", {"best_epoch": res.best_epoch})
         write_json_atomic(d / "bc_log.json", {"train_loss": res.train_loss, "validation_loss": res.validation_loss,
                                               "best_epoch": res.best_epoch, "seconds": res.seconds})
-        return {"best_epoch": res.best_epoch, "device": s.device}
+        return {"best_epoch": res.best_epoch, "device": s.device, "threads": torch.get_num_threads()}
 
     key = {"data": pairs.data_key, "imitation": dataclasses.asdict(s.imitation)}
     if pairs.terminal_key is not None:  # absent when unused, so earlier runs stay cached
@@ -281,33 +284,31 @@ def nnlf_expert_task(spec, X: np.ndarray, U: np.ndarray, settings, folder: str, 
     return {"seconds": time.perf_counter() - start, "threads": torch.get_num_threads()}
 
 
-def start_nnlf_expert(run: Run, lander: str, s: StudySettings, pairs: TrainingPairs, log: Log = print):
+def start_nnlf_expert(run: Run, lander: str, s: StudySettings, pairs: TrainingPairs, log: Log = print,
+                      beside: Optional[str] = None):
     """Starts NNLF step 1 -> nnlf_step1.pt, nnlf_step1_log.json; returns its StartedStage
-    (``result()``: the stage's record, once step 1 is done).
+    (``result()``: the stage's record, once step 1 is done; ``running`` whether it runs
+    now, False when it was cached).
 
-    Step 1 needs the expert pairs only, not the policy. When the refinement leaves a core
-    idle (its rollouts run on ``refinement.rollout_threads`` of this process's torch
-    threads, on the CPU), step 1 runs on that core in a background process with one torch
-    thread, beside the refinement; otherwise it runs here, now, on this process's threads.
-    Its numbers depend on that thread count (the stage records it), as every torch
-    stage's do. It starts after the cloning, which uses every thread."""
-    import torch
-
+    Step 1 needs the expert pairs only, not the policy. ``beside`` names the foreground
+    work that leaves it a core ("the cloning" or "the refinement"): step 1 then runs on
+    that core in a background process with one torch thread; with None it runs here, now,
+    on this process's threads. Its numbers depend on that thread count (the stage records
+    it), as every torch stage's do."""
     d = str(run.lander_dir(lander))
-    spare = s.nnlf_step1_beside_refinement(torch.get_num_threads())
 
     def start():
-        if spare:  # no progress bar: it would draw over the refinement's
+        if beside:  # no progress bar: it would draw over the foreground's
             from controllers.parallel import BackgroundTask
 
             return BackgroundTask(nnlf_expert_task, pairs.spec, pairs.X, pairs.U, s.nnlf, d, s.device, False,
                                   niceness=0)
         return FinishedTask(nnlf_expert_task(pairs.spec, pairs.X, pairs.U, s.nnlf, d, s.device))
 
-    where = ("in a background process (one torch thread) beside the refinement" if spare
-             else "(the expert pairs)")
+    where = f"in a background process (one torch thread) beside {beside}" if beside else "(the expert pairs)"
     return run.stage_started(lander, "train.nnlf_expert", _nnlf_expert_key(s, pairs),
-                             ["nnlf_step1.pt", "nnlf_step1_log.json"], start, log, where, {"background": spare})
+                             ["nnlf_step1.pt", "nnlf_step1_log.json"], start, log, where,
+                             {"background": bool(beside)})
 
 
 def stage_nnlf(run: Run, lander: str, s: StudySettings, pairs: TrainingPairs, policy_file: str, upstream: dict,
@@ -407,11 +408,30 @@ def stage_train(run: Run, lander: str, s: StudySettings, data: Path, log: Log = 
     ``terminal``: a terminal-phase dataset whose train and validation pairs join those
     of ``data``; the test split is always ``data``'s."""
     d = run.lander_dir(lander)
+    import torch
+
+    from controllers.training_loop import torch_threads
+
     pairs = load_training_pairs(run, lander, s, data, terminal, log)
-    bc = stage_imitation(run, lander, s, pairs, log)
+    threads = torch.get_num_threads()
     refine = s.refinement.steps > 0
+    # NNLF step 1 needs the expert pairs only: it runs beside the cloning (on a core the
+    # cloning gives up) or beside the refinement (on the core its rollouts leave idle)
+    # when either leaves one, else in line after the cloning.
+    expert = None
+    if s.nnlf_step1_beside_cloning(threads):
+        expert = start_nnlf_expert(run, lander, s, pairs, log, beside="the cloning")
+    try:
+        with torch_threads(threads - 1 if expert is not None and expert.running else threads):
+            bc = stage_imitation(run, lander, s, pairs, log)
+    except BaseException:
+        if expert is not None:
+            expert.cancel()
+        raise
     policy_file, upstream = "policy_pretrained.pt", bc
-    expert = start_nnlf_expert(run, lander, s, pairs, log)
+    if expert is None:
+        spare = s.nnlf_step1_beside_refinement(threads)
+        expert = start_nnlf_expert(run, lander, s, pairs, log, beside="the refinement" if spare else None)
     try:
         if refine:
             upstream = stage_refinement(run, lander, s, pairs, bc, log)

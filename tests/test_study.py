@@ -327,7 +327,8 @@ def test_nnlf_step1_beside_the_refinement_equals_it_in_line(tiny_run, root, tmp_
     pairs = load_training_pairs(Run(tiny_run), "point-mass", s, d / "data", d / "data_terminal", log=lambda m: None)
     logs = []
     with torch_threads(2):
-        rec = start_nnlf_expert(Run(tmp_path / "beside"), "point-mass", s, pairs, logs.append).result()
+        rec = start_nnlf_expert(Run(tmp_path / "beside"), "point-mass", s, pairs, logs.append,
+                                beside="the refinement").result()
     assert rec["background"] and rec["threads"] == 1 and rec["seconds"] > 0, rec
     assert "background process" in logs[0]
     with torch_threads(1):
@@ -338,10 +339,44 @@ def test_nnlf_step1_beside_the_refinement_equals_it_in_line(tiny_run, root, tmp_
     nets = [torch.load(f, weights_only=True)["state_dict"] for f in files]
     assert all(torch.equal(nets[0][k], other[k]) for other in nets[1:] for k in nets[0])
     with torch_threads(2):
-        start_nnlf_expert(Run(tmp_path / "beside"), "point-mass", s, pairs, logs.append).result()
+        again = start_nnlf_expert(Run(tmp_path / "beside"), "point-mass", s, pairs, logs.append, beside="the refinement")
+        assert not again.running
+        again.result()
     assert "train.nnlf_expert: cached" in logs[-1]
     timings = json.loads((tmp_path / "beside" / "report.json").read_text())["point-mass"]["timings"]
     assert [k for k in timings if k.startswith("train.nnlf_expert (in a background process")], timings
+
+
+def test_nnlf_step1_runs_beside_the_cloning_when_no_refinement_runs(tiny_run, root, tmp_path):
+    """Without a refinement and with 2 torch threads, NNLF step 1 runs in a background
+    process beside the cloning, which gives it one of the threads: both stages record one
+    thread, step 1 trains the network it trains in line on one thread (the tiny run's),
+    and the training goes on to the final policy."""
+    import dataclasses
+
+    import torch
+
+    from controllers.training_loop import torch_threads
+    from pinpoint.run_folder import Run
+    from pinpoint.settings import load_settings
+    from pinpoint.stages import stage_train
+
+    s = load_settings("quick", str(root / "tests" / "tiny.yaml")).for_lander("point-mass")
+    s = dataclasses.replace(s, refinement=dataclasses.replace(s.refinement, steps=0))
+    d = tiny_run / "point-mass"
+    logs = []
+    run = Run(tmp_path / "run")
+    with torch_threads(2):
+        stage_train(run, "point-mass", s, d / "data", logs.append, terminal=d / "data_terminal")
+        assert torch.get_num_threads() == 2  # the cloning's thread came back
+    stages = run.stages("point-mass")
+    assert stages["train.nnlf_expert"]["background"] and stages["train.nnlf_expert"]["threads"] == 1, stages
+    assert stages["train.imitation"]["threads"] == 1, stages["train.imitation"]
+    assert any("beside the cloning" in m for m in logs), logs
+    assert "train.refinement" not in stages and (run.lander_dir("point-mass") / "policy.pt").exists()
+    mine = torch.load(run.lander_dir("point-mass") / "nnlf_step1.pt", weights_only=True)["state_dict"]
+    inline = torch.load(d / "nnlf_step1.pt", weights_only=True)["state_dict"]
+    assert all(torch.equal(mine[k], inline[k]) for k in inline)
 
 
 def test_train_certify_simulate_sos_verify_from_the_cli(tiny_run, root, tmp_path):
