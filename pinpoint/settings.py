@@ -222,12 +222,16 @@ def preset(name: str) -> StudySettings:
                                      "constrained": {"rollout_weight": 0.15}}
         s.certificates.xmc_test_samples = 100000
         s.monte_carlo.landings = 200
-        # A minute and a half of branch and bound for the point mass, shared by the
-        # candidates (docs/verification.md). A round the budget cuts short still proves the
-        # least level left in its queue, so a shorter budget gives a smaller proved level,
-        # not an unsound one. The rigid body keeps two minutes (above): its NNLF needs them
-        # to close its first shell at one thread.
-        s.verification.budget_minutes = 1.5
+        # A minute of branch and bound for the point mass, shared by the candidates
+        # (docs/verification.md), so that command 1 keeps its 8 minutes. A round the budget
+        # cuts short still proves the least level left in its queue, so a shorter budget
+        # gives a smaller proved level, not an unsound one; benchmarks/certified_landing.py
+        # runs the long budgets. The rigid body keeps two minutes (above): its NNLF needs
+        # them to close its first shell at one thread.
+        s.verification.budget_minutes = 1.0
+        # One train-and-prove round of the reach certificate (its counterexample-guided
+        # rounds run in benchmarks/reach.py and the paper preset).
+        s.reach.rounds = 1
         # The budget counts boxes, not seconds, so that two runs prove the same levels.
         # The rate is chosen so that the NNLF's share takes about its minutes of wall time
         # on this machine kind's two cores (benchmarks/verification.py measures the
