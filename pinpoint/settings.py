@@ -167,9 +167,10 @@ def preset(name: str) -> StudySettings:
         s.nnlf.expert_steps = 800
         s.nnlf.policy_steps = 300
         s.nnlf.batch_size = 4000
-        # The point mass: 100 episodes, where its validation share with V_dot <= 0 has
-        # flattened; fewer cost the closed-loop target. The rigid body keeps 200 (below).
-        s.constrained.max_episodes = 100
+        # The point mass: 70 episodes. Its validation share with V_dot <= 0 has flattened
+        # by then, and at three seeds 70 met the sampled targets that 100 met at two (the
+        # local decay after it does the rest). The rigid body keeps 200 (below).
+        s.constrained.max_episodes = 70
         s.constrained.samples_per_episode = 20000
         s.constrained.batch_size = 4000
         s.constrained.validation_samples = 20000
