@@ -223,13 +223,14 @@ def preset(name: str) -> StudySettings:
                                      "constrained": {"rollout_weight": 0.15}}
         s.certificates.xmc_test_samples = 100000
         s.monte_carlo.landings = 200
-        # A minute of branch and bound for the point mass, shared by the candidates
-        # (docs/verification.md), so that command 1 keeps its 8 minutes. A round the budget
-        # cuts short still proves the least level left in its queue, so a shorter budget
-        # gives a smaller proved level, not an unsound one; benchmarks/certified_landing.py
-        # runs the long budgets. The rigid body keeps two minutes (above): its NNLF needs
-        # them to close its first shell at one thread.
-        s.verification.budget_minutes = 1.0
+        # A minute and a half of branch and bound for the point mass, shared by the
+        # candidates (docs/verification.md). A round the budget cuts short still proves the
+        # least level left in its queue, so a shorter budget gives a smaller proved level,
+        # not an unsound one (at one minute the Lyapunov-equation quadratic's first shell
+        # did not close); benchmarks/certified_landing.py runs the long budgets. The rigid
+        # body keeps two minutes (above): its NNLF needs them to close its first shell at
+        # one thread.
+        s.verification.budget_minutes = 1.5
         # One train-and-prove round of the reach certificate (its counterexample-guided
         # rounds run in benchmarks/reach.py and the paper preset).
         s.reach.rounds = 1
