@@ -80,14 +80,14 @@ def main() -> int:
         clone, _ = _gaps(d / "policy_pretrained.pt", mc, expert, cache)
         final, clone = final[np.isfinite(final)], clone[np.isfinite(clone)]
         rows.append([name, s.data.trajectories_for(args.lander), s.imitation.max_epochs, s.refinement.steps,
-                     s.constrained.rollout_weight, xmc["fraction"], cl["state_fraction"],
+                     s.constrained.rollout_weight, s.constrained.max_episodes, xmc["fraction"], cl["state_fraction"],
                      cl["states"] - cl["states_satisfied"], own["landed_fraction"], own["fuel_gap_median_pct"],
                      own["fuel_gap_p95_pct"], f"{landed}/{n}", float(np.median(final)), float(np.percentile(final, 95)),
                      float(np.median(clone)), float(np.percentile(clone, 95))])
         print(rows[-1], flush=True)
     save(args.name, f"Training variants of the {args.lander}", [
         "variant", "box trajectories", "cloning epochs", "refinement steps", "co-training rollout weight",
-        "X_MC P(V̇≤0)", "closed-loop states V̇≤0", "states V̇>0", "landed (own MC)", "fuel gap median % (own MC)",
+        "co-training episodes", "X_MC P(V̇≤0)", "closed-loop states V̇≤0", "states V̇>0", "landed (own MC)", "fuel gap median % (own MC)",
         "fuel gap p95 % (own MC)", "common states landed", "final policy: fuel gap median % (common)",
         "final policy: p95 % (common)", "clone: fuel gap median % (common)", "clone: p95 % (common)"], rows,
         notes=[f"Common states: {n} uniform draws of the initial-condition box (seed {args.seed}, which no run "
