@@ -93,8 +93,8 @@ def main() -> int:
         notes=[f"Common states: {n} uniform draws of the initial-condition box (seed {args.seed}, which no run "
                "trained on), each landed in Drake's Simulator by every variant's policy (the final policy.pt and the "
                "clone policy_pretrained.pt); the fuel gap is against the expert solved from each. 'Own MC': each "
-               "run's report (its Monte Carlo's 60 fuel landings from its own test split, 200 landings for landed and "
-               "the closed-loop states). All shares are sampled estimates."])
+               "run's report (its Monte Carlo's fuel landings, from its own test split, and its landings for landed "
+               "and the closed-loop states). All shares are sampled estimates."])
     return 0
 
 
