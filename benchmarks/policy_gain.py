@@ -25,7 +25,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks.record import save  # noqa: E402
+from benchmarks.record import named_runs, save  # noqa: E402
 from landers.errors import InputError  # noqa: E402
 
 
@@ -72,12 +72,7 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=7, help="their initial states' generator seed")
     ap.add_argument("--name", default="policy_gain", help="the result file's name in benchmarks/results/")
     args = ap.parse_args()
-    runs = []
-    for item in args.runs:
-        name, sep, path = item.partition("=")
-        if not sep or not (Path(path) / args.lander / "policy.pt").exists():
-            raise InputError(f"argument {item!r}: give NAME=RUN with RUN/{args.lander}/policy.pt")
-        runs.append((name, Path(path)))
+    runs = named_runs(args.runs, args.lander)
     if args.rollouts < 1 or not args.horizon > 0:
         raise InputError("arguments --rollouts must be >= 1 and --horizon > 0 [s]")
     rows = []

@@ -38,6 +38,20 @@ def commit() -> str:
     return checkout_commit()
 
 
+def named_runs(items: list, lander: str) -> list:
+    """[(NAME, RUN folder)] from NAME=RUN arguments, each RUN holding RUN/<lander>/policy.pt;
+    a bad one raises InputError naming it (the scripts print it in one line, exit 2)."""
+    from landers.errors import InputError
+
+    runs = []
+    for item in items:
+        name, sep, path = item.partition("=")
+        if not sep or not (Path(path) / lander / "policy.pt").exists():
+            raise InputError(f"argument {item!r}: give NAME=RUN with RUN/{lander}/policy.pt")
+        runs.append((name, Path(path)))
+    return runs
+
+
 def print_table(columns: list, rows: list) -> None:
     """The table as aligned text."""
     cells = [[str(c) for c in columns]] + [[_cell(v) for v in r] for r in rows]

@@ -28,7 +28,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks.record import save  # noqa: E402
+from benchmarks.record import named_runs, save  # noqa: E402
 from landers.errors import InputError  # noqa: E402
 
 
@@ -53,12 +53,7 @@ def main() -> int:
     ap.add_argument("--cache", default="runs/training_variants", help="folder of the expert fuel cache")
     ap.add_argument("--name", default="training_variants", help="the result file's name in benchmarks/results/")
     args = ap.parse_args()
-    variants = []
-    for item in args.runs:
-        name, sep, path = item.partition("=")
-        if not sep or not (Path(path) / args.lander / "policy.pt").exists():
-            raise InputError(f"argument {item!r}: give NAME=RUN with RUN/{args.lander}/policy.pt")
-        variants.append((name, Path(path)))
+    variants = named_runs(args.runs, args.lander)
     if args.landings < 20:
         raise InputError(f"argument --landings must be >= 20 (a median and a 95th percentile), got {args.landings}")
     first = settings_from_record(json.loads((variants[0][1] / "settings.json").read_text())).for_lander(args.lander)
