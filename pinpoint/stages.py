@@ -407,11 +407,11 @@ def stage_train(run: Run, lander: str, s: StudySettings, data: Path, log: Log = 
 
     ``terminal``: a terminal-phase dataset whose train and validation pairs join those
     of ``data``; the test split is always ``data``'s."""
-    d = run.lander_dir(lander)
     import torch
 
     from controllers.training_loop import torch_threads
 
+    d = run.lander_dir(lander)
     pairs = load_training_pairs(run, lander, s, data, terminal, log)
     threads = torch.get_num_threads()
     refine = s.refinement.steps > 0
