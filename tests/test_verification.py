@@ -639,6 +639,26 @@ def test_a_box_budget_proves_the_same_levels_twice():
     assert not runs[0]["wall_guard_fired"]
 
 
+def test_a_resumed_verification_charges_its_checkpoints_seconds_to_the_shared_budget(tmp_path):
+    """verify_lander run again on its own checkpoints (a stage resumed after a stop): the
+    seconds the first candidate's checkpoint brings count against the shared budget, so
+    the next candidate gets the share it had in the first run, not the first's too."""
+    policy = _pd_policy(bump=0.0)
+    S = 2.0 * lyapunov_equation_P(policy)  # a second quadratic, verified after the first
+    s = VerificationSettings(candidates=("quadratic_lyapunov", "quadratic_lqr"), budget_minutes=0.1,
+                             boxes_per_minute=60000, jacobian_boxes=0, check_samples=0, sample_states=1000,
+                             processes=1)
+    runs = [verify_lander(policy, None, s, LandingTolerances(), policy.spec.domain_lower, policy.spec.domain_upper,
+                          checkpoint_dir=tmp_path, progress=False, log=lambda m: None, terminal_S=S)
+            for _ in range(2)]
+    first, again = runs
+    assert first["quadratic_lyapunov"]["resumed_seconds"] == 0.0
+    assert again["quadratic_lyapunov"]["resumed_seconds"] > 0.5, "the second run did not resume"
+    assert first["quadratic_lqr"]["budget_seconds"] < 5.5  # the first candidate spent part of its half of 12 s
+    for name in ("quadratic_lyapunov", "quadratic_lqr"):
+        assert again[name]["budget_seconds"] == pytest.approx(first[name]["budget_seconds"], abs=0.05), name
+
+
 def test_a_well_damped_loop_gets_a_proved_funnel_around_the_tolerances_box():
     """The funnel quadratic of a well-damped loop (the PD law): its SDP's level ratio is
     close to the box's own (V = |x/h|^2 gives 6 in six dimensions), and the verifier,

@@ -169,8 +169,9 @@ def _verify_lander(policy, nnlf, settings, tolerances, domain_lower, domain_uppe
     order = [c for c in ("quadratic_half", "quadratic_sdp", "quadratic_lyapunov", "quadratic_lqr", "quadratic_funnel",
                          "nnlf")
              if c in settings.candidates]
+    resumed = 0.0  # seconds the candidates' checkpoints brought from an earlier call
     for i, name in enumerate(order):
-        per = max(total - (CLOCK.now() - clock), 0.0) / (len(order) - i)
+        per = max(total - (CLOCK.now() - clock) - resumed, 0.0) / (len(order) - i)
         candidate, why_not = made[name]
         sdp_seconds = 0.0
         if name == "quadratic_funnel":
@@ -217,6 +218,7 @@ def _verify_lander(policy, nnlf, settings, tolerances, domain_lower, domain_uppe
                    else f"not sound ({jacobian['reason']})") + f"; {jacobian['boxes']} boxes")
         search_share = per * (1 - size_share) - reserve - sdp_seconds
         rec = verify_candidate(problem, settings, search_share, ck, progress, log, scheduler, device)
+        resumed += rec.get("resumed_seconds", 0.0)
         if name == "quadratic_funnel":
             # Counterexample-guided: a state the search found with V_dot > -delta goes back
             # into the SDP, and its new P is proved in what is left of the share. The
@@ -241,6 +243,7 @@ def _verify_lander(policy, nnlf, settings, tolerances, domain_lower, domain_uppe
                 g2 = CandidateGraph(c2)
                 b2 = ClosedLoopBounds(g2, policy, spec, _branching_map(g2, policy, spec)[0], sample_device=device)
                 last = verify_candidate(p2, settings, search_share - spent, ck, progress, log, scheduler, device)
+                resumed += last.get("resumed_seconds", 0.0)
                 spent += last.get("seconds", 0.0)
                 tries.append(_attempt(last, f2))
                 if reach_of(last, f2) > reach_of(best[0], best[4]):

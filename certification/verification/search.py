@@ -375,6 +375,10 @@ def _verify_candidate(problem, settings, budget_seconds, checkpoint, progress, l
                   "tolerances": dataclasses.asdict(problem.tolerances)}
         key = _key(problem, settings)
         state = _load_checkpoint(checkpoint, key)
+        # The seconds a checkpoint brings were spent in an earlier call: the record says so,
+        # so that verify_lander charges them to the candidates' shared budget, and a resumed
+        # verification splits its budget as an uninterrupted one does.
+        record["resumed_seconds"] = float(state["seconds"]) if state is not None else 0.0
         if state is not None:
             log(f"{problem.name}: resuming round {state['round']} after {state['seconds']:.0f} s")
         else:
