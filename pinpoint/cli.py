@@ -256,7 +256,7 @@ def cmd_report(args) -> int:
 def cmd_run(args) -> int:
     from landers.spec import LANDER_NAMES, canonical_lander_name
     from pinpoint import stages
-    from pinpoint.estimate import estimate_line, estimate_seconds
+    from pinpoint.estimate import PIPELINE_STAGES, estimate_line, estimate_seconds, side_by_side_schedule
     from pinpoint.report import write_report
     from pinpoint.run_folder import Run
     from pinpoint.settings import load_settings
@@ -265,8 +265,11 @@ def cmd_run(args) -> int:
     _positive("--workers", args.workers)
     s = _with_device(load_settings(args.preset, args.config), args.device)
     run = Run(Path(args.out))
+    side_by_side = len(landers) > 1 and not args.one_lander_at_a_time
+    schedule = side_by_side_schedule(s, landers, args.workers) if side_by_side else {}
     with _locked(run.root, args):
-        stages.record_run_metadata(run, s, landers, sys.argv)
+        stages.record_run_metadata(run, s, landers, sys.argv,
+                                   {"all_cores_from": schedule} if side_by_side else None)
         workers = args.workers
         if args.scheduler:  # the campaigns and landings run on the cluster's worker threads
             from controllers.parallel import DaskExecutor
@@ -274,7 +277,6 @@ def cmd_run(args) -> int:
             probe = DaskExecutor(args.scheduler)
             workers = probe.workers
             probe.close()
-        side_by_side = len(landers) > 1 and not args.one_lander_at_a_time
         for lander in landers:  # side by side, each lander's process has one torch thread
             _log(f"[{lander}] {estimate_line(s, lander, workers, 1 if side_by_side else 2)}")
         start = time.perf_counter()
@@ -293,7 +295,10 @@ def cmd_run(args) -> int:
                 sl = s.for_lander(lander)
                 stages.stage_data(run, lander, sl, args.workers, _log, scheduler=args.scheduler)
                 stages.stage_terminal_data(run, lander, sl, args.workers, _log, scheduler=args.scheduler)
-            _landers_side_by_side(run.root, landers, s, share, args.scheduler)
+            for lander, stage in schedule.items():
+                _log(f"[{lander}] runs on every core from {stage} on, where the other landers are estimated to "
+                     "have finished")
+            _landers_side_by_side(run.root, landers, s, args.workers, args.scheduler, schedule, PIPELINE_STAGES)
         else:
             for lander in landers:
                 stages.lander_pipeline(run, lander, s.for_lander(lander), args.workers, _log, args.scheduler)
@@ -304,11 +309,11 @@ def cmd_run(args) -> int:
     return 0
 
 
-def _lander_process(root: str, lander: str, settings, workers: int, scheduler, position: int, parent: int) -> None:
-    """Child process of :func:`_landers_side_by_side`: one lander's stages, one torch thread.
-    Exits 2 with one line on bad input, like the CLI."""
-    import torch
-
+def _lander_process(root: str, lander: str, settings, share, scheduler, position: int, parent: int) -> None:
+    """Child process of :func:`_landers_side_by_side`: one lander's stages, each on the
+    threads and workers its schedule gives it (``share``, a pinpoint.threads.CoreShare:
+    one torch thread on two cores, all of them from the stage where the others are
+    estimated to have finished). Exits 2 with one line on bad input, like the CLI."""
     from controllers.parallel import die_with_parent
 
     die_with_parent(parent)
@@ -316,23 +321,32 @@ def _lander_process(root: str, lander: str, settings, workers: int, scheduler, p
     from pinpoint import stages
     from pinpoint.run_folder import Run
 
-    torch.set_num_threads(1)
+    share.adopt("data")
     label_progress_bars(f"[{lander}] ", position)
     try:
-        stages.lander_pipeline(Run(Path(root)), lander, settings.for_lander(lander), workers, _log, scheduler)
+        stages.lander_pipeline(Run(Path(root)), lander, settings.for_lander(lander), share.local_workers("data"), _log,
+                               scheduler, cores=share)
     except InputError as err:
         print(f"pinpoint: error: [{lander}] {str(err).strip().splitlines()[0]}", file=sys.stderr)
         sys.exit(2)
 
 
-def _landers_side_by_side(root: Path, landers: list, settings, workers: int, scheduler) -> None:
+def _landers_side_by_side(root: Path, landers: list, settings, workers: int, scheduler, schedule: dict,
+                          stage_order: tuple) -> None:
     """Runs each lander's stages in its own process (spawned, dying with this one) and
-    waits for all; a lander that fails stops the command once the others finish."""
+    waits for all; a lander that fails stops the command once the others finish. The
+    landers share the command's cores and ``workers`` local processes equally; a lander
+    in ``schedule`` ({lander: stage}) takes them all from that stage on."""
     import multiprocessing
     import os
 
+    from pinpoint.threads import CoreShare
+
     ctx = multiprocessing.get_context("spawn")
-    procs = [ctx.Process(target=_lander_process, args=(str(root), lander, settings, workers, scheduler, k, os.getpid()),
+    cores = int(RECORD.get("threads") or 1)
+    shares = {ld: CoreShare(cores, workers, len(landers), stage_order, schedule.get(ld)) for ld in landers}
+    procs = [ctx.Process(target=_lander_process, args=(str(root), lander, settings, shares[lander], scheduler, k,
+                                                       os.getpid()),
                          name=f"pinpoint-{lander}") for k, lander in enumerate(landers)]
     try:
         for p in procs:

@@ -30,6 +30,15 @@ CO_TRAINING_SAMPLES_PER_SECOND = 66000.0  # V_dot, the imitation term and both n
 EVALUATIONS_PER_SECOND = 270000.0  # V_dot without gradients (local decay's validation and mining)
 ROLLOUTS_PER_SECOND = 1190.0  # with gradients at 0.04 s RK4 steps, one torch thread (shrinking batches;
 # this and ONE_THREAD_SLOWDOWN from the fresh clone of command 1 after the rollouts' speed-up)
+# One torch thread, as each lander of `--lander both` has, against two: from the stage
+# times of that command's fresh clone of aedefe2 against the estimate at two threads.
+ONE_THREAD_BATCH_SLOWDOWN = 1.9  # NNLF step 2, the local decay, the certificate: large V_dot batches
+# (1.8-2.0 for both landers)
+ONE_THREAD_CO_TRAINING_SLOWDOWN = 1.2  # the co-training (the point mass: 1.21)
+TRAINING_COST = {"point-mass": 1.0, "rigid-body": 1.25}
+"""The co-training's and the local decay's cost per sample against the point mass's [-]
+(the rigid body's trigonometric dynamics: 1.28 on one thread, 1.26 for its local decay
+on two)."""
 SECONDS_PER_LANDING = 0.25  # a Drake closed-loop landing and its certificate, per worker
 FREE_ROLLOUT_STEPS_PER_SECOND = 55000.0  # rollout x RK4 steps, float64 without gradients (polish)
 
@@ -89,6 +98,12 @@ def estimate_seconds(s: StudySettings, lander: str, workers: int, threads: int =
         polish = (po.steps * (po.hard_batch + po.xmc_batch + po.rollout_batch) / CO_TRAINING_SAMPLES_PER_SECOND
                   + rollout_steps / FREE_ROLLOUT_STEPS_PER_SECOND + scored / EVALUATIONS_PER_SECOND)
     cert = s.certificates.xmc_test_samples / 25000.0 + 5
+    cost = TRAINING_COST[get_spec(lander).name]
+    con *= cost
+    decay *= cost
+    if threads == 1:
+        nnlf, decay, cert = (x * ONE_THREAD_BATCH_SLOWDOWN for x in (nnlf, decay, cert))
+        con *= ONE_THREAD_CO_TRAINING_SLOWDOWN
     # The Monte Carlo's first fuel landings take the expert's fuel from the dataset's test
     # split; only those beyond its count are solved.
     from controllers.campaign import CampaignSettings, split_assignment
@@ -110,3 +125,30 @@ def estimate_line(s: StudySettings, lander: str, workers: int, threads: int = 2)
     return (f"estimated time from measured rates (2-core machine; campaigns and landings on {workers} "
             f"worker{'s' if workers > 1 else ''}): {sum(est.values()) / 60:.1f} min "
             + ", ".join(f"{k} {v / 60:.1f}" for k, v in est.items()))
+
+
+PIPELINE_STAGES = ("data", "train.imitation", "train.refinement", "train.nnlf_expert", "train.nnlf",
+                   "train.constrained", "train.local_decay", "train.polish", "certify", "simulate", "sos", "verify",
+                   "reach")
+"""The stages of one lander's study, in the order pinpoint.stages.lander_pipeline runs them."""
+
+
+def side_by_side_schedule(s: StudySettings, landers: list, workers: int) -> dict:
+    """{lander: the stage from which it runs on every core and worker} for landers run
+    side by side on equal shares of ``workers`` (pinpoint.threads.CoreShare): only the
+    lander with the longest estimated study, from its first stage that starts, by the
+    estimates, after every other lander's study has ended; empty when no stage does.
+    Its campaigns run first on every worker, so both clocks start after them."""
+    if len(landers) < 2:
+        return {}
+    share = max(1, workers // len(landers))
+    est = {ld: estimate_seconds(s.for_lander(ld), ld, share, 1) for ld in landers}
+    critical = max(landers, key=lambda ld: sum(est[ld].values()))
+    others = max(sum(est[ld].values()) for ld in landers if ld != critical)
+    elapsed = 0.0
+    for stage, seconds in est[critical].items():
+        if stage != "data":
+            if elapsed >= others:
+                return {critical: stage}
+            elapsed += seconds
+    return {critical: "reach"} if elapsed >= others else {}

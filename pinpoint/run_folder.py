@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import sys
 import time
 from pathlib import Path
 from typing import Callable, Optional
@@ -134,6 +135,9 @@ class Run:
 
     def _record(self, lander: str, name: str, key: str, seconds: float, info: dict) -> dict:
         record = {"key": key, "seconds": seconds, "finished": time.time(), **info}
+        torch = sys.modules.get("torch")
+        if "threads" not in record and torch is not None:  # the torch threads the stage ran on
+            record["threads"] = torch.get_num_threads()
         st = self.stages(lander)
         st[name] = record
         write_json_atomic(self.lander_dir(lander) / "stages.json", st)

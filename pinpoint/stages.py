@@ -34,19 +34,23 @@ from pinpoint import figures
 from pinpoint.provenance import checkout_commit
 from pinpoint.run_folder import FinishedTask, Run, settings_hash
 from pinpoint.settings import StudySettings, to_dict
+from pinpoint.threads import CoreShare
 
 Log = Callable[[str], None]
 
 
-def record_run_metadata(run: Run, s: StudySettings, landers: list[str], argv: list[str]) -> None:
+def record_run_metadata(run: Run, s: StudySettings, landers: list[str], argv: list[str],
+                        side_by_side: Optional[dict] = None) -> None:
     """RUN/settings.json: the full settings, the landers, the command line, the versions,
-    the code's commit and the thread environment."""
+    the code's commit, the thread environment and, for landers run side by side, their
+    schedule (``{"all_cores_from": {lander: stage}}``, pinpoint.threads.CoreShare)."""
     run.root.mkdir(parents=True, exist_ok=True)
     from pinpoint.threads import RECORD
 
     write_json_atomic(run.root / "settings.json", {"settings": to_dict(s), "landers": landers, "command": argv,
                                                    "software": software_versions(), "commit": checkout_commit(),
-                                                   "thread_environment": dict(RECORD) or None})
+                                                   "thread_environment": dict(RECORD) or None,
+                                                   "side_by_side": side_by_side})
 
 
 # ----------------------------------------------------------------------------- data
@@ -401,16 +405,22 @@ def stage_polish(run: Run, lander: str, s: StudySettings, upstream: dict, log: L
 
 
 def stage_train(run: Run, lander: str, s: StudySettings, data: Path, log: Log = print,
-                terminal: Optional[Path] = None) -> dict:
+                terminal: Optional[Path] = None, cores: Optional[CoreShare] = None) -> dict:
     """Cloning, the refinement (when refinement.steps > 0), NNLF steps 1 and 2, and the
     constrained co-training; then the report's policy section and the training figure.
 
     ``terminal``: a terminal-phase dataset whose train and validation pairs join those
-    of ``data``; the test split is always ``data``'s."""
+    of ``data``; the test split is always ``data``'s. ``cores``: as for
+    :func:`lander_pipeline`."""
     import torch
 
     from controllers.training_loop import torch_threads
 
+    def adopt(stage: str) -> None:
+        if cores is not None:
+            cores.adopt(stage, log, lander)
+
+    adopt("train.imitation")
     d = run.lander_dir(lander)
     pairs = load_training_pairs(run, lander, s, data, terminal, log)
     threads = torch.get_num_threads()
@@ -434,15 +444,20 @@ def stage_train(run: Run, lander: str, s: StudySettings, data: Path, log: Log = 
         expert = start_nnlf_expert(run, lander, s, pairs, log, beside="the refinement" if spare else None)
     try:
         if refine:
+            adopt("train.refinement")
             upstream = stage_refinement(run, lander, s, pairs, bc, log)
             policy_file = "policy_refined.pt"
         step1 = expert.result()
     except BaseException:
         expert.cancel()
         raise
+    adopt("train.nnlf")
     nnlf = stage_nnlf(run, lander, s, pairs, policy_file, upstream, step1, log)
+    adopt("train.constrained")
     con = stage_constrained(run, lander, s, pairs, policy_file, nnlf, log)
+    adopt("train.local_decay")
     decay = stage_local_decay(run, lander, s, con, log)
+    adopt("train.polish")
     polish = stage_polish(run, lander, s, decay, log)
     post = PolicyNetwork.load(d / "policy.pt")
     run.update_report(lander, "policy", {
@@ -770,8 +785,13 @@ def stage_reach(run: Run, lander: str, s: StudySettings, log: Log = print, sched
 
 
 def lander_pipeline(run: Run, lander: str, s: StudySettings, workers: int, log: Log = print,
-                    scheduler: Optional[str] = None) -> None:
+                    scheduler: Optional[str] = None, cores: Optional[CoreShare] = None) -> None:
     """Every stage of 'pinpoint run' for one lander, in order (cached stages are skipped).
+
+    ``cores``: this lander's schedule in a command that runs landers side by side
+    (pinpoint.threads.CoreShare): at each stage it sets the torch threads and the local
+    workers that stage runs on (None: ``workers`` and the process's torch threads
+    throughout).
 
     The Monte Carlo's first landings start from the dataset's held-out test trajectories
     and take the expert's fuel from them. The expert solves it still needs (landings
@@ -781,8 +801,16 @@ def lander_pipeline(run: Run, lander: str, s: StudySettings, workers: int, log: 
     data = stage_data(run, lander, s, workers, log, scheduler=scheduler)
     terminal = stage_terminal_data(run, lander, s, workers, log, scheduler=scheduler)
     prefetch = None if scheduler else _start_expert_fuel_prefetch(run, lander, s, log)
+
+    def adopt(stage: str) -> int:  # that stage's local workers
+        if cores is None:
+            return workers
+        cores.adopt(stage, log, lander)
+        return cores.local_workers(stage)
+
     try:
-        stage_train(run, lander, s, data, log, terminal=terminal)
+        stage_train(run, lander, s, data, log, terminal=terminal, cores=cores)
+        adopt("certify")
         stage_certify(run, lander, s, data, log)
     except BaseException:
         if prefetch is not None:
@@ -794,8 +822,11 @@ def lander_pipeline(run: Run, lander: str, s: StudySettings, workers: int, log: 
         waited = time.perf_counter() - start
         log(f"[{lander}] expert fuel for the Monte Carlo: {solved} solves in the background"
             + (f" (waited {waited:.0f} s for them)" if waited > 1 else ""))
-    stage_simulate(run, lander, s, workers, log, scheduler=scheduler)
+    stage_simulate(run, lander, s, adopt("simulate"), log, scheduler=scheduler)
+    adopt("sos")
     stage_sos(run, lander, s, data, log)
+    adopt("verify")
     stage_verify(run, lander, s, log, scheduler=scheduler)
     if s.reach.enabled:
+        adopt("reach")
         stage_reach(run, lander, s, log, scheduler=scheduler)

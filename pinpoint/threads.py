@@ -84,3 +84,51 @@ def fix_thread_environment(threads: int | None = None) -> dict:
     RECORD.clear()
     RECORD.update({"threads": threads, "set": values, "overridden": overridden, "late": late})
     return dict(RECORD)
+
+
+
+class CoreShare:
+    """The torch threads and local workers of each stage of a lander run side by side
+    with others.
+
+    While every lander runs, each has an equal share of the command's ``cores`` and
+    ``workers`` (one torch thread each on two cores). The lander on the critical path
+    (the longest estimated study) takes them all from stage ``full_from`` on: the first of
+    its stages that the estimates say starts after every other lander has finished
+    (:func:`pinpoint.estimate.side_by_side_schedule`). The schedule is fixed before the
+    landers start, from the settings alone, so each stage runs on the same thread count in
+    every run of the same command, and repeats its numbers; where the estimate is wrong,
+    a stage runs oversubscribed for a while, slower, not different.
+
+    ``stages``: the stage names in the order the pipeline runs them."""
+
+    def __init__(self, cores: int, workers: int, landers: int, stages: tuple, full_from: str | None = None):
+        if full_from is not None and full_from not in stages:
+            raise ValueError(f"unknown stage {full_from!r}: one of {', '.join(stages)}")
+        self.cores, self.workers, self.landers = int(cores), int(workers), max(1, int(landers))
+        self.stages, self.full_from = tuple(stages), full_from
+
+    def _all(self, stage: str) -> bool:
+        return self.full_from is not None and self.stages.index(stage) >= self.stages.index(self.full_from)
+
+    def threads(self, stage: str) -> int:
+        """The torch threads ``stage`` runs on."""
+        return self.cores if self._all(stage) else max(1, self.cores // self.landers)
+
+    def local_workers(self, stage: str) -> int:
+        """The local worker processes ``stage`` may start."""
+        return self.workers if self._all(stage) else max(1, self.workers // self.landers)
+
+    def adopt(self, stage: str, log=None, lander: str = "") -> int:
+        """Sets torch's thread count to :meth:`threads` of ``stage`` (logged when it
+        changes); returns it. The verifier's and the reach search's processes follow the
+        thread count."""
+        import torch
+
+        n = self.threads(stage)
+        if n != torch.get_num_threads():
+            torch.set_num_threads(n)
+            if log is not None and stage == self.full_from:
+                log(f"[{lander}] {stage} on: {n} torch threads and {self.local_workers(stage)} local workers (the "
+                    "other landers' studies are estimated to have finished)")
+        return n

@@ -112,6 +112,21 @@ def test_report_has_every_section(tiny_run):
     st = {lander: json.loads((tiny_run / lander / "stages.json").read_text()) for lander in ("point-mass", "rigid-body")}
     other_start = st[other]["data"]["finished"] - st[other]["data"]["seconds"]
     assert st[first]["data.terminal"]["finished"] <= other_start + 0.5
+    # Its schedule, fixed from the estimates before the landers started: one torch thread
+    # each, then every core for the longer study from the stage where the other's study is
+    # estimated to have ended (pinpoint.threads.CoreShare).
+    from pinpoint.estimate import PIPELINE_STAGES, side_by_side_schedule
+
+    meta = json.loads((tiny_run / "settings.json").read_text())
+    cores = meta["thread_environment"]["threads"]
+    schedule = meta["side_by_side"]["all_cores_from"]
+    assert schedule == side_by_side_schedule(made, ["point-mass", "rigid-body"], 2) and set(schedule) <= {first}
+    for lander in ("point-mass", "rigid-body"):
+        start = PIPELINE_STAGES.index(schedule[lander]) if lander in schedule else len(PIPELINE_STAGES)
+        for stage in PIPELINE_STAGES[1:]:
+            if stage in st[lander] and stage != "train.nnlf_expert":  # step 1 runs in its own process
+                want = cores if PIPELINE_STAGES.index(stage) >= start else max(1, cores // 2)
+                assert st[lander][stage]["threads"] == want, (lander, stage, st[lander][stage])
     md = (tiny_run / "report.md").read_text()
     for needle in ("74.8 %", "Monte Carlo", "surrogate only, not a certificate of the true loop", "### Verified",
                    "figures/vdot_nnlf_mc_test.png", "Stage timings", "## Settings", "sampling unit"):
