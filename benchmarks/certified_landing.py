@@ -18,7 +18,8 @@ The verifier and the reach certificate otherwise take the run's own settings for
 lander (settings.json, with the preset's per-lander values, e.g. the rigid body's first
 shell).
 The SOS program's quadratic (candidate quadratic_sdp) comes from the run's sos.json, as
-in the verify stage. Each quadratic candidate also gets its Jacobian funnel
+in the verify stage; every candidate is verified (``--candidates``: fewer), the SOS
+quartic (sos_quartic, whose program runs inside the budget's wall time) included. Each quadratic candidate also gets its Jacobian funnel
 (certification/verification/jacobian.py) with JACOBIAN_BOXES_PER_MINUTE boxes per
 budget minute of the candidates' half. Writes benchmarks/results/certified_landing.json (``--name``: another name there).
 """
@@ -41,7 +42,7 @@ sys.path.insert(0, str(ROOT))
 
 from benchmarks.record import save  # noqa: E402
 from certification.lyapunov import NeuralLyapunov  # noqa: E402
-from certification.verification import VerificationSettings, verify_lander  # noqa: E402
+from certification.verification import CANDIDATES, VerificationSettings, verify_lander  # noqa: E402
 from controllers.terminal_law import terminal_law  # noqa: E402
 from pinpoint.settings import settings_from_record  # noqa: E402
 from certification.verification.graph import CandidateGraph, ClosedLoopBounds  # noqa: E402
@@ -83,6 +84,8 @@ def main() -> int:
     ap.add_argument("--lander", default="point-mass", help="point-mass or rigid-body")
     ap.add_argument("--minutes", type=float, nargs="+", default=[5.0, 15.0, 60.0], help="budgets [min]")
     ap.add_argument("--scheduler", help="a Dask scheduler's address for the boxes (default: local processes)")
+    ap.add_argument("--candidates", nargs="+", default=list(CANDIDATES), choices=list(CANDIDATES),
+                    help="the Lyapunov candidates verified (default: all)")
     ap.add_argument("--name", default="certified_landing",
                     help="the result file's name in benchmarks/results/ (default: certified_landing)")
     args = ap.parse_args()
@@ -129,6 +132,7 @@ def _run_rows(run: Path, args, notes: list) -> list:
             wall = time.perf_counter()
             vs = dataclasses.replace(own.verification if own is not None else VerificationSettings(),
                                      budget_minutes=minutes / 2, boxes_per_minute=BOXES_PER_MINUTE,
+                                     candidates=tuple(args.candidates),
                                      jacobian_boxes=int(JACOBIAN_BOXES_PER_MINUTE * minutes / 2))
             ver = verify_lander(policy, V, vs, tol, spec.domain_lower, spec.domain_upper, sdp_P,
                                 checkpoint_dir=Path(tmp), progress=False, scheduler=args.scheduler,

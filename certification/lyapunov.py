@@ -47,6 +47,47 @@ class QuadraticLyapunov(nn.Module):
         return ((x @ P) * x).sum(-1)
 
 
+class PolynomialLyapunov(nn.Module):
+    """V(x) = y(x)^T M y(x) with y = [x; x_i x_j for i <= j] and M > 0: a quartic, a sum
+    of squares by construction (Gram matrix M), V(0) = 0 and V > 0 elsewhere. Its
+    quadratic part is x^T M[:n, :n] x. Made by an SOS program
+    (certification.verification.candidates.sos_quartic)."""
+
+    def __init__(self, M: np.ndarray, num_states: int = 6):
+        super().__init__()
+        n = int(num_states)
+        pairs = [(i, j) for i in range(n) for j in range(i, n)]
+        M = np.asarray(M, float)
+        if M.shape != (n + len(pairs),) * 2 or not np.allclose(M, M.T):
+            raise ValueError(f"PolynomialLyapunov: M must be a symmetric {n + len(pairs)} x {n + len(pairs)} matrix")
+        if np.linalg.eigvalsh(M).min() <= 0:
+            raise ValueError("PolynomialLyapunov: M must be positive definite")
+        self.num_states = n
+        self.register_buffer("M", torch.as_tensor(M, dtype=torch.float64))
+        self.register_buffer("I", torch.tensor([i for i, _ in pairs]))
+        self.register_buffer("J", torch.tensor([j for _, j in pairs]))
+
+    @property
+    def P(self) -> torch.Tensor:
+        """The quadratic part's matrix, M[:n, :n]."""
+        return self.M[:self.num_states, :self.num_states]
+
+    def lift(self, x: torch.Tensor) -> torch.Tensor:
+        """y(x) = [x; x_i x_j] [B, n + n (n + 1) / 2]."""
+        return torch.cat([x, x[:, self.I] * x[:, self.J]], -1)
+
+    def value_and_derivative(self, x: torch.Tensor, xdot: torch.Tensor):
+        M = self.M.to(x.dtype)
+        y = self.lift(x)
+        ydot = torch.cat([xdot, xdot[:, self.I] * x[:, self.J] + x[:, self.I] * xdot[:, self.J]], -1)
+        My = y @ M
+        return (My * y).sum(-1), 2.0 * (My * ydot).sum(-1)
+
+    def forward(self, x):
+        y = self.lift(x)
+        return ((y @ self.M.to(x.dtype)) * y).sum(-1)
+
+
 class NeuralLyapunov(nn.Module):
     """Richards, Berkenkamp & Krause (2018) Lyapunov network: V(x) = v(x)^T v(x).
 

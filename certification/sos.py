@@ -164,10 +164,13 @@ def _monomial_values(X, degree):
     return np.stack(cols, 1)
 
 
-def fit_policy_surrogate(policy, spec, degree: int, radius: float, samples: int = 20000, seed: int = 0):
-    """Least-squares polynomial of clip(pi(x)) on the box radius * (box half-widths),
-    constrained through u_eq at 0. Returns (coefficients [basis, n_u], rms error, max error)."""
-    half = radius * np.maximum(np.abs(spec.box_lower), np.abs(spec.box_upper))
+def fit_policy_surrogate(policy, spec, degree: int, radius: float, samples: int = 20000, seed: int = 0,
+                         half_widths=None):
+    """Least-squares polynomial of clip(pi(x)) on the box radius * (box half-widths), or on
+    radius * ``half_widths`` when given, constrained through u_eq at 0. Returns
+    (coefficients [basis, n_u], rms error [N], max error [N], the box's half-widths)."""
+    base = np.maximum(np.abs(spec.box_lower), np.abs(spec.box_upper)) if half_widths is None else half_widths
+    half = radius * np.asarray(base, float)
     rng = np.random.default_rng(seed)
     X = rng.uniform(-half, half, size=(samples, spec.num_states))
     p = in_dtype(policy, torch.float64)

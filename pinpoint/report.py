@@ -317,7 +317,8 @@ def write_report(run_dir: Path) -> Path:
 CANDIDATE_NAMES = {"nnlf": "NNLF", "quadratic_funnel": "xᵀPx shaped for the funnel (SDP on closed-loop samples)",
                    "quadratic_lyapunov": "xᵀPx, AᵀP + PA = −I at hover",
                    "quadratic_lqr": "xᵀSx, the terminal law's Riccati S",
-                   "quadratic_sdp": "xᵀPx, the SDP's best on expert pairs", "quadratic_half": "½xᵀx"}
+                   "quadratic_sdp": "xᵀPx, the SDP's best on expert pairs", "quadratic_half": "½xᵀx",
+                   "sos_quartic": "y(x)ᵀMy(x), y = [x; xᵢxⱼ], from an SOS program on a surrogate"}
 
 
 def _widths(v) -> str:

@@ -17,7 +17,7 @@ from certification.certificates import CertificateSettings
 from certification.monte_carlo import MonteCarloSettings
 from certification.nnlf_training import ConstrainedSettings, LocalDecaySettings, NnlfSettings, PolishSettings
 from certification.sos import SosSettings
-from certification.verification import ReachSettings, VerificationSettings
+from certification.verification import CANDIDATES, ReachSettings, VerificationSettings
 from controllers.cloning import ImitationSettings
 from controllers.expert import ExpertSettings
 from controllers.refinement import RefinementSettings
@@ -259,6 +259,7 @@ def preset(name: str) -> StudySettings:
         s.certificates.p_satisfy = 0.99999
         s.monte_carlo.landings = 1000
         s.verification.budget_minutes = 240.0
+        s.verification.candidates = CANDIDATES  # the SOS quartic too
         s.reach.max_boxes = 2_000_000
         s.reach.rounds = 4
         s.reach.starts = 8192

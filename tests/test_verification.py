@@ -13,6 +13,7 @@ from certification.verification import (CandidateProblem, VerificationSettings, 
                                         verify_candidate, verify_lander)
 from controllers.policy import PolicyNetwork
 from landers import LandingTolerances, get_spec
+from landers.errors import InputError
 from landers.torch_twin import torch_dynamics
 
 BOXES = 10_000
@@ -385,7 +386,19 @@ def test_bounds_on_two_processes_equal_the_serial_ones():
     assert bounds.boxes_bounded == 600
 
 
-@pytest.mark.parametrize("name", ["nnlf", "quadratic_lyapunov"])
+def _quartic(policy):
+    """A quartic candidate: the Lyapunov quadratic plus positive-definite quartic terms."""
+    from certification.lyapunov import PolynomialLyapunov
+
+    rng = np.random.default_rng(11)
+    P = lyapunov_equation_P(policy)
+    A = rng.normal(size=(27, 27))
+    M = 0.05 * (A @ A.T) / 27
+    M[:6, :6] += P
+    return PolynomialLyapunov(M, 6)
+
+
+@pytest.mark.parametrize("name", ["nnlf", "quadratic_lyapunov", "sos_quartic"])
 def test_closed_loop_bounds_hold_on_sampled_states(name):
     """The whole graph the search bounds (policy with its hover pin, the saturation, the
     dynamics and the candidate's V_dot, dual-tightened where asked): on 256 boxes from a
@@ -399,6 +412,7 @@ def test_closed_loop_bounds_hold_on_sampled_states(name):
     spec = policy.spec
     torch.manual_seed(3)
     candidate = (NeuralLyapunov(6, (16, 16, 16), input_scale=default_input_scale(spec)).double() if name == "nnlf"
+                 else _quartic(policy) if name == "sos_quartic"
                  else QuadraticLyapunov(lyapunov_equation_P(policy), 6))
     graph = CandidateGraph(candidate)
     T, _ = _branching_map(graph, policy, spec)
@@ -657,6 +671,40 @@ def test_a_resumed_verification_charges_its_checkpoints_seconds_to_the_shared_bu
     assert first["quadratic_lqr"]["budget_seconds"] < 5.5  # the first candidate spent part of its half of 12 s
     for name in ("quadratic_lyapunov", "quadratic_lqr"):
         assert again[name]["budget_seconds"] == pytest.approx(first[name]["budget_seconds"], abs=0.05), name
+
+
+def test_the_quartic_candidate_is_positive_and_its_derivative_is_its_gradient_along_f():
+    from certification.lyapunov import PolynomialLyapunov
+
+    V = _quartic(_pd_policy())
+    x = torch.randn(500, 6, dtype=F64, requires_grad=True)
+    xdot = torch.randn(500, 6, dtype=F64)
+    v, vd = V.value_and_derivative(x, xdot)
+    grad, = torch.autograd.grad(v.sum(), x)
+    assert torch.allclose(vd, (grad * xdot).sum(-1), rtol=1e-10, atol=1e-12)
+    assert bool((v > 0).all()) and torch.allclose(V(x), v)
+    assert float(V(torch.zeros(1, 6, dtype=F64))) == 0.0
+    with pytest.raises(ValueError, match="positive definite"):
+        PolynomialLyapunov(-np.eye(27), 6)
+
+
+def test_the_sos_quartic_of_a_well_damped_loop_is_proved_on_the_true_loop():
+    """The SOS program's quartic (candidates.sos_quartic, on a degree-1 surrogate fitted on
+    the tolerances' box) of the PD law: the verifier proves a set of it on the true loop,
+    a real share of the tolerances' box, which the sampled cross-check does not refute;
+    the record names the program's surrogate and status."""
+    pol = _pd_policy()
+    s = VerificationSettings(candidates=("sos_quartic",), budget_minutes=0.2, boxes_per_minute=60000,
+                             jacobian_boxes=0, check_samples=20000, sample_states=1000, processes=1)
+    rec = verify_lander(pol, None, s, LandingTolerances(), pol.spec.domain_lower, pol.spec.domain_upper,
+                        progress=False, log=lambda m: None)["sos_quartic"]
+    assert rec["sound"] and rec["tolerance_box_multiple"] > 0.2, rec.get("reason")
+    assert rec["sampled_check"]["violations"] == 0 and rec["sampled_check"]["inside"] > 0
+    prog = rec["sos_program"]
+    assert prog["status"].endswith("kSolutionFound") and prog["surrogate"]["degree"] == 1
+    assert np.array(rec["M"]).shape == (27, 27)
+    with pytest.raises(InputError, match="quartic_surrogate_degree"):
+        VerificationSettings(quartic_surrogate_degree=4).validate()
 
 
 def test_a_well_damped_loop_gets_a_proved_funnel_around_the_tolerances_box():

@@ -153,3 +153,104 @@ def funnel_quadratic(policy: PolicyNetwork, half_widths: np.ndarray, settings, l
         X, F = np.concatenate([X, Y[idx]]), np.concatenate([F, FY[idx]])
     return {"P": P_out, "ratio": R_out, "rounds": rounds,
             "reason": None if P_out is not None else "the funnel SDP gave no positive definite P"}
+
+
+def _box_moments(exponents: np.ndarray) -> np.ndarray:
+    """E[xi^alpha] for xi uniform on [-1, 1]^n, per row alpha of ``exponents``."""
+    e = np.asarray(exponents)
+    return np.where(e % 2 == 0, 1.0 / (e + 1.0), 0.0).prod(-1)
+
+
+def sos_quartic(policy: PolicyNetwork, half_widths: np.ndarray, settings, log=lambda m: None) -> dict:
+    """A quartic V(x) = y(x)^T M y(x), y = [x; x_i x_j] (certification.lyapunov.PolynomialLyapunov),
+    from an SOS program (Drake MathematicalProgram, solved by Clarabel) on a polynomial
+    surrogate of the closed loop near the target.
+
+    With B = ``quartic_box`` x the tolerances' inscribed box (half-widths h) and the
+    coordinates xi = x / h:
+      - the surrogate u_hat: the least-squares polynomial of clip(pi) of degree
+        ``quartic_surrogate_degree`` on B (certification.sos.fit_policy_surrogate), in the
+        lander's own equations (the rigid body's sin and cos to third order);
+      - M - diag(1e-3 on x, 1e-6 on the products) is PSD (in xi), so V >= 1e-3 |xi|^2;
+      - its quadratic part P = M[:n, :n] decreases along the true loop's linearisation A
+        at the target: A^T P + P A <= -margin I (in xi), where the surrogate's fit over B
+        need not have A's slope;
+      - -V_dot(xi) - margin |xi|^2 - sum_i s_i(xi) (1 - xi_i^2) is SOS with SOS multipliers
+        s_i: V decreases along the surrogate at every state of B;
+      - the cost is the mean of V over B, so that its sublevel sets fill B.
+    The program holds for the surrogate only: the verifier proves (or refutes) the V it
+    returns on the true loop. Returns {"M": ndarray (in x) or None, "reason", "surrogate":
+    {"degree", "rms_error", "max_error"}, "status", "seconds"}."""
+    import time
+
+    import pydrake.symbolic as sym
+    from pydrake.solvers import ClarabelSolver, MathematicalProgram
+
+    from certification.sos import _poly_closed_loop, fit_policy_surrogate
+
+    start = time.perf_counter()
+    spec = policy.spec
+    n = spec.num_states
+    h = float(settings.quartic_box) * np.asarray(half_widths, float)
+    degree = int(settings.quartic_surrogate_degree)
+    C, rms, max_err, _ = fit_policy_surrogate(policy, spec, degree, 1.0, half_widths=h, seed=int(settings.seed))
+    surrogate = {"degree": degree, "rms_error": rms, "max_error": max_err, "box_half_widths": h.tolist()}
+    prog = MathematicalProgram()
+    xi = prog.NewIndeterminates(n, "xi")
+    xs = sym.Variables(xi)
+    pairs = [(i, j) for i in range(n) for j in range(i, n)]
+    y = list(xi) + [xi[i] * xi[j] for i, j in pairs]
+    m = len(y)
+    M = prog.NewSymmetricContinuousVariables(m, "M")
+    # V >= 1e-3 |xi|^2; the quartic terms only as large as the program needs them (their
+    # floor keeps M positive definite for the verifier's Cholesky factor).
+    with np.errstate(invalid="ignore"):  # symbolic object arrays (see funnel_quadratic)
+        prog.AddPositiveSemidefiniteConstraint(M - np.diag(np.r_[np.full(n, 1e-3), np.full(m - n, 1e-6)]))
+    # At the target the true loop's own linearisation rules (the surrogate is a fit over B,
+    # not its slope at 0): the quadratic part decreases along it, A_xi = A scaled to xi.
+    from certification.lyapunov import closed_loop_jacobian
+
+    A = closed_loop_jacobian(policy, spec).detach().cpu().numpy()
+    A_xi = A * h[None, :] / h[:, None]
+    with np.errstate(invalid="ignore"):
+        P_xi = M[:n, :n]
+        prog.AddPositiveSemidefiniteConstraint(-(A_xi.T @ P_xi + P_xi @ A_xi)
+                                               - float(settings.quartic_margin) * np.eye(n))
+    with np.errstate(invalid="ignore"):  # symbolic object arrays (see funnel_quadratic)
+        V = sym.Polynomial(np.array(y) @ M @ np.array(y), xs)
+        f = _poly_closed_loop(spec, [h[i] * xi[i] for i in range(n)], C, degree)
+        vdot = sum(V.Differentiate(xi[i]) * sym.Polynomial(f[i] / h[i], xs) for i in range(n))
+    expr = -vdot - sym.Polynomial(float(settings.quartic_margin) * sum(xi[i] * xi[i] for i in range(n)), xs)
+    sdeg = max(0, vdot.TotalDegree() - 2)
+    sdeg += sdeg % 2
+    for i in range(n):
+        s_i, _ = prog.NewSosPolynomial(xs, sdeg)
+        expr -= s_i * sym.Polynomial(1 - xi[i] * xi[i], xs)
+    prog.AddSosConstraint(expr)
+    # The mean of V over B: E[y y^T] entrywise, from the exponents of y_a y_b.
+    exps = np.zeros((m, n), int)
+    for a in range(n):
+        exps[a, a] = 1
+    for k, (i, j) in enumerate(pairs):
+        exps[n + k, i] += 1
+        exps[n + k, j] += 1
+    W = _box_moments(exps[:, None, :] + exps[None, :, :])
+    prog.AddLinearCost(sum(W[a, b] * M[a, b] for a in range(m) for b in range(m) if W[a, b] != 0))
+    result = ClarabelSolver().Solve(prog)
+    seconds = time.perf_counter() - start
+    status = str(result.get_solution_result())
+    if not result.is_success():
+        log(f"sos quartic: the SOS program failed ({status}, {seconds:.1f} s)")
+        return {"M": None, "reason": f"the SOS program for the quartic has no solution ({status})",
+                "surrogate": surrogate, "status": status, "seconds": seconds}
+    Mxi = result.GetSolution(M)
+    Mxi = 0.5 * (Mxi + Mxi.T)
+    # y(x) = D y(xi), D = diag(h_a; h_i h_j), so M in x is D^-1 M_xi D^-1.
+    d = np.concatenate([h, [h[i] * h[j] for i, j in pairs]])
+    Mx = Mxi / np.outer(d, d)
+    Mx = 0.5 * (Mx + Mx.T)
+    if np.linalg.eigvalsh(Mxi).min() <= 0:
+        return {"M": None, "reason": "the SOS program's Gram matrix is not positive definite", "surrogate": surrogate,
+                "status": status, "seconds": seconds}
+    log(f"sos quartic: solved in {seconds:.1f} s (surrogate of degree {degree}, rms error {rms:.3g} N)")
+    return {"M": Mx, "reason": None, "surrogate": surrogate, "status": status, "seconds": seconds}

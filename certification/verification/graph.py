@@ -15,7 +15,7 @@ from typing import Optional
 import numpy as np
 import torch
 
-from certification.lyapunov import NeuralLyapunov, QuadraticLyapunov
+from certification.lyapunov import NeuralLyapunov, PolynomialLyapunov, QuadraticLyapunov
 from certification.verification.enclosures import (DTYPE, AffineForm, _gamma, EnclosureMath, QuadraticForm, TaylorForm,
                                                    sum_of_products, tighten_many)
 from controllers.policy import PolicyNetwork, in_dtype
@@ -40,13 +40,26 @@ class CandidateGraph:
             self.Lt = torch.linalg.cholesky(P).T.contiguous()  # V = |L^T x|^2
             self.Q = P
             self.kind = "quadratic"
+        elif isinstance(candidate, PolynomialLyapunov):
+            M = candidate.M.detach().to(DTYPE)
+            self.Lt = torch.linalg.cholesky(M).T.contiguous()  # V = |L^T y(x)|^2
+            self.I, self.J = candidate.I.clone(), candidate.J.clone()
+            self.Q = candidate.P.detach().to(DTYPE)
+            self.kind = "polynomial"
         else:
             raise TypeError(f"no bound graph for {type(candidate).__name__}")
         self.module = in_dtype(candidate, DTYPE)
 
+    def _lift(self, x: AffineForm) -> AffineForm:
+        """y = [x; x_i x_j] as enclosures (the products: AffineForm.product)."""
+        return type(x).stack([x, x.columns(self.I).product(x.columns(self.J))])
+
     def value(self, x: AffineForm) -> QuadraticForm:
         if self.kind == "quadratic":
             w = x.matmul(self.Lt)
+            return sum_of_products(w, w)
+        if self.kind == "polynomial":
+            w = self._lift(x).matmul(self.Lt)
             return sum_of_products(w, w)
         h = x.scale(self.scale)
         for W in self.weights:
@@ -58,6 +71,12 @@ class CandidateGraph:
         if self.kind == "quadratic":
             w = x.matmul(self.Lt)
             return sum_of_products(w, w), sum_of_products(w, f.matmul(self.Lt)).scale(2.0)
+        if self.kind == "polynomial":
+            xi, xj, fi, fj = x.columns(self.I), x.columns(self.J), f.columns(self.I), f.columns(self.J)
+            y = type(x).stack([x, xi.product(xj)])
+            ydot = type(x).stack([f, fi.product(xj) + xi.product(fj)])
+            w = y.matmul(self.Lt)
+            return sum_of_products(w, w), sum_of_products(w, ydot.matmul(self.Lt)).scale(2.0)
         h, dh = x.scale(self.scale), f.scale(self.scale)
         for W in self.weights:
             h, slope = h.matmul(W).tanh_and_slope()  # slope = 1 - tanh^2

@@ -12,8 +12,8 @@ from typing import Callable, Optional
 import numpy as np
 import torch
 
-from certification.lyapunov import NeuralLyapunov, QuadraticLyapunov
-from certification.verification.candidates import funnel_quadratic, lyapunov_equation_P, sdp_candidate
+from certification.lyapunov import NeuralLyapunov, PolynomialLyapunov, QuadraticLyapunov
+from certification.verification.candidates import funnel_quadratic, lyapunov_equation_P, sdp_candidate, sos_quartic
 from certification.verification.graph import CandidateGraph, ClosedLoopBounds
 from certification.verification.search import (CLOCK, CandidateProblem, _branching_map, _scaled, reach_time,
                                                v_at_most, verify_candidate)
@@ -160,6 +160,7 @@ def _verify_lander(policy, nnlf, settings, tolerances, domain_lower, domain_uppe
         "quadratic_lyapunov": (QuadraticLyapunov(P_lyap, spec.num_states) if P_lyap is not None else None,
                                "the closed loop's linearisation at hover is not Hurwitz"),
         "quadratic_funnel": (None, None),
+        "sos_quartic": (None, None),
         "quadratic_sdp": (sdp_candidate(sdp_P, spec), "the SOS stage found no best quadratic (its SDP failed "
                                                        "or the stage did not run)"),
         "quadratic_lqr": (sdp_candidate(terminal_S, spec), "the policy was trained without a terminal law "
@@ -167,8 +168,9 @@ def _verify_lander(policy, nnlf, settings, tolerances, domain_lower, domain_uppe
     }
     out = {}
     order = [c for c in ("quadratic_half", "quadratic_sdp", "quadratic_lyapunov", "quadratic_lqr", "quadratic_funnel",
-                         "nnlf")
+                         "sos_quartic", "nnlf")
              if c in settings.candidates]
+    quartic = None
     resumed = 0.0  # seconds the candidates' checkpoints brought from an earlier call
     for i, name in enumerate(order):
         per = max(total - (CLOCK.now() - clock) - resumed, 0.0) / (len(order) - i)
@@ -180,6 +182,12 @@ def _verify_lander(policy, nnlf, settings, tolerances, domain_lower, domain_uppe
             candidate = QuadraticLyapunov(funnel["P"], spec.num_states) if funnel["P"] is not None else None
             why_not = funnel["reason"]
             sdp_seconds = CLOCK.now() - t  # wall time only: a box budget does not count the SDP
+        if name == "sos_quartic":
+            t = CLOCK.now()
+            quartic = sos_quartic(policy, tolerance_half_widths(spec, tolerances), settings, log)
+            candidate = PolynomialLyapunov(quartic["M"], spec.num_states) if quartic["M"] is not None else None
+            why_not = quartic["reason"]
+            sdp_seconds = CLOCK.now() - t  # wall time only: a box budget does not count the program
         if candidate is None:
             out[name] = {"candidate": name, "sound": False, "level": 0.0, "reason": why_not, "boxes": 0,
                          "contains_tolerance_box": False, "tolerance_box_multiple": 0.0,
@@ -187,6 +195,8 @@ def _verify_lander(policy, nnlf, settings, tolerances, domain_lower, domain_uppe
                          "domain_upper": list(map(float, domain_upper))}
             if name == "quadratic_funnel" and funnel is not None:
                 out[name]["funnel_sdp"] = {"ratio": funnel["ratio"], "rounds": funnel["rounds"]}
+            if name == "sos_quartic" and quartic is not None:
+                out[name]["sos_program"] = {k: quartic[k] for k in ("surrogate", "status", "seconds")}
             continue
         problem = CandidateProblem(name, candidate, policy, spec, np.asarray(domain_lower, float),
                                    np.asarray(domain_upper, float), tolerances)
@@ -266,6 +276,9 @@ def _verify_lander(policy, nnlf, settings, tolerances, domain_lower, domain_uppe
             rec["P"] = candidate.P.numpy().tolist()
         if name == "quadratic_funnel":
             rec["funnel_sdp"] = {"ratio": funnel["ratio"], "rounds": funnel["rounds"]}
+        if name == "sos_quartic":
+            rec["sos_program"] = {k: quartic[k] for k in ("surrogate", "status", "seconds")}
+            rec["M"] = candidate.M.numpy().tolist()
         if jacobian is not None:
             rec["jacobian"] = jacobian
             rec["landing_time_bound"] = landing_time_bound(rec, jacobian)

@@ -296,7 +296,7 @@ def _branching_map(graph: CandidateGraph, policy: PolicyNetwork, spec: LanderSpe
     that misses D is seen to miss it (a rotated box's interval hull often is not); the
     dual bound of the quadratic forms takes care of their cross terms."""
     rates, R, L = growth_rates(graph.Q, closed_loop_jacobian(policy, spec).to(DTYPE))
-    if graph.kind == "quadratic":
+    if graph.kind in ("quadratic", "polynomial"):  # a quartic: the rotation of its quadratic part
         return torch.linalg.inv(L.T) @ R, float(rates[-1])
     return torch.diag(1.0 / torch.sqrt(torch.diagonal(graph.Q))), float(rates[-1])
 

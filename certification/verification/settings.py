@@ -6,7 +6,13 @@ import dataclasses
 
 from landers.errors import raise_first_bad
 
-CANDIDATES = ("nnlf", "quadratic_lqr", "quadratic_funnel", "quadratic_lyapunov", "quadratic_sdp", "quadratic_half")
+CANDIDATES = ("nnlf", "sos_quartic", "quadratic_lqr", "quadratic_funnel", "quadratic_lyapunov", "quadratic_sdp",
+              "quadratic_half")
+DEFAULT_CANDIDATES = tuple(c for c in CANDIDATES if c != "sos_quartic")
+"""The candidates verified unless ``verification.candidates`` says otherwise: all but the
+SOS quartic, whose program and candidate the paper preset and
+benchmarks/certified_landing.py add (it shares the budget, and its SOS program takes
+seconds of wall time beside it)."""
 CHECKPOINT_FORMAT = "pinpoint-verification-checkpoint-v2"  # v2: floors and the boxes set aside
 
 
@@ -25,11 +31,14 @@ class VerificationSettings:
     wall_guard_factor: float = 10.0
     """With a box budget: the search stops at wall_guard_factor x budget_minutes of wall
     time even if its boxes are not spent, and the record says the guard fired [-]."""
-    candidates: tuple = CANDIDATES
-    """Which candidates to verify: nnlf, quadratic_lqr (the Riccati S of the terminal law the
-    policy was trained to follow, controllers.terminal_law; refused without one), quadratic_funnel (a quadratic shaped for the funnel
-    around the tolerances' box, see candidates.funnel_quadratic), quadratic_lyapunov (A^T P + P A = -I at hover),
-    quadratic_sdp (the SOS stage's best P on expert pairs), quadratic_half (V = x^T x / 2)."""
+    candidates: tuple = DEFAULT_CANDIDATES
+    """Which candidates to verify: nnlf, sos_quartic (a quartic from an SOS program on a
+    polynomial surrogate near the target, candidates.sos_quartic; not in the default),
+    quadratic_lqr (the Riccati S of the terminal law the policy was trained to follow,
+    controllers.terminal_law; refused without one), quadratic_funnel (a quadratic shaped
+    for the funnel around the tolerances' box, see candidates.funnel_quadratic),
+    quadratic_lyapunov (A^T P + P A = -I at hover), quadratic_sdp (the SOS stage's best P
+    on expert pairs), quadratic_half (V = x^T x / 2)."""
     batch_boxes: int = 512
     """Boxes split per step (each gives two children, bounded in one batch)."""
     processes: int = 0
@@ -87,6 +96,15 @@ class VerificationSettings:
     the candidate's share [-]."""
     funnel_refutation_neighbours: int = 256
     """quadratic_funnel: states drawn around each refuting state for the next SDP [-]."""
+    quartic_box: float = 1.0
+    """sos_quartic: its SOS program asks V to decrease along the surrogate on this multiple
+    of the tolerances' inscribed box [-]."""
+    quartic_surrogate_degree: int = 1
+    """sos_quartic: the degree of the least-squares polynomial of clip(pi) on that box [-]
+    (1: seconds; 3 makes V_dot of degree 6 and the program takes over ten minutes)."""
+    quartic_margin: float = 0.01
+    """sos_quartic: the decrease its SOS program asks for, V_dot <= -margin |x / h|^2 along
+    the surrogate, h that box's half-widths [1/s]."""
     jacobian_boxes: int = 4000
     """Boxes for the Jacobian funnel of each quadratic candidate (jacobian.py: a second
     proof of {V <= c}, from bounds of the closed loop's Jacobian, with a decay rate and a
@@ -128,6 +146,10 @@ class VerificationSettings:
             ("funnel_refutations", int(self.funnel_refutations) == self.funnel_refutations
              and self.funnel_refutations >= 0, "must be an integer >= 0"),
             ("funnel_refutation_neighbours", self.funnel_refutation_neighbours >= 0, "must be >= 0"),
+            ("quartic_box", self.quartic_box > 0, "must be > 0"),
+            ("quartic_surrogate_degree", int(self.quartic_surrogate_degree) == self.quartic_surrogate_degree
+             and 1 <= self.quartic_surrogate_degree <= 3, "must be 1, 2 or 3"),
+            ("quartic_margin", self.quartic_margin > 0, "must be > 0"),
             ("jacobian_boxes", int(self.jacobian_boxes) == self.jacobian_boxes and self.jacobian_boxes >= 0,
              "must be an integer >= 0 (0: no Jacobian funnel)"),
             ("jacobian_decay_fraction", 0 < self.jacobian_decay_fraction < 1, "must be in (0, 1)"),
