@@ -81,7 +81,8 @@ def pilot_rate(policy, settings: ReachSettings, tolerances) -> float:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("runs", nargs="+", metavar="RUN", help="run folders with policy.pt and nnlf.pt")
-    ap.add_argument("--lander", default="point-mass", help="point-mass or rigid-body")
+    ap.add_argument("--lander", default="point-mass", help="point-mass, rigid-body or both (each run folder then "
+                                                          "holds both landers)")
     ap.add_argument("--minutes", type=float, nargs="+", default=[5.0, 15.0, 60.0], help="budgets [min]")
     ap.add_argument("--scheduler", help="a Dask scheduler's address for the boxes (default: local processes)")
     ap.add_argument("--candidates", nargs="+", default=list(CANDIDATES), choices=list(CANDIDATES),
@@ -89,23 +90,57 @@ def main() -> int:
     ap.add_argument("--name", default="certified_landing",
                     help="the result file's name in benchmarks/results/ (default: certified_landing)")
     args = ap.parse_args()
+    landers = ["point-mass", "rigid-body"] if args.lander == "both" else [args.lander]
     rows, notes = [], []
-    for run in args.runs:
-        rows += _run_rows(Path(run), args, notes)
-    save(args.name, "Certified landings against the budget", ["run", "terminal law ×", "fuel gap median [%]",
-         "lander", "budget [min]", "candidate", "sound", "level c", "tolerance box ×k proved inside", "boxes",
-         "Jacobian funnel: tolerance box ×k proved inside", "Jacobian funnel: time into the tolerances ≤ [s]",
-         "reach level w", "reach proved share (volume)", "reach sampled share", "reach time bound [s]",
-         "reach boxes per round", "wall [s]"], rows,
-         notes=notes + ["The reach columns repeat per candidate: one reach certificate per budget. The candidates' "
-                        f"budget counts {BOXES_PER_MINUTE:,} boxes per minute; wall: the budget's whole wall time "
-                        "(verifier and reach). Fuel gap: the run's own Monte Carlo (report.json), against the expert "
-                        "from the same initial states."])
+    for lander in landers:
+        for run in args.runs:
+            rows += _run_rows(Path(run), lander, args, notes)
+    columns = ["run", "terminal law ×", "fuel gap median [%]", "lander", "budget [min]", "candidate", "sound",
+               "level c", "tolerance box ×k proved inside", "boxes", "Jacobian funnel: tolerance box ×k proved inside",
+               "Jacobian funnel: time into the tolerances ≤ [s]", "reach level w", "reach proved share (volume)",
+               "reach sampled share", "reach time bound [s]", "reach boxes per round", "wall [s]"]
+    common = (f"The candidates' budget counts {BOXES_PER_MINUTE:,} boxes per minute; wall: the budget's whole wall "
+              "time (verifier and reach). Fuel gap: the run's own Monte Carlo (report.json), against the expert from "
+              "the same initial states.")
+    save(args.name, "Certified landings against the budget", columns, rows,
+         notes=notes + ["The reach columns repeat per candidate: one reach certificate per budget. " + common])
+    save(args.name + "_summary", "Certified landings against the budget, per lander and budget",
+         ["run", "terminal law ×", "fuel gap median [%]", "lander", "budget [min]", "sound candidates",
+          "largest tolerance box ×k proved (candidate)", "NNLF ×k", "SOS quadratic ×k", "SOS quartic ×k",
+          "reach proved share (volume)", "reach sampled share", "reach time bound [s]"],
+         summary_rows(columns, rows),
+         notes=[f"The rows of benchmarks/results/{args.name}.json, one per run, lander and budget: ×k is the "
+                "largest multiple of the landing tolerances' inscribed box proved inside a candidate's funnel "
+                "{V <= c} (0: none; a candidate not proved counts 0), by branch and bound or its Jacobian funnel; "
+                "SOS quadratic: quadratic_sdp, SOS quartic: sos_quartic. " + common])
     return 0
 
 
-def _run_rows(run: Path, args, notes: list) -> list:
-    d = run / args.lander
+def summary_rows(columns: list, rows: list) -> list:
+    """One row per (run, lander, budget) of the full table's rows."""
+    col = {c: i for i, c in enumerate(columns)}
+    groups: dict = {}
+    for r in rows:
+        groups.setdefault((r[col["run"]], r[col["lander"]], r[col["budget [min]"]]), []).append(r)
+    out = []
+    for (run, lander, minutes), rs in groups.items():
+        def k(r):
+            j = r[col["Jacobian funnel: tolerance box ×k proved inside"]] or 0.0
+            return max(r[col["tolerance box ×k proved inside"]] if r[col["sound"]] else 0.0, j)
+        by = {r[col["candidate"]]: r for r in rs}
+        best = max(rs, key=k)
+        first = rs[0]
+        out.append([run, first[col["terminal law ×"]], first[col["fuel gap median [%]"]], lander, minutes,
+                    sum(bool(r[col["sound"]]) for r in rs),
+                    f"{k(best):.3g} ({best[col['candidate']]})" if k(best) > 0 else "0",
+                    *(k(by[c]) if c in by else None for c in ("nnlf", "quadratic_sdp", "sos_quartic")),
+                    first[col["reach proved share (volume)"]], first[col["reach sampled share"]],
+                    first[col["reach time bound [s]"]]])
+    return out
+
+
+def _run_rows(run: Path, lander: str, args, notes: list) -> list:
+    d = run / lander
     policy = PolicyNetwork.load(d / "policy.pt")
     V = NeuralLyapunov.load(d / "nnlf.pt")
     sos = json.loads((d / "sos.json").read_text()) if (d / "sos.json").exists() else {}
@@ -125,7 +160,7 @@ def _run_rows(run: Path, args, notes: list) -> list:
     reach = own.reach if own is not None else ReachSettings()
     rate = pilot_rate(policy, reach, tol)
     print(f"{run}: reach search {rate:.0f} boxes/s on this machine")
-    notes.append(f"Run folder {run}; reach search rate {rate:.0f} boxes/s (pilot).")
+    notes.append(f"Run folder {run} ({lander}); reach search rate {rate:.0f} boxes/s (pilot).")
     rows = []
     for minutes in args.minutes:
         with tempfile.TemporaryDirectory() as tmp:
@@ -142,7 +177,7 @@ def _run_rows(run: Path, args, notes: list) -> list:
                                 scheduler=args.scheduler, target=funnel_target(target_box(spec, tol), ver))
             wall = time.perf_counter() - wall
         for name, v in ver.items():
-            rows.append([run.name, law_settings.box_multiple if law is not None else 0.0, fuel, args.lander, minutes,
+            rows.append([run.name, law_settings.box_multiple if law is not None else 0.0, fuel, lander, minutes,
                          name, v["sound"], v["level"], v.get("tolerance_box_multiple", 0.0), v.get("boxes", 0),
                          (v.get("jacobian") or {}).get("tolerance_box_multiple"),
                          (v.get("jacobian") or {}).get("time_to_tolerances"), rec["level"], rec["proved_volume_fraction"], rec["sampled_fraction"], rec["time_bound"],
