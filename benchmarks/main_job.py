@@ -53,12 +53,15 @@ def background_seconds(records: dict) -> dict:
 
 def estimated_seconds(run: Path, lander: str, workers: int, threads: int = 2) -> dict:
     """pinpoint/estimate.py's stage seconds for the settings RUN/settings.json records, on
-    ``threads`` torch threads (1 for each lander of `--lander both`)."""
+    ``threads`` torch threads (1 for each lander of `--lander both`, then its recorded
+    side-by-side schedule)."""
     from pinpoint.estimate import estimate_seconds
     from pinpoint.settings import settings_from_record
 
-    s = settings_from_record(_run_json(run / "settings.json"))
-    return estimate_seconds(s.for_lander(lander), lander, workers, threads)
+    meta = _run_json(run / "settings.json")
+    s = settings_from_record(meta)
+    schedule = ((meta.get("side_by_side") or {}).get("all_cores_from") or {}) if threads == 1 else {}
+    return estimate_seconds(s.for_lander(lander), lander, workers, threads, schedule.get(lander))
 
 
 def main():

@@ -278,7 +278,7 @@ def cmd_run(args) -> int:
             workers = probe.workers
             probe.close()
         for lander in landers:  # side by side, each lander's process has one torch thread
-            _log(f"[{lander}] {estimate_line(s, lander, workers, 1 if side_by_side else 2)}")
+            _log(f"[{lander}] {estimate_line(s, lander, workers, 1 if side_by_side else 2, schedule.get(lander))}")
         start = time.perf_counter()
         if side_by_side:
             # The landers run side by side, a process and a torch thread each: the rollouts

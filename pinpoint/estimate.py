@@ -43,12 +43,29 @@ SECONDS_PER_LANDING = 0.25  # a Drake closed-loop landing and its certificate, p
 FREE_ROLLOUT_STEPS_PER_SECOND = 55000.0  # rollout x RK4 steps, float64 without gradients (polish)
 
 
-def estimate_seconds(s: StudySettings, lander: str, workers: int, threads: int = 2) -> dict:
+PIPELINE_STAGES = ("data", "train.imitation", "train.refinement", "train.nnlf_expert", "train.nnlf",
+                   "train.constrained", "train.local_decay", "train.polish", "certify", "simulate", "sos", "verify",
+                   "reach")
+"""The stages of one lander's study, in the order pinpoint.stages.lander_pipeline runs them."""
+
+def estimate_seconds(s: StudySettings, lander: str, workers: int, threads: int = 2,
+                     all_cores_from: str | None = None, all_workers: int | None = None) -> dict:
     """{stage: seconds on the critical path} for ``lander`` with ``workers`` processes for
     the campaigns and ``threads`` torch threads in the lander's process (1 for each
     lander of `--lander both`). NNLF step 1 (``train.nnlf_expert``) counts only what it
     adds beside the cloning or the refinement when it runs there, on the core they leave
-    it (pinpoint.stages.stage_train)."""
+    it (pinpoint.stages.stage_train). ``all_cores_from``: the stage from which the lander
+    runs on two threads and ``all_workers`` workers (its side-by-side schedule,
+    :func:`side_by_side_schedule`)."""
+    est = _estimate_seconds(s, lander, workers, threads)
+    if all_cores_from is None:
+        return est
+    full = _estimate_seconds(s, lander, all_workers or workers, 2)
+    start = PIPELINE_STAGES.index(all_cores_from)
+    return {k: (full[k] if PIPELINE_STAGES.index(k) >= start else v) for k, v in est.items()}
+
+
+def _estimate_seconds(s: StudySettings, lander: str, workers: int, threads: int) -> dict:
     rates = SECONDS_PER_SOLVE_EXACT if s.data.expert.backend == "exact" else SECONDS_PER_SOLVE
     per_solve = rates[get_spec(lander).name]
     if s.data.expert.tolerance >= 1e-5:
@@ -118,19 +135,15 @@ def estimate_seconds(s: StudySettings, lander: str, workers: int, threads: int =
             "certify": cert, "simulate": mc, "sos": 5, "verify": 60 * s.verification.budget_minutes}
 
 
-def estimate_line(s: StudySettings, lander: str, workers: int, threads: int = 2) -> str:
+def estimate_line(s: StudySettings, lander: str, workers: int, threads: int = 2, all_cores_from: str | None = None,
+                  all_workers: int | None = None) -> str:
     """The one-line estimate `pinpoint run` prints for ``lander`` (its by_lander overrides
     applied), in minutes, the total and each stage."""
-    est = estimate_seconds(s.for_lander(lander), lander, workers, threads)
+    est = estimate_seconds(s.for_lander(lander), lander, workers, threads, all_cores_from, all_workers)
     return (f"estimated time from measured rates (2-core machine; campaigns and landings on {workers} "
             f"worker{'s' if workers > 1 else ''}): {sum(est.values()) / 60:.1f} min "
             + ", ".join(f"{k} {v / 60:.1f}" for k, v in est.items()))
 
-
-PIPELINE_STAGES = ("data", "train.imitation", "train.refinement", "train.nnlf_expert", "train.nnlf",
-                   "train.constrained", "train.local_decay", "train.polish", "certify", "simulate", "sos", "verify",
-                   "reach")
-"""The stages of one lander's study, in the order pinpoint.stages.lander_pipeline runs them."""
 
 
 def side_by_side_schedule(s: StudySettings, landers: list, workers: int) -> dict:
