@@ -47,7 +47,8 @@ class MonteCarloSettings:
     """Closed-loop landings from the initial-condition box (paper: 1,000)."""
     seed: int = 2024
     horizon_factor: float = 3.0
-    """Simulate up to horizon_factor x the expert's t_f (at least min_horizon) [-]."""
+    """Simulate a reference landing up to horizon_factor x its expert's t_f (at least
+    min_horizon), a drawn one for 3 x min_horizon (see reference_landings) [-]."""
     min_horizon: float = 10.0
     """Shortest simulated horizon [s]."""
     position_tolerance: float = 0.1
@@ -60,6 +61,14 @@ class MonteCarloSettings:
     """Solve the expert from the initial states of the first this-many landings for the
     fuel gap (0: none). The rest still count for the landed fraction and the closed-loop
     certificate; the report gives the gap's sample size and a 95 % interval on its median."""
+    reference_landings: int = 1000
+    """At most this many of the first landings start from an expert reference's initial
+    states (the campaign's held-out test split) and take its fuel and t_f; the others are
+    the seeded draws, whose expert is solved for the fuel gap when they are among the
+    first ``expert_fuel_landings``. A landing's horizon is horizon_factor x the
+    reference's t_f (at least min_horizon) for a reference landing, and 3 x min_horizon
+    for a drawn one whether or not its expert is solved, so that how many fuel gaps are
+    taken does not change what is simulated and logged."""
 
     def validate(self) -> None:
         raise_first_bad("monte_carlo", self, [
@@ -70,6 +79,7 @@ class MonteCarloSettings:
             ("velocity_tolerance", self.velocity_tolerance > 0, "must be > 0 m/s"),
             ("tilt_tolerance", self.tilt_tolerance > 0, "must be > 0 rad"),
             ("expert_fuel_landings", self.expert_fuel_landings >= 0, "must be >= 0 (0 skips the fuel gap)"),
+            ("reference_landings", self.reference_landings >= 0, "must be >= 0 (0: every landing a seeded draw)"),
         ])
 
     def tolerances(self) -> LandingTolerances:
@@ -97,7 +107,13 @@ def build_closed_loop(policy: PolicyNetwork):
 
 
 class ClosedLoopSimulator:
-    """Reuses one Diagram and Simulator for many landings."""
+    """Reuses one Diagram and Simulator for many landings, each from a fresh integrator.
+
+    The Simulator's error-controlled integrator (Drake's default, RK3) carries its step
+    size from one AdvanceTo to the next, so a landing simulated after another would differ
+    in its last digits from the same landing simulated first, and a Monte Carlo's numbers
+    would depend on which worker ran which landings in which order. Each landing therefore
+    starts from a new integrator with the default's settings."""
 
     def __init__(self, policy: PolicyNetwork):
         from pydrake.systems.analysis import Simulator
@@ -105,16 +121,24 @@ class ClosedLoopSimulator:
         self.spec = policy.spec
         self.diagram, self.lander, self.controller, self.state_log, self.thrust_log = build_closed_loop(policy)
         self.simulator = Simulator(self.diagram)
+        integrator = self.simulator.get_integrator()
+        self._max_step, self._accuracy = integrator.get_maximum_step_size(), integrator.get_target_accuracy()
+        self._initial_step = integrator.get_initial_step_size_target()
         self.context = self.simulator.get_mutable_context()
         self.controller.set_weights(self.context)
 
     def simulate(self, x0: np.ndarray, horizon: float):
         """(times [T] s, states [T, n_x], thrust [T, n_u] N) of one landing from x0."""
+        from pydrake.systems.analysis import ResetIntegratorFromFlags
+
         ctx = self.context
         ctx.SetTime(0.0)
         self.lander.GetMyMutableContextFromRoot(ctx).SetContinuousState(x0)
         self.state_log.FindMutableLog(ctx).Clear()
         self.thrust_log.FindMutableLog(ctx).Clear()
+        integrator = ResetIntegratorFromFlags(self.simulator, "runge_kutta3", self._max_step)
+        integrator.set_target_accuracy(self._accuracy)
+        integrator.request_initial_step_size_target(self._initial_step)
         self.simulator.Initialize()
         self.simulator.AdvanceTo(horizon)
         slog = self.state_log.FindLog(ctx)
@@ -332,8 +356,9 @@ def _expert_fuel(spec, x0s: np.ndarray, count: int, expert_settings, executor: E
 
 def reference_count(s: MonteCarloSettings, reference: Optional[ExpertReference]) -> int:
     """How many of the Monte Carlo's first landings take their initial state and expert
-    fuel from ``reference``: as many as it holds, up to ``s.expert_fuel_landings``."""
-    return 0 if reference is None else min(len(reference), s.expert_fuel_landings, s.landings)
+    fuel from ``reference``: as many as it holds, up to ``s.expert_fuel_landings`` and
+    ``s.reference_landings``."""
+    return 0 if reference is None else min(len(reference), s.expert_fuel_landings, s.reference_landings, s.landings)
 
 
 def landing_initial_states(spec, s: MonteCarloSettings, reference: Optional[ExpertReference] = None) -> np.ndarray:
@@ -421,7 +446,11 @@ def run_monte_carlo(policy_path: Path, nnlf_path: Path, s: MonteCarloSettings, w
     if n_reference:
         expert_fuel[:n_reference] = reference.fuel[:n_reference]
         expert_tf[:n_reference] = reference.t_final[:n_reference]
-    horizons = np.where(np.isfinite(expert_tf), np.maximum(s.horizon_factor * expert_tf, s.min_horizon), 3 * s.min_horizon)
+    # The reference's t_f sets its landings' horizons; a drawn landing's does not depend on
+    # whether its expert was solved (MonteCarloSettings.reference_landings).
+    reference_tf = np.where(np.arange(s.landings) < n_reference, expert_tf, np.nan)
+    horizons = np.where(np.isfinite(reference_tf), np.maximum(s.horizon_factor * reference_tf, s.min_horizon),
+                        3 * s.min_horizon)
     start = time.perf_counter()
     chunks = [c for c in np.array_split(np.arange(s.landings), max(1, parallelism * 4)) if len(c)]
     tol = dataclasses.asdict(s.tolerances())
@@ -439,6 +468,7 @@ def run_monte_carlo(policy_path: Path, nnlf_path: Path, s: MonteCarloSettings, w
         row["x0"] = x0s[i].tolist()
         row["expert_fuel"] = float(expert_fuel[i])
         row["expert_t_final"] = float(expert_tf[i])
+        row["horizon"] = float(horizons[i])
         row["fuel_gap_pct"] = float(100 * (row["fuel"] - expert_fuel[i]) / expert_fuel[i]) if row["landed"] and np.isfinite(expert_fuel[i]) else float("nan")
     landed = sum(r["landed"] for r in rows)
     lo, hi = clopper_pearson_interval(landed, s.landings)

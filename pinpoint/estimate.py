@@ -126,7 +126,8 @@ def _estimate_seconds(s: StudySettings, lander: str, workers: int, threads: int)
     from controllers.campaign import CampaignSettings, split_assignment
 
     test = len(split_assignment(s.data.trajectories_for(lander), s.data.seed, CampaignSettings().split)["test"])
-    solves = max(0, min(s.monte_carlo.expert_fuel_landings, s.monte_carlo.landings) - test)
+    mc_ = s.monte_carlo
+    solves = max(0, min(mc_.expert_fuel_landings, mc_.landings) - min(test, mc_.reference_landings))
     mc = s.monte_carlo.landings * SECONDS_PER_LANDING / max(workers, 1) + solves * per_solve / max(workers, 1)
     return {"data": data, "train.imitation": min(bc, 60 * s.imitation.max_minutes),
             "train.refinement": refine, "train.nnlf_expert": step1, "train.nnlf": nnlf,

@@ -244,7 +244,10 @@ def preset(name: str) -> StudySettings:
         # check of the NNLF runs past the budget here). A sampled check of a proof, not
         # part of it.
         s.verification.check_samples = 250_000
-        s.monte_carlo.expert_fuel_landings = 60
+        # The fuel gap over every landing: 60 take the expert from the dataset's test split,
+        # the other 140 (seeded draws) solve it in the background while the policy trains.
+        s.monte_carlo.expert_fuel_landings = 200
+        s.monte_carlo.reference_landings = 60
         return s
     if name == "paper":
         s = StudySettings(preset="paper")

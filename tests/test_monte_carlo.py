@@ -122,6 +122,21 @@ def test_monte_carlo_takes_its_first_landings_and_their_fuel_from_the_campaigns_
     np.testing.assert_array_equal([r["expert_fuel"] for r in res.rows[:k]], ref.fuel)
     assert np.isfinite(res.rows[k]["expert_fuel"]) and np.isnan(res.rows[k + 1]["expert_fuel"])
     assert (res.summary["expert_fuel_from_reference"], res.summary["expert_fuel_solved"]) == (k, 1)
+    # Capped to one reference landing: the others are the seeded draws, their expert solved
+    # for the fuel gap, and their horizon that of a draw (3 x min_horizon) whether solved or
+    # not; the reference landing keeps its t_f's.
+    capped = dataclasses.replace(s, reference_landings=1)
+    assert expert_fuel_missing("point-mass", capped, expert, tmp_path, ref) == k - 1  # landing k is cached
+    res1 = run_monte_carlo(tmp_path / "policy.pt", tmp_path / "nnlf.pt", capped, expert_settings=expert,
+                           cache_dir=tmp_path, progress=False, reference=ref)
+    np.testing.assert_array_equal(res1.rows[0]["x0"], ref.initial_states[0])
+    for i in range(1, k + 2):
+        np.testing.assert_array_equal(res1.rows[i]["x0"], drawn[i])
+    assert all(np.isfinite(r["expert_fuel"]) for r in res1.rows[:k + 1]) and np.isnan(res1.rows[k + 1]["expert_fuel"])
+    assert (res1.summary["expert_fuel_from_reference"], res1.summary["expert_fuel_solved"]) == (1, k)
+    assert res1.rows[0]["horizon"] == res.rows[0]["horizon"] == max(s.horizon_factor * ref.t_final[0], s.min_horizon)
+    assert all(r["horizon"] == 3 * s.min_horizon for r in res1.rows[1:])
+    assert res.rows[k]["horizon"] == 3 * s.min_horizon  # solved past the reference: still a draw's horizon
     other = ExpertSettings(nodes=40, tolerance=1e-5)
     assert "expert" in reference_mismatch(tmp_path / "d", "point-mass", other)
     assert "lander" in reference_mismatch(tmp_path / "d", "rigid-body", expert)
@@ -156,3 +171,23 @@ def test_background_task_can_be_cancelled():
     t = time.perf_counter()
     task.cancel()
     assert time.perf_counter() - t < 20
+
+
+def test_a_landing_does_not_depend_on_the_landings_simulated_before_it(tmp_path):
+    """One ClosedLoopSimulator serves many landings (a worker's share): each starts from a
+    fresh integrator, so a landing simulated after others equals the same landing simulated
+    first, to the bit. (Drake's error-controlled integrator would otherwise carry its step
+    size over, and a Monte Carlo's numbers would depend on which worker ran what first.)"""
+    from certification.monte_carlo import ClosedLoopSimulator
+    from controllers.policy import PolicyNetwork
+    from tests.test_verification import _pd_policy
+
+    _pd_policy(bump=0.0).float().save(tmp_path / "policy.pt")
+    policy = PolicyNetwork.load(tmp_path / "policy.pt")
+    x0s = get_spec("point-mass").sample_initial_states(np.random.default_rng(5), 2)
+    first = ClosedLoopSimulator(policy).simulate(x0s[0], 8.0)
+    sim = ClosedLoopSimulator(policy)
+    sim.simulate(x0s[1], 8.0)
+    after = sim.simulate(x0s[0], 8.0)
+    for a, b in zip(first, after):
+        np.testing.assert_array_equal(a, b)
