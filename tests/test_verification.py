@@ -753,3 +753,17 @@ def test_the_funnel_quadratic_of_a_loop_with_a_planted_violation_is_refuted():
     rec = verify_lander(pol, None, s, LandingTolerances(), pol.spec.domain_lower, pol.spec.domain_upper,
                         progress=False, log=lambda m: None)["quadratic_funnel"]
     assert not rec["sound"] and rec["reason"]
+
+
+@pytest.mark.parametrize("budget", [6.0, 9.0])  # ends between rounds at 6 s, in a round at 9 s
+def test_a_finished_search_rerun_on_its_checkpoint_repeats_its_result(tmp_path, budget):
+    """A candidate verified, then verified again with the same budget and checkpoint file
+    (a stage rerun after its key changed, or after a stop once the candidate was done):
+    the second proves what the first did, with the same boxes, whether the search ended in
+    a round (its final state is in the file) or between rounds (the file then goes)."""
+    policy = _pd_policy(bump=0.0)
+    s = VerificationSettings(check_samples=0, boxes_per_minute=60000, checkpoint_seconds=0.5, processes=1)
+    ck = tmp_path / "verify.ckpt"
+    first = verify_candidate(_problem(policy), s, budget, ck, progress=False)
+    again = verify_candidate(_problem(policy), s, budget, ck, progress=False)
+    assert first["sound"] and (again["level"], again["boxes"]) == (first["level"], first["boxes"])

@@ -481,6 +481,11 @@ def _verify_candidate(problem, settings, budget_seconds, checkpoint, progress, l
         state["seconds"] = base + (CLOCK.now() - clock)
         if checkpoint is not None and state["search"] is not None:
             _save_checkpoint(checkpoint, key, state["search"], state)
+        elif checkpoint is not None and Path(checkpoint).exists():
+            # Ended between rounds: the file holds an earlier point of this search, and a
+            # rerun resumed from it would prove a different level than this one did. A
+            # rerun starts afresh instead, and repeats this result.
+            Path(checkpoint).unlink()
         best = state["best"]
         record.update({"boxes": int(state["boxes"] + state["inner"]["boxes"]), "seconds": float(state["seconds"]),
                        "rounds": int(state["round"] + 1), "inner_within_tolerance": True,
