@@ -95,6 +95,11 @@ def main() -> int:
     for lander in landers:
         for run in args.runs:
             rows += _run_rows(Path(run), lander, args, notes)
+            _save(args, rows, notes)  # after each run folder, so that a stop keeps the rows done
+    return 0
+
+
+def _save(args, rows: list, notes: list) -> None:
     columns = ["run", "terminal law ×", "fuel gap median [%]", "lander", "budget [min]", "candidate", "sound",
                "level c", "tolerance box ×k proved inside", "boxes", "Jacobian funnel: tolerance box ×k proved inside",
                "Jacobian funnel: time into the tolerances ≤ [s]", "reach level w", "reach proved share (volume)",
@@ -113,7 +118,6 @@ def main() -> int:
                 "largest multiple of the landing tolerances' inscribed box proved inside a candidate's funnel "
                 "{V <= c} (0: none; a candidate not proved counts 0), by branch and bound or its Jacobian funnel; "
                 "SOS quadratic: quadratic_sdp, SOS quartic: sos_quartic. " + common])
-    return 0
 
 
 def summary_rows(columns: list, rows: list) -> list:
