@@ -33,9 +33,14 @@ def machine() -> dict:
     return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(), "system": platform.system()}
 
 
+_COMMIT_AT_START = checkout_commit()
+
+
 def commit() -> str:
-    """The checkout's commit, with "+changes" when its tracked files differ from it."""
-    return checkout_commit()
+    """The checkout's commit when the benchmark started (this module's import), with
+    "+changes" when its tracked files differed from it then: what the benchmark ran. Read
+    later, a result file the benchmark itself had just written would count as a change."""
+    return _COMMIT_AT_START
 
 
 def named_runs(items: list, lander: str) -> list:
