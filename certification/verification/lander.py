@@ -170,33 +170,28 @@ def _verify_lander(policy, nnlf, settings, tolerances, domain_lower, domain_uppe
     order = [c for c in ("quadratic_half", "quadratic_sdp", "quadratic_lyapunov", "quadratic_lqr", "quadratic_funnel",
                          "sos_quartic", "nnlf")
              if c in settings.candidates]
-    quartic = None
+    program = None  # the last candidate program's output (funnel SDP or SOS quartic)
     resumed = 0.0  # seconds the candidates' checkpoints brought from an earlier call
     for i, name in enumerate(order):
         per = max(total - (CLOCK.now() - clock) - resumed, 0.0) / (len(order) - i)
         candidate, why_not = made[name]
         sdp_seconds = 0.0
-        if name == "quadratic_funnel":
+        if name in _PROGRAMS:
+            build, key, kind, _, _ = _PROGRAMS[name]
             t = CLOCK.now()
-            funnel = funnel_quadratic(policy, tolerance_half_widths(spec, tolerances), settings, log)
-            candidate = QuadraticLyapunov(funnel["P"], spec.num_states) if funnel["P"] is not None else None
-            why_not = funnel["reason"]
-            sdp_seconds = CLOCK.now() - t  # wall time only: a box budget does not count the SDP
-        if name == "sos_quartic":
-            t = CLOCK.now()
-            quartic = sos_quartic(policy, tolerance_half_widths(spec, tolerances), settings, log)
-            candidate = PolynomialLyapunov(quartic["M"], spec.num_states) if quartic["M"] is not None else None
-            why_not = quartic["reason"]
+            program = build(policy, tolerance_half_widths(spec, tolerances), settings, log)
+            candidate = kind(program[key], spec.num_states) if program[key] is not None else None
+            why_not = program["reason"]
             sdp_seconds = CLOCK.now() - t  # wall time only: a box budget does not count the program
+            if name == "quadratic_funnel":
+                funnel = program
         if candidate is None:
             out[name] = {"candidate": name, "sound": False, "level": 0.0, "reason": why_not, "boxes": 0,
                          "contains_tolerance_box": False, "tolerance_box_multiple": 0.0,
                          "seconds": 0.0, "budget_seconds": per, "domain_lower": list(map(float, domain_lower)),
                          "domain_upper": list(map(float, domain_upper))}
-            if name == "quadratic_funnel" and funnel is not None:
-                out[name]["funnel_sdp"] = {"ratio": funnel["ratio"], "rounds": funnel["rounds"]}
-            if name == "sos_quartic" and quartic is not None:
-                out[name]["sos_program"] = {k: quartic[k] for k in ("surrogate", "status", "seconds")}
+            if name in _PROGRAMS:
+                out[name].update(_program_record(name, program))
             continue
         problem = CandidateProblem(name, candidate, policy, spec, np.asarray(domain_lower, float),
                                    np.asarray(domain_upper, float), tolerances)
@@ -274,10 +269,9 @@ def _verify_lander(policy, nnlf, settings, tolerances, domain_lower, domain_uppe
                         "tolerance_box_half_widths": tolerance_half_widths(spec, tolerances).tolist()})
         if isinstance(candidate, QuadraticLyapunov):
             rec["P"] = candidate.P.numpy().tolist()
-        if name == "quadratic_funnel":
-            rec["funnel_sdp"] = {"ratio": funnel["ratio"], "rounds": funnel["rounds"]}
-        if name == "sos_quartic":
-            rec["sos_program"] = {k: quartic[k] for k in ("surrogate", "status", "seconds")}
+        if name in _PROGRAMS:
+            rec.update(_program_record(name, funnel if name == "quadratic_funnel" else program))
+        if isinstance(candidate, PolynomialLyapunov):
             rec["M"] = candidate.M.numpy().tolist()
         if jacobian is not None:
             rec["jacobian"] = jacobian
@@ -336,6 +330,20 @@ def jacobian_funnel(bounds: ClosedLoopBounds, candidate: QuadraticLyapunov, prob
         out = prove_jacobian_funnel(bounds, P, problem.domain_lower, problem.domain_upper, h, js, progress=tick)
     out["P"] = P.tolist()
     return out
+
+
+_PROGRAMS = {
+    "quadratic_funnel": (funnel_quadratic, "P", QuadraticLyapunov, "funnel_sdp", ("ratio", "rounds")),
+    "sos_quartic": (sos_quartic, "M", PolynomialLyapunov, "sos_program", ("surrogate", "status", "seconds")),
+}
+"""The candidates a convex program makes in their turn: {name: (the program, its matrix's
+key, the candidate's class, the record's key for the program, the fields kept there)}."""
+
+
+def _program_record(name: str, program: dict) -> dict:
+    """What a candidate's record keeps of the program that made it."""
+    _, _, _, key, fields = _PROGRAMS[name]
+    return {key: {k: program[k] for k in fields}}
 
 
 def _attempt(rec: dict, funnel: dict) -> dict:
