@@ -218,9 +218,12 @@ def preset(name: str) -> StudySettings:
         # The point mass skips the rollout refinement and carries a light rollout term in
         # its co-training: with 1,080 trajectories its clone already lands on the expert's
         # fuel, and the refinement cost fuel; without any rollout term the co-training
-        # gives up the closed-loop V_dot target. Measured in docs/training.md's table.
+        # gives up the closed-loop V_dot target. At the lighter term (0.1) the co-training
+        # keeps more of the clone's fuel and leaves more closed-loop V_dot > 0 states,
+        # which the polish (400 steps, anchored to the co-trained outputs) then removes.
+        # Measured in docs/training.md's table and at three seeds (docs/benchmarks.md).
         s.by_lander["point-mass"] = {"imitation": {"max_epochs": 42}, "refinement": {"steps": 0},
-                                     "constrained": {"rollout_weight": 0.15}}
+                                     "constrained": {"rollout_weight": 0.1}, "polish": {"steps": 400}}
         s.certificates.xmc_test_samples = 100000
         s.monte_carlo.landings = 200
         # A minute and a half of branch and bound for the point mass, shared by the
