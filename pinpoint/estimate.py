@@ -41,6 +41,9 @@ TRAINING_COST = {"point-mass": 1.0, "rigid-body": 1.25}
 on two)."""
 SECONDS_PER_LANDING = 0.25  # a Drake closed-loop landing and its certificate, per worker
 FREE_ROLLOUT_STEPS_PER_SECOND = 55000.0  # rollout x RK4 steps, float64 without gradients (polish)
+POLISH_MEASURED_SHARE = 0.38  # the polish's measured seconds over the model below (its 400 steps on
+# two threads: 59.5 s for the point mass on command 1's fresh clone of 664e9d3, 70.3 s for the
+# rigid body in the `--lander both` fresh clone of f5ed551, against 169 s modelled for each)
 
 
 PIPELINE_STAGES = ("data", "train.imitation", "train.refinement", "train.nnlf_expert", "train.nnlf",
@@ -112,8 +115,10 @@ def _estimate_seconds(s: StudySettings, lander: str, workers: int, threads: int)
         # Mining scores every pool state, a validation its rollouts' states and 20k X_MC.
         scored = (-(-po.steps // po.mining_every) * po.rollouts * po.rollout_horizon / po.pool_period
                   + (draws + 1) * ((po.rollouts // 2) * po.rollout_horizon / POLISH_VALIDATION_PERIOD + 20000))
-        polish = (po.steps * (po.hard_batch + po.xmc_batch + po.rollout_batch) / CO_TRAINING_SAMPLES_PER_SECOND
-                  + rollout_steps / FREE_ROLLOUT_STEPS_PER_SECOND + scored / EVALUATIONS_PER_SECOND)
+        polish = POLISH_MEASURED_SHARE * (po.steps * (po.hard_batch + po.xmc_batch + po.rollout_batch)
+                                          / CO_TRAINING_SAMPLES_PER_SECOND
+                                          + rollout_steps / FREE_ROLLOUT_STEPS_PER_SECOND
+                                          + scored / EVALUATIONS_PER_SECOND)
     cert = s.certificates.xmc_test_samples / 25000.0 + 5
     cost = TRAINING_COST[get_spec(lander).name]
     con *= cost
