@@ -33,7 +33,29 @@ from landers.errors import InputError  # noqa: E402
 
 
 def _gaps(policy: Path, mc, expert, cache: Path) -> tuple[np.ndarray, int]:
-    """Fuel gaps [%] of the landings from mc's states (NaN where none) and the landed count."""
+    """Fuel gaps [%] of the landings from mc's states (NaN where none) and the landed count.
+
+    Kept in ``cache``/policy_landings.json under the policy file's SHA-256, the Monte
+    Carlo's and the expert's settings and the checkout's commit, so that a policy several
+    variants share (their clone) lands once."""
+    import hashlib
+
+    from benchmarks.record import commit
+
+    key = " ".join([hashlib.sha256(policy.read_bytes()).hexdigest(), commit(),
+                    json.dumps([dataclasses.asdict(mc), dataclasses.asdict(expert)], sort_keys=True, default=str)])
+    store = cache / "policy_landings.json"
+    known = json.loads(store.read_text()) if store.exists() else {}
+    if key in known:
+        gaps, landed = known[key]
+        return np.array([np.nan if g is None else g for g in gaps], float), int(landed)
+    gaps, landed = _land(policy, mc, expert, cache)
+    known[key] = [[None if not np.isfinite(g) else float(g) for g in gaps], landed]
+    store.write_text(json.dumps(known))
+    return gaps, landed
+
+
+def _land(policy: Path, mc, expert, cache: Path) -> tuple[np.ndarray, int]:
     from certification.monte_carlo import run_monte_carlo
 
     r = run_monte_carlo(policy, policy.parent / "nnlf.pt", mc, workers=2, expert_settings=expert,
@@ -75,14 +97,15 @@ def main() -> int:
         clone, _ = _gaps(d / "policy_pretrained.pt", mc, expert, cache)
         final, clone = final[np.isfinite(final)], clone[np.isfinite(clone)]
         rows.append([name, s.data.trajectories_for(args.lander), s.imitation.max_epochs, s.refinement.steps,
-                     s.constrained.rollout_weight, s.constrained.max_episodes, xmc["fraction"], cl["state_fraction"],
+                     s.constrained.rollout_weight, s.constrained.max_episodes, s.polish.steps, xmc["fraction"],
+                     cl["state_fraction"],
                      cl["states"] - cl["states_satisfied"], own["landed_fraction"], own["fuel_gap_median_pct"],
                      own["fuel_gap_p95_pct"], f"{landed}/{n}", float(np.median(final)), float(np.percentile(final, 95)),
                      float(np.median(clone)), float(np.percentile(clone, 95))])
         print(rows[-1], flush=True)
     save(args.name, f"Training variants of the {args.lander}", [
         "variant", "box trajectories", "cloning epochs", "refinement steps", "co-training rollout weight",
-        "co-training episodes", "X_MC P(V̇≤0)", "closed-loop states V̇≤0", "states V̇>0", "landed (own MC)", "fuel gap median % (own MC)",
+        "co-training episodes", "polish steps", "X_MC P(V̇≤0)", "closed-loop states V̇≤0", "states V̇>0", "landed (own MC)", "fuel gap median % (own MC)",
         "fuel gap p95 % (own MC)", "common states landed", "final policy: fuel gap median % (common)",
         "final policy: p95 % (common)", "clone: fuel gap median % (common)", "clone: p95 % (common)"], rows,
         notes=[f"Common states: {n} uniform draws of the initial-condition box (seed {args.seed}, which no run "
