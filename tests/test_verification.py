@@ -767,3 +767,29 @@ def test_a_finished_search_rerun_on_its_checkpoint_repeats_its_result(tmp_path, 
     first = verify_candidate(_problem(policy), s, budget, ck, progress=False)
     again = verify_candidate(_problem(policy), s, budget, ck, progress=False)
     assert first["sound"] and (again["level"], again["boxes"]) == (first["level"], first["boxes"])
+
+
+def test_the_terminal_excursions_of_a_linear_loop_are_its_exact_solutions_maxima():
+    """benchmarks/terminal_excursion.py on the PD law (linear on the tolerances' box: its
+    tanh units are linear to 1e-7 there and no thruster saturates): each axis's largest
+    excursion equals the largest |x_i(t)| / h_i of the exact solutions expm(A t) x0 at the
+    same records, and every draw settles in the box."""
+    from scipy.linalg import expm
+
+    import sys
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from benchmarks.terminal_excursion import excursions
+    from certification.verification.lander import tolerance_half_widths
+
+    policy = _pd_policy()
+    h = tolerance_half_widths(policy.spec, LandingTolerances())
+    e = excursions(policy, h, draws=64, multiple=1.0, horizon=12.0, seed=0)
+    A = closed_loop_jacobian(policy, policy.spec).numpy()
+    x0 = np.random.default_rng(0).uniform(-1.0, 1.0, (64, 6)) * h
+    exact = np.stack([x0 @ expm(A * 0.05 * k).T for k in range(241)])
+    np.testing.assert_allclose(e["worst"], (np.abs(exact) / h).max(axis=(0, 1)), rtol=1e-4)
+    assert e["worst"].min() >= 0.9  # the draws themselves fill the box
+    # Draws that never leave the box count 0 s; those carried out of it come back.
+    assert e["settled_share"] == 1.0 and 0.0 <= e["settle_median"] <= e["settle_max"] < 12.0
+    assert e["worst"].max() > 1.0 and e["settle_max"] > 0.0
