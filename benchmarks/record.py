@@ -57,6 +57,18 @@ def named_runs(items: list, lander: str) -> list:
     return runs
 
 
+def run_cli(main) -> None:
+    """Run a benchmark's ``main()`` as its script: its return code is the exit status, and
+    bad arguments (an InputError) print one line and exit 2."""
+    from landers.errors import InputError
+
+    try:
+        sys.exit(main())
+    except InputError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+
+
 def print_table(columns: list, rows: list) -> None:
     """The table as aligned text."""
     cells = [[str(c) for c in columns]] + [[_cell(v) for v in r] for r in rows]
