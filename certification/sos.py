@@ -185,19 +185,23 @@ def fit_policy_surrogate(policy, spec, degree: int, radius: float, samples: int 
     return C, float(np.sqrt(np.mean(err ** 2))), float(np.abs(err).max()), half
 
 
-def _poly_closed_loop(spec, x, C, degree):
-    """f(x, u_hat(x)) as polynomials; sin/cos Taylor-expanded to third order."""
+def _poly_closed_loop(spec, x, C, degree, trig_order: int = 3):
+    """f(x, u_hat(x)) as polynomials; sin and cos Taylor-expanded to ``trig_order`` (1 or 3:
+    sin a = a [- a^3/6], cos a = 1 [- a^2/2])."""
+    if trig_order not in (1, 3):
+        raise ValueError(f"trig_order must be 1 or 3, not {trig_order}")
     basis = _monomials(x, degree)[1:]
     u = [spec.hover_thrust[j] + sum(C[i, j] * basis[i] for i in range(len(basis))) for j in range(spec.num_controls)]
+    third = trig_order == 3
 
     class TaylorMath:
         @staticmethod
         def sin(a):
-            return a - a * a * a / 6.0
+            return a - a * a * a / 6.0 if third else a
 
         @staticmethod
         def cos(a):
-            return 1.0 - a * a / 2.0
+            return 1.0 - a * a / 2.0 if third else 1.0
 
     return [sym.Expression(e) if not isinstance(e, sym.Expression) else e
             for e in spec.derivatives(list(x), u, spec.parameters, TaylorMath)]

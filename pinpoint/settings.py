@@ -266,6 +266,9 @@ def preset(name: str) -> StudySettings:
         s.monte_carlo.landings = 1000
         s.verification.budget_minutes = 240.0
         s.verification.candidates = CANDIDATES  # the SOS quartic too
+        # The rigid body's quartic program has an 84-row Gram block, where Clarabel takes
+        # tens of seconds an iteration and CSDP minutes in all (benchmarks/sos_quartic.py).
+        s.by_lander = {"rigid-body": {"verification": {"quartic_solver": "csdp"}}}
         s.reach.max_boxes = 2_000_000
         s.reach.rounds = 4
         s.reach.starts = 8192

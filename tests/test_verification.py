@@ -707,6 +707,57 @@ def test_the_sos_quartic_of_a_well_damped_loop_is_proved_on_the_true_loop():
         VerificationSettings(quartic_surrogate_degree=4).validate()
 
 
+def test_the_sos_quartic_program_stops_at_its_time_limit_and_says_so():
+    """A program stopped by verification.quartic_time_limit (Clarabel's own option) makes
+    no candidate: the candidate is not sound, and its record names Clarabel's status and
+    the setting. CSDP, the other solver, solves the same program; the record names it."""
+    from certification.verification.candidates import sos_quartic
+    from certification.verification.lander import tolerance_half_widths
+
+    pol = _pd_policy()
+    h = tolerance_half_widths(pol.spec, LandingTolerances())
+    stopped = sos_quartic(pol, h, VerificationSettings(quartic_time_limit=1e-4))
+    assert stopped["M"] is None and "MaxTime" in stopped["status"], stopped["status"]
+    assert "quartic_time_limit" in stopped["reason"] and stopped["solver"] == "clarabel"
+    s = VerificationSettings(candidates=("sos_quartic",), quartic_time_limit=1e-4, budget_minutes=0.05,
+                             boxes_per_minute=60000, jacobian_boxes=0, processes=1)
+    rec = verify_lander(pol, None, s, LandingTolerances(), pol.spec.domain_lower, pol.spec.domain_upper,
+                        progress=False, log=lambda m: None)["sos_quartic"]
+    assert not rec["sound"] and rec["tolerance_box_multiple"] == 0 and "MaxTime" in rec["reason"]
+    assert rec["sos_program"]["solver"] == "clarabel"
+    csdp = sos_quartic(pol, h, VerificationSettings(quartic_solver="csdp"))
+    assert csdp["M"] is not None and csdp["solver"] == "csdp", csdp["reason"]
+    assert np.linalg.eigvalsh(csdp["M"]).min() > 0
+    with pytest.raises(InputError, match="quartic_solver"):
+        VerificationSettings(quartic_solver="mosek").validate()
+
+
+def test_the_sos_surrogate_expands_sin_and_cos_to_the_order_asked():
+    """The rigid body's surrogate equations: sin and cos to first order give f of degree 2
+    (thrust times tilt), to third order of degree 4; at a tilt of 0.1 rad the two differ by
+    the expansions' higher terms, thrust times (theta^3/6, theta^2/2), only."""
+    import pydrake.symbolic as sym
+
+    from certification.sos import _poly_closed_loop
+
+    spec = get_spec("rigid-body")
+    x = [sym.Variable(f"x{i}") for i in range(6)]
+    C = np.full((6, 2), 0.1)
+    degrees = {order: max(sym.Polynomial(e, sym.Variables(x)).TotalDegree()
+                          for e in _poly_closed_loop(spec, x, C, 1, order)) for order in (1, 3)}
+    assert degrees == {1: 2, 3: 4}
+    env = {v: (0.1 if i == 2 else 0.0) for i, v in enumerate(x)}
+    first, third = ([e.Evaluate(env) for e in _poly_closed_loop(spec, x, C, 1, order)] for order in (1, 3))
+    th, m = 0.1, spec.parameters.mass
+    u1, u2 = np.asarray(spec.hover_thrust, float) + 0.1 * th  # u_hat = u_eq + C^T x at this state
+    ds, dc = -th ** 3 / 6.0, -th ** 2 / 2.0  # third order minus first: sin, cos
+    expected = [0.0, 0.0, 0.0, (u2 * dc - u1 * ds) / m, (u2 * ds + u1 * dc) / m, 0.0]
+    np.testing.assert_allclose(np.subtract(third, first), expected, atol=1e-12)
+    assert abs(expected[4]) > 0.01
+    with pytest.raises(InputError, match="quartic_trig_order"):
+        VerificationSettings(quartic_trig_order=2).validate()
+
+
 def test_a_well_damped_loop_gets_a_proved_funnel_around_the_tolerances_box():
     """The funnel quadratic of a well-damped loop (the PD law): its SDP's level ratio is
     close to the box's own (V = |x/h|^2 gives 6 in six dimensions), and the verifier,

@@ -163,14 +163,14 @@ def _box_moments(exponents: np.ndarray) -> np.ndarray:
 
 def sos_quartic(policy: PolicyNetwork, half_widths: np.ndarray, settings, log=lambda m: None) -> dict:
     """A quartic V(x) = y(x)^T M y(x), y = [x; x_i x_j] (certification.lyapunov.PolynomialLyapunov),
-    from an SOS program (Drake MathematicalProgram, solved by Clarabel) on a polynomial
+    from an SOS program (Drake MathematicalProgram, solved by ``quartic_solver``) on a polynomial
     surrogate of the closed loop near the target.
 
     With B = ``quartic_box`` x the tolerances' inscribed box (half-widths h) and the
     coordinates xi = x / h:
       - the surrogate u_hat: the least-squares polynomial of clip(pi) of degree
         ``quartic_surrogate_degree`` on B (certification.sos.fit_policy_surrogate), in the
-        lander's own equations (the rigid body's sin and cos to third order);
+        lander's own equations (the rigid body's sin and cos to ``quartic_trig_order``);
       - M - diag(1e-3 on x, 1e-6 on the products) is PSD (in xi), so V >= 1e-3 |xi|^2;
       - its quadratic part P = M[:n, :n] decreases along the true loop's linearisation A
         at the target: A^T P + P A <= -margin I (in xi), where the surrogate's fit over B
@@ -180,11 +180,11 @@ def sos_quartic(policy: PolicyNetwork, half_widths: np.ndarray, settings, log=la
       - the cost is the mean of V over B, so that its sublevel sets fill B.
     The program holds for the surrogate only: the verifier proves (or refutes) the V it
     returns on the true loop. Returns {"M": ndarray (in x) or None, "reason", "surrogate":
-    {"degree", "rms_error", "max_error"}, "status", "seconds"}."""
+    {"degree", "rms_error", "max_error"}, "status", "seconds", "solver"}."""
     import time
 
     import pydrake.symbolic as sym
-    from pydrake.solvers import ClarabelSolver, MathematicalProgram
+    from pydrake.solvers import ClarabelSolver, CsdpSolver, MathematicalProgram, SolverOptions
 
     from certification.sos import _poly_closed_loop, fit_policy_surrogate
 
@@ -218,7 +218,7 @@ def sos_quartic(policy: PolicyNetwork, half_widths: np.ndarray, settings, log=la
                                                - float(settings.quartic_margin) * np.eye(n))
     with np.errstate(invalid="ignore"):  # symbolic object arrays (see funnel_quadratic)
         V = sym.Polynomial(np.array(y) @ M @ np.array(y), xs)
-        f = _poly_closed_loop(spec, [h[i] * xi[i] for i in range(n)], C, degree)
+        f = _poly_closed_loop(spec, [h[i] * xi[i] for i in range(n)], C, degree, int(settings.quartic_trig_order))
         vdot = sum(V.Differentiate(xi[i]) * sym.Polynomial(f[i] / h[i], xs) for i in range(n))
     expr = -vdot - sym.Polynomial(float(settings.quartic_margin) * sum(xi[i] * xi[i] for i in range(n)), xs)
     sdeg = max(0, vdot.TotalDegree() - 2)
@@ -236,13 +236,27 @@ def sos_quartic(policy: PolicyNetwork, half_widths: np.ndarray, settings, log=la
         exps[n + k, j] += 1
     W = _box_moments(exps[:, None, :] + exps[None, :, :])
     prog.AddLinearCost(sum(W[a, b] * M[a, b] for a in range(m) for b in range(m) if W[a, b] != 0))
-    result = ClarabelSolver().Solve(prog)
+    options = SolverOptions()
+    limit = float(settings.quartic_time_limit)
+    if settings.quartic_solver == "csdp":
+        solver = CsdpSolver()
+    else:
+        solver = ClarabelSolver()
+        if limit > 0:
+            options.SetOption(solver.solver_id(), "time_limit", limit)
+    result = solver.Solve(prog, None, options)
     seconds = time.perf_counter() - start
     status = str(result.get_solution_result())
     if not result.is_success():
-        log(f"sos quartic: the SOS program failed ({status}, {seconds:.1f} s)")
-        return {"M": None, "reason": f"the SOS program for the quartic has no solution ({status})",
-                "surrogate": surrogate, "status": status, "seconds": seconds}
+        # The solver's own status (Clarabel's MaxTime at the time limit) names why.
+        details = result.get_solver_details()
+        detail = getattr(details, "status", getattr(details, "return_code", None))
+        why = f"{status}, {settings.quartic_solver} status {detail}" if detail is not None else status
+        log(f"sos quartic: the SOS program failed ({why}, {seconds:.1f} s)")
+        limit_note = f"; time limit {limit:g} s, verification.quartic_time_limit" if (
+            settings.quartic_solver == "clarabel" and limit > 0) else ""
+        return {"M": None, "reason": f"the SOS program for the quartic has no solution ({why}{limit_note})",
+                "surrogate": surrogate, "status": why, "seconds": seconds, "solver": settings.quartic_solver}
     Mxi = result.GetSolution(M)
     Mxi = 0.5 * (Mxi + Mxi.T)
     # y(x) = D y(xi), D = diag(h_a; h_i h_j), so M in x is D^-1 M_xi D^-1.
@@ -251,6 +265,8 @@ def sos_quartic(policy: PolicyNetwork, half_widths: np.ndarray, settings, log=la
     Mx = 0.5 * (Mx + Mx.T)
     if np.linalg.eigvalsh(Mxi).min() <= 0:
         return {"M": None, "reason": "the SOS program's Gram matrix is not positive definite", "surrogate": surrogate,
-                "status": status, "seconds": seconds}
-    log(f"sos quartic: solved in {seconds:.1f} s (surrogate of degree {degree}, rms error {rms:.3g} N)")
-    return {"M": Mx, "reason": None, "surrogate": surrogate, "status": status, "seconds": seconds}
+                "status": status, "seconds": seconds, "solver": settings.quartic_solver}
+    log(f"sos quartic: solved by {settings.quartic_solver} in {seconds:.1f} s (surrogate of degree {degree}, "
+        f"rms error {rms:.3g} N)")
+    return {"M": Mx, "reason": None, "surrogate": surrogate, "status": status, "seconds": seconds,
+            "solver": settings.quartic_solver}

@@ -334,7 +334,7 @@ def jacobian_funnel(bounds: ClosedLoopBounds, candidate: QuadraticLyapunov, prob
 
 _PROGRAMS = {
     "quadratic_funnel": (funnel_quadratic, "P", QuadraticLyapunov, "funnel_sdp", ("ratio", "rounds")),
-    "sos_quartic": (sos_quartic, "M", PolynomialLyapunov, "sos_program", ("surrogate", "status", "seconds")),
+    "sos_quartic": (sos_quartic, "M", PolynomialLyapunov, "sos_program", ("surrogate", "status", "seconds", "solver")),
 }
 """The candidates a convex program makes in their turn: {name: (the program, its matrix's
 key, the candidate's class, the record's key for the program, the fields kept there)}."""

@@ -105,6 +105,22 @@ class VerificationSettings:
     quartic_margin: float = 0.01
     """sos_quartic: the decrease its SOS program asks for, V_dot <= -margin |x / h|^2 along
     the surrogate, h that box's half-widths [1/s]."""
+    quartic_trig_order: int = 1
+    """sos_quartic: the order of the sin and cos expansions in the surrogate's equations
+    (1 or 3) [-]. On the quartic's box (a few degrees of tilt) the third-order terms are
+    far below the surrogate's own fit error, and they raise V_dot from degree 5 to 7 on
+    the rigid body: the program's largest Gram block grows from 84 to 210 rows, and its
+    solve from minutes to past ten. The verifier proves V on the true loop either way."""
+    quartic_solver: str = "clarabel"
+    """sos_quartic: the SOS program's solver, clarabel or csdp (both in Drake's wheel).
+    Clarabel factors each PSD block's dense KKT block, so its iterations grow fast with the
+    largest Gram block: seconds on the point mass (28 rows), tens of seconds an iteration
+    on the rigid body (84 rows), where CSDP's Schur-complement steps take minutes in all
+    (benchmarks/sos_quartic.py)."""
+    quartic_time_limit: float = 180.0
+    """sos_quartic: the SOS program's time limit [s] (0: none), Clarabel's own option,
+    read between its iterations (so one long iteration can pass it); CSDP has none in
+    Drake. A program stopped there makes no candidate, and its record says so."""
     jacobian_boxes: int = 4000
     """Boxes for the Jacobian funnel of each quadratic candidate (jacobian.py: a second
     proof of {V <= c}, from bounds of the closed loop's Jacobian, with a decay rate and a
@@ -150,6 +166,9 @@ class VerificationSettings:
             ("quartic_surrogate_degree", int(self.quartic_surrogate_degree) == self.quartic_surrogate_degree
              and 1 <= self.quartic_surrogate_degree <= 3, "must be 1, 2 or 3"),
             ("quartic_margin", self.quartic_margin > 0, "must be > 0"),
+            ("quartic_trig_order", self.quartic_trig_order in (1, 3), "must be 1 or 3"),
+            ("quartic_time_limit", self.quartic_time_limit >= 0, "must be >= 0 seconds (0: no limit)"),
+            ("quartic_solver", self.quartic_solver in ("clarabel", "csdp"), "must be 'clarabel' or 'csdp'"),
             ("jacobian_boxes", int(self.jacobian_boxes) == self.jacobian_boxes and self.jacobian_boxes >= 0,
              "must be an integer >= 0 (0: no Jacobian funnel)"),
             ("jacobian_decay_fraction", 0 < self.jacobian_decay_fraction < 1, "must be in (0, 1)"),
