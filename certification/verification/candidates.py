@@ -180,7 +180,8 @@ def sos_quartic(policy: PolicyNetwork, half_widths: np.ndarray, settings, log=la
       - the cost is the mean of V over B, so that its sublevel sets fill B.
     The program holds for the surrogate only: the verifier proves (or refutes) the V it
     returns on the true loop. Returns {"M": ndarray (in x) or None, "reason", "surrogate":
-    {"degree", "rms_error", "max_error"}, "status", "seconds", "solver"}."""
+    {"degree", "rms_error", "max_error", "box_half_widths", "largest_gram_block" (the largest
+    PSD block's rows)}, "status", "seconds", "solver"}."""
     import time
 
     import pydrake.symbolic as sym
@@ -236,6 +237,7 @@ def sos_quartic(policy: PolicyNetwork, half_widths: np.ndarray, settings, log=la
         exps[n + k, j] += 1
     W = _box_moments(exps[:, None, :] + exps[None, :, :])
     prog.AddLinearCost(sum(W[a, b] * M[a, b] for a in range(m) for b in range(m) if W[a, b] != 0))
+    surrogate["largest_gram_block"] = max(b.evaluator().matrix_rows() for b in prog.positive_semidefinite_constraints())
     options = SolverOptions()
     limit = float(settings.quartic_time_limit)
     if settings.quartic_solver == "csdp":
