@@ -19,7 +19,8 @@ lander (settings.json, with the preset's per-lander values, e.g. the rigid body'
 shell).
 The SOS program's quadratic (candidate quadratic_sdp) comes from the run's sos.json, as
 in the verify stage; every candidate is verified (``--candidates``: fewer), the SOS
-quartic (sos_quartic, whose program runs inside the budget's wall time) included. Each quadratic candidate also gets its Jacobian funnel
+quartic (sos_quartic, whose program runs inside the budget's wall time, by
+``--quartic-solver`` when given) included. Each quadratic candidate also gets its Jacobian funnel
 (certification/verification/jacobian.py) with JACOBIAN_BOXES_PER_MINUTE boxes per
 budget minute of the candidates' half. Writes benchmarks/results/certified_landing.json (``--name``: another name there).
 """
@@ -40,7 +41,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks.record import save  # noqa: E402
+from benchmarks.record import run_cli, save  # noqa: E402
 from certification.lyapunov import NeuralLyapunov  # noqa: E402
 from certification.verification import CANDIDATES, VerificationSettings, verify_lander  # noqa: E402
 from controllers.terminal_law import terminal_law  # noqa: E402
@@ -49,6 +50,7 @@ from certification.verification.graph import CandidateGraph, ClosedLoopBounds  #
 from certification.verification.reach import (ReachSettings, certify_reach, funnel_target, prove_reach, target_box,  # noqa: E402
                                               train_time_to_go, time_to_target)
 from controllers.policy import PolicyNetwork  # noqa: E402
+from landers.errors import InputError  # noqa: E402
 from landers.spec import LandingTolerances  # noqa: E402
 from pinpoint.settings import preset  # noqa: E402
 
@@ -87,10 +89,18 @@ def main() -> int:
     ap.add_argument("--scheduler", help="a Dask scheduler's address for the boxes (default: local processes)")
     ap.add_argument("--candidates", nargs="+", default=list(CANDIDATES), choices=list(CANDIDATES),
                     help="the Lyapunov candidates verified (default: all)")
+    ap.add_argument("--quartic-solver", choices=["clarabel", "csdp"],
+                    help="the SOS quartic's solver (default: the run's own verification.quartic_solver; "
+                         "benchmarks/sos_quartic.py times both)")
     ap.add_argument("--name", default="certified_landing",
                     help="the result file's name in benchmarks/results/ (default: certified_landing)")
     args = ap.parse_args()
     landers = ["point-mass", "rigid-body"] if args.lander == "both" else [args.lander]
+    for lander in landers:
+        for run in args.runs:
+            if not all((Path(run) / lander / f).exists() for f in ("policy.pt", "nnlf.pt")):
+                raise InputError(f"argument {run!r}: give a run folder with {lander}/policy.pt and {lander}/nnlf.pt "
+                                 "(--lander picks the landers)")
     rows, notes = [], []
     for lander in landers:
         for run in args.runs:
@@ -173,6 +183,8 @@ def _run_rows(run: Path, lander: str, args, notes: list) -> list:
                                      budget_minutes=minutes / 2, boxes_per_minute=BOXES_PER_MINUTE,
                                      candidates=tuple(args.candidates),
                                      jacobian_boxes=int(JACOBIAN_BOXES_PER_MINUTE * minutes / 2))
+            if args.quartic_solver is not None:
+                vs = dataclasses.replace(vs, quartic_solver=args.quartic_solver)
             ver = verify_lander(policy, V, vs, tol, spec.domain_lower, spec.domain_upper, sdp_P,
                                 checkpoint_dir=Path(tmp), progress=False, scheduler=args.scheduler,
                                 terminal_S=None if law is None else law.S)
@@ -190,4 +202,4 @@ def _run_rows(run: Path, lander: str, args, notes: list) -> list:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run_cli(main)

@@ -205,6 +205,8 @@ def preset(name: str) -> StudySettings:
         # count it reaches varies with it.
         # Its NNLF decays slowly near the target, so the verifier starts its first shell at
         # 1/256 of the tolerance bound (at 1/16 the shell does not close in the budget).
+        # Its SOS quartic (a candidate when verification.candidates names it) is solved by
+        # CSDP, as in the paper preset (benchmarks/sos_quartic.py).
         s.by_lander = {"rigid-body": {"nnlf": {"input_scale": "domain_velocities", "seed": 1},
                                       "local_decay": {"learning_rate": 2e-4, "rollout_share": 0.2,
                                                       "near_target_share": 0.15, "steps": 2000,
@@ -214,7 +216,7 @@ def preset(name: str) -> StudySettings:
                                       "refinement": {"time_step": 0.04},
                                       "constrained": {"max_episodes": 200},
                                       "verification": {"inner_level_fraction": 1.0 / 256.0,
-                                                       "budget_minutes": 2.0}}}
+                                                       "budget_minutes": 2.0, "quartic_solver": "csdp"}}}
         # The point mass skips the rollout refinement and carries a light rollout term in
         # its co-training: with 1,080 trajectories its clone already lands on the expert's
         # fuel, and the refinement cost fuel; without any rollout term the co-training

@@ -116,7 +116,7 @@ class VerificationSettings:
     Clarabel factors each PSD block's dense KKT block, so its iterations grow fast with the
     largest Gram block: seconds on the point mass (28 rows), tens of seconds an iteration
     on the rigid body (84 rows), where CSDP's Schur-complement steps take minutes in all
-    (benchmarks/sos_quartic.py)."""
+    (benchmarks/sos_quartic.py); both presets give the rigid body csdp."""
     quartic_time_limit: float = 180.0
     """sos_quartic: the SOS program's time limit [s] (0: none), Clarabel's own option,
     read between its iterations (so one long iteration can pass it); CSDP has none in
