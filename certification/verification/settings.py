@@ -110,7 +110,8 @@ class VerificationSettings:
     (1 or 3) [-]. On the quartic's box (a few degrees of tilt) the third-order terms are
     far below the surrogate's own fit error, and they raise V_dot from degree 5 to 7 on
     the rigid body: the program's largest Gram block grows from 84 to 210 rows, and its
-    solve from minutes to past ten. The verifier proves V on the true loop either way."""
+    solve outgrows a 24-GB machine's memory. The verifier proves V on the true loop either
+    way."""
     quartic_solver: str = "clarabel"
     """sos_quartic: the SOS program's solver, clarabel or csdp (both in Drake's wheel).
     Clarabel factors each PSD block's dense KKT block, so its iterations grow fast with the
