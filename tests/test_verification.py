@@ -844,3 +844,18 @@ def test_the_terminal_excursions_of_a_linear_loop_are_its_exact_solutions_maxima
     # Draws that never leave the box count 0 s; those carried out of it come back.
     assert e["settled_share"] == 1.0 and 0.0 <= e["settle_median"] <= e["settle_max"] < 12.0
     assert e["worst"].max() > 1.0 and e["settle_max"] > 0.0
+
+
+def test_a_box_is_split_along_its_widest_coordinate_when_the_score_picks_a_thin_one():
+    """search._split_dims: the score's choice, unless that coordinate is thinner than
+    THIN_SPLIT_RATIO x the box's widest (a saturated thrust moves a coordinate's dependence
+    into the relaxation's errors, and its score is then near 0 however wide the box is)."""
+    from certification.verification.search import THIN_SPLIT_RATIO, _split_dims
+
+    zr = np.array([[5.8e-9, 2.3e-8, 2.3e-8, 2.3e-8, 0.39, 3.7e-7],
+                   [0.1, 0.2, 0.3, 0.05, 0.1, 0.1],
+                   [1.0, THIN_SPLIT_RATIO * 2.0, 1.0, 1.0, 1.0, 1.0]])
+    score = np.array([[1.4e-7, 1.6e-7, 1.1e-7, 1.0e-7, 1.5e-7, 1.6e-7],   # picks 1 (thin): the widest, 4
+                      [0.0, 0.0, 0.0, 5.0, 0.0, 0.0],                      # picks 3, not thin: kept
+                      [0.0, 9.0, 0.0, 0.0, 0.0, 0.0]])                     # picks 1, above the ratio: kept
+    assert _split_dims(score, zr).tolist() == [4, 3, 1]

@@ -93,6 +93,29 @@ def bounds_from_box(c: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return np.nextafter(c - r, -np.inf), np.nextafter(c + r, np.inf)
 
 
+THIN_SPLIT_RATIO = 0.05
+"""A box is not split along a coordinate narrower than this share of its widest one [-];
+it is split along the widest instead (see _split_dims)."""
+
+
+def _split_dims(score: np.ndarray, zr: np.ndarray) -> np.ndarray:
+    """The coordinate each box [B, d] is split along: where V_dot's enclosure varies most
+    (``score``, ClosedLoopBounds.evaluate), unless that coordinate is already thinner than
+    THIN_SPLIT_RATIO x the box's widest, and then the widest. The score reads only the
+    box's own symbols: where the thrust saturates over a box, its clip keeps none of a
+    coordinate's dependence, which moves into the relaxation's error terms, and the score
+    of that coordinate is near 0 however wide the box is there. Split by the score alone,
+    such a box was halved again and again along coordinates already 10^-8 of its width,
+    and its bound never closed (a search's level then stays where it is for millions of
+    boxes). Where each box is split never bears on soundness, only on how soon a box
+    closes. benchmarks/certified_landing.py measures the levels it reaches."""
+    dims = np.argmax(score, 1)
+    rows = np.arange(len(dims))
+    widest = np.argmax(zr, 1)
+    thin = zr[rows, dims] < THIN_SPLIT_RATIO * zr[rows, widest]
+    return np.where(thin, widest, dims)
+
+
 def _split(zc: np.ndarray, zr: np.ndarray, dims: np.ndarray):
     """Each box halved along its dimension ``dims``: children (2B, d) whose union holds
     the box exactly (the rounded children's centres get widened half-widths)."""
@@ -435,7 +458,7 @@ def _verify_candidate(problem, settings, budget_seconds, checkpoint, progress, l
                                  -np.inf if prior is None else prior["vd_max_verified"])
                 ev = _evaluate_np(bounds, zc, zr, True, settings.bound_chunk, rho, delta)
                 search.floor = _floors(ev["V_lo"], _in_prior(ev, prior), prior)
-                search.dims = np.argmax(ev["score"], 1)
+                search.dims = _split_dims(ev["score"], zr)
                 search.boxes = len(zc)
                 state.update({"search": search, "scale": scale, "target": min(target, c_sample), "c_sample": c_sample})
             sub = _scaled(problem, state["scale"])
@@ -653,7 +676,7 @@ def _branch_and_bound(bounds: ClosedLoopBounds, s: _Search, problem: CandidatePr
             s.zc = np.concatenate([s.zc[keep], cc[open_]])
             s.zr = np.concatenate([s.zr[keep], cr[open_]])
             s.floor = np.concatenate([s.floor[keep], _floors(ev["V_lo"], in_prior, prior)[open_]])
-            s.dims = np.concatenate([s.dims[keep], np.argmax(ev["score"][open_], 1)])
+            s.dims = np.concatenate([s.dims[keep], _split_dims(ev["score"][open_], cr[open_])])
             below = s.floor < s.level_cap
             s.aside_zc = np.concatenate([s.aside_zc, cc[aside], s.zc[~below]])
             s.aside_zr = np.concatenate([s.aside_zr, cr[aside], s.zr[~below]])
