@@ -252,6 +252,24 @@ def test_funnel_target_takes_the_largest_sound_funnel():
     assert not funnel_target(G, {}).is_funnel
 
 
+
+def test_funnel_target_takes_a_proved_set_with_a_landing_time_bound():
+    """The branch and bound's proved set {x^T P x <= c} qualifies as a target when the
+    record gives it a landing-time bound, and is preferred when it holds the larger
+    multiple of the tolerances' box; without that bound, or not sound, it does not."""
+    G = target_box(get_spec("point-mass"), LandingTolerances())
+    P = np.eye(6)
+    jac = {"sound": True, "level": 0.1, "time_to_tolerances": 3.0, "tolerance_box_multiple": 1.1, "P": P.tolist()}
+    rec = {"q": {"sound": True, "P": (3 * P).tolist(), "level": 0.7, "tolerance_box_multiple": 1.6,
+                 "landing_time_bound": 9.0, "jacobian": jac}}
+    t = funnel_target(G, rec)
+    assert t.is_funnel and t.level == 0.7 and t.funnel_time == 9.0 and "proved set of q" in t.name
+    assert np.array_equal(t.P, 3 * P)
+    for change in ({"landing_time_bound": None}, {"sound": False}, {"tolerance_box_multiple": 0.5}):
+        t = funnel_target(G, {"q": {**rec["q"], **change}})
+        assert t.is_funnel and "Jacobian funnel of q" in t.name and t.level == 0.1
+    assert not funnel_target(G, {"q": {**rec["q"], "landing_time_bound": None, "jacobian": None}}).is_funnel
+
 def test_time_bound_integrates_the_rate_asked():
     """time_bound is the time of y' = -required_rate(y) from w0 down to the floor (here
     integrated by small Euler steps, which from above overestimate nothing: the rate

@@ -1,9 +1,10 @@
 """The reach certificate: a learned time to go W, proved by branch and bound to bring
 states of the initial-condition box into a target around the landing point.
 
-The target (:class:`ReachTarget`) is the verify stage's largest sound Jacobian funnel F =
-{x^T P x <= c}, invariant and landing in the tolerances' box G within its own time bound,
-or G itself when none was proved. W is a Richards-shaped network (``NeuralLyapunov``: W >=
+The target (:class:`ReachTarget`) is the verify stage's largest sound quadratic funnel F =
+{x^T P x <= c} (a Jacobian funnel, or a branch and bound's proved set with a landing-time
+bound), invariant and landing in the tolerances' box G within its own time bound, or G
+itself when none was proved. W is a Richards-shaped network (``NeuralLyapunov``: W >=
 0 everywhere), fitted to the closed loop's time to enter the target divided by
 ``ReachSettings.time_scale``. What is proved, with bounds sound in floating point and no
 sample, for a level w, a rate epsilon > 0 and a knee k >= 0:
@@ -59,9 +60,9 @@ class ReachSettings:
     enabled: bool = True
     """Whether 'pinpoint run' trains and proves W (the ``reach`` stage)."""
     target: str = "funnel"
-    """Where W brings the states: "funnel", the verify stage's sound Jacobian funnel that
-    holds the largest multiple of the tolerances' box, when it holds the whole box
-    (invariant, and into G within its own time bound), else G; "tolerances": G, the
+    """Where W brings the states: "funnel", the verify stage's sound quadratic funnel
+    (:func:`funnel_target`) that holds the largest multiple of the tolerances' box, when it
+    holds the whole box (invariant, and into G within its own time bound), else G; "tolerances": G, the
     tolerances' box."""
     layers: tuple = (32, 32)
     """W's tanh layer widths after the 6 states (Richards form, no biases) [-]."""
@@ -145,9 +146,9 @@ def target_box(spec: LanderSpec, tolerances: LandingTolerances) -> tuple[np.ndar
 
 class ReachTarget:
     """The set the reach certificate brings states into: the landing tolerances' box G,
-    or a proved invariant funnel F = {x^T P x <= c} (a sound Jacobian funnel of the
-    verify stage, which brings every state of it into G within ``funnel_time`` s and
-    keeps it in F). F is the default: its boundary is crossed inwards only, so the time
+    or a proved invariant funnel F = {x^T P x <= c} (a sound quadratic funnel of the
+    verify stage, :func:`funnel_target`, which brings every state of it into G within
+    ``funnel_time`` s and keeps it in F). F is the default: its boundary is crossed inwards only, so the time
     to enter it is continuous, where the time to enter G jumps across G's faces at the
     states whose flow leaves G (benchmarks/reach.py compares the two)."""
 
@@ -214,25 +215,39 @@ class ReachTarget:
 
 
 def funnel_target(G: tuple, verification: Optional[dict], containing: bool = True) -> ReachTarget:
-    """The reach target from a verify stage's record: the sound Jacobian funnel that
-    contains the largest multiple of the tolerances' box (its whole set is invariant and
-    lands in G within its time bound), else G itself. With ``containing`` the funnel must
-    hold the tolerances' whole box: a funnel inside G is reached later than G is (a
-    landing enters G first), and one far inside G may not be entered within the labels'
-    horizon at all."""
-    best = None
+    """The reach target from a verify stage's record: of the sound quadratic funnels
+    {x^T P x <= c} with a time bound into G, the one that contains the largest multiple of
+    the tolerances' box, else G itself. Two kinds qualify, per quadratic candidate:
+
+    - its Jacobian funnel (``rec["jacobian"]``: invariant, into G within
+      ``time_to_tolerances``);
+    - the branch and bound's proved set, when ``rec["landing_time_bound"]`` is a number
+      (the set and the Jacobian funnel proved for the same P). By (a), V > c on the
+      boundary of D_c, and the ellipsoid {V <= c} is convex and holds the target, so it
+      lies whole inside D_c: (b) then makes it invariant, and its states enter G within
+      that bound.
+
+    With ``containing`` the funnel must hold the tolerances' whole box: a funnel inside G
+    is reached later than G is (a landing enters G first), and one far inside G may not be
+    entered within the labels' horizon at all."""
+    options = []  # (tolerance box multiple, P, level, time into G, name)
     for name, rec in (verification or {}).items():
-        j = (rec.get("jacobian") if isinstance(rec, dict) else None) or {}
+        if not isinstance(rec, dict):
+            continue
+        j = rec.get("jacobian") or {}
         if j.get("sound") and j.get("level", 0) > 0 and j.get("time_to_tolerances") is not None:
-            if containing and not j.get("tolerance_box_multiple", 0) >= 1:
-                continue
-            if best is None or j.get("tolerance_box_multiple", 0) > best[1].get("tolerance_box_multiple", 0):
-                best = (name, j)
-    if best is None:
+            options.append((j.get("tolerance_box_multiple", 0), j["P"], j["level"], j["time_to_tolerances"],
+                            f"the Jacobian funnel of {name}"))
+        if (rec.get("sound") and rec.get("P") is not None and rec.get("level", 0) > 0
+                and rec.get("landing_time_bound") is not None):
+            options.append((rec.get("tolerance_box_multiple", 0), rec["P"], rec["level"], rec["landing_time_bound"],
+                            f"the proved set of {name}"))
+    if containing:
+        options = [o for o in options if o[0] >= 1]
+    if not options:
         return ReachTarget(G)
-    name, j = best
-    return ReachTarget(G, np.asarray(j["P"], float), float(j["level"]), float(j["time_to_tolerances"]),
-                       name=f"the Jacobian funnel of {name}")
+    _, P, level, time_in, name = max(options, key=lambda o: o[0])
+    return ReachTarget(G, np.asarray(P, float), float(level), float(time_in), name=name)
 
 
 def time_to_target(policy: PolicyNetwork, X0: np.ndarray, target, horizon: float, step: float,
