@@ -22,7 +22,12 @@ in the verify stage; every candidate is verified (``--candidates``: fewer), the 
 quartic (sos_quartic, whose program runs inside the budget's wall time, by
 ``--quartic-solver`` when given) included. Each quadratic candidate also gets its Jacobian funnel
 (certification/verification/jacobian.py) with JACOBIAN_BOXES_PER_MINUTE boxes per
-budget minute of the candidates' half. Writes benchmarks/results/certified_landing.json (``--name``: another name there).
+budget minute of the candidates' half. The sound quadratic candidate whose proved set holds
+the largest multiple of the tolerances' box is cross-checked in Drake's Simulator:
+DRAKE_CHECK_STATES landings from its set's boundary (certification.monte_carlo.
+funnel_landings), their slowest time to land beside the set's landing-time bound. The
+reach certificate aims at the largest sound quadratic funnel that holds the tolerances'
+box (reach.funnel_target), else at that box. Writes benchmarks/results/certified_landing.json (``--name``: another name there).
 """
 
 from __future__ import annotations
@@ -112,7 +117,10 @@ def main() -> int:
 def _save(args, rows: list, notes: list) -> None:
     columns = ["run", "terminal law ×", "fuel gap median [%]", "lander", "budget [min]", "candidate", "sound",
                "level c", "tolerance box ×k proved inside", "boxes", "Jacobian funnel: tolerance box ×k proved inside",
-               "Jacobian funnel: time into the tolerances ≤ [s]", "reach level w", "reach proved share (volume)",
+               "Jacobian funnel: time into the tolerances ≤ [s]", "landing-time bound from {V ≤ c} [s]",
+               "Drake check: funnel", "Drake check: its landing-time bound [s]",
+               "Drake: landed from its boundary", "Drake: slowest landing [s]", "Drake: max V / c",
+               "reach target", "reach level w", "reach proved share (volume)",
                "reach sampled share", "reach time bound [s]", "reach boxes per round", "wall [s]"]
     common = (f"The candidates' budget counts {BOXES_PER_MINUTE:,} boxes per minute; wall: the budget's whole wall "
               "time (verifier and reach). Fuel gap: the run's own Monte Carlo (report.json), against the expert from "
@@ -122,7 +130,8 @@ def _save(args, rows: list, notes: list) -> None:
     save(args.name + "_summary", "Certified landings against the budget, per lander and budget",
          ["run", "terminal law ×", "fuel gap median [%]", "lander", "budget [min]", "sound candidates",
           "largest tolerance box ×k proved (candidate)", "NNLF ×k", "SOS quadratic ×k", "SOS quartic ×k",
-          "reach proved share (volume)", "reach sampled share", "reach time bound [s]"],
+          "largest quadratic funnel's landing-time bound [s]", "Drake: landed from its boundary, slowest [s] (funnel)",
+          "reach target", "reach proved share (volume)", "reach sampled share", "reach time bound [s]"],
          summary_rows(columns, rows),
          notes=[f"The rows of benchmarks/results/{args.name}.json, one per run, lander and budget: ×k is the "
                 "largest multiple of the landing tolerances' inscribed box proved inside a candidate's funnel "
@@ -144,13 +153,42 @@ def summary_rows(columns: list, rows: list) -> list:
         by = {r[col["candidate"]]: r for r in rs}
         best = max(rs, key=k)
         first = rs[0]
+        checked = [r for r in rs if r[col["Drake check: funnel"]] is not None]
+        drake = (f"{checked[0][col['Drake: landed from its boundary']]}, "
+                 f"{_num(checked[0][col['Drake: slowest landing [s]']])} ({checked[0][col['Drake check: funnel']]})"
+                 if checked else None)
         out.append([run, first[col["terminal law ×"]], first[col["fuel gap median [%]"]], lander, minutes,
                     sum(bool(r[col["sound"]]) for r in rs),
                     f"{k(best):.3g} ({best[col['candidate']]})" if k(best) > 0 else "0",
                     *(k(by[c]) if c in by else None for c in ("nnlf", "quadratic_sdp", "sos_quartic")),
-                    first[col["reach proved share (volume)"]], first[col["reach sampled share"]],
+                    checked[0][col["Drake check: its landing-time bound [s]"]] if checked else None, drake,
+                    first[col["reach target"]], first[col["reach proved share (volume)"]], first[col["reach sampled share"]],
                     first[col["reach time bound [s]"]]])
     return out
+
+
+DRAKE_CHECK_STATES = 50
+"""Landings in Drake's Simulator from the boundary of the largest proved quadratic funnel
+per budget (certification.monte_carlo.funnel_landings)."""
+
+
+def drake_check(policy, ver: dict, tol) -> dict | None:
+    """funnel_landings for the sound quadratic funnel with a landing-time bound (a
+    candidate's proved set or its Jacobian funnel, reach.funnel_target) that holds the
+    largest multiple of the tolerances' box (None when there is none), each landing run
+    for 1.05 x that bound (10 s at least, 120 s at most)."""
+    from certification.monte_carlo import funnel_landings
+
+    f = funnel_target(target_box(policy.spec, tol), ver, containing=False)
+    if not f.is_funnel:
+        return None
+    horizon = min(max(1.05 * f.funnel_time, 10.0), 120.0)
+    out = funnel_landings(policy, f.P, f.level, tol, DRAKE_CHECK_STATES, horizon, seed=11)
+    return {**out, "candidate": f.name.rsplit(" ", 1)[-1], "funnel": f.name, "landing_time_bound": f.funnel_time}
+
+
+def _num(x) -> str:
+    return "—" if x is None else f"{x:.3g}"
 
 
 def _run_rows(run: Path, lander: str, args, notes: list) -> list:
@@ -191,13 +229,22 @@ def _run_rows(run: Path, lander: str, args, notes: list) -> list:
             boxes = int(rate * 60 * minutes / 2 / reach.rounds)
             rec = certify_reach(policy, dataclasses.replace(reach, max_boxes=max(boxes, 100)), tol, progress=False,
                                 scheduler=args.scheduler, target=funnel_target(target_box(spec, tol), ver))
+            check = drake_check(policy, ver, tol)
             wall = time.perf_counter() - wall
+        if check is not None:
+            notes.append(f"{run.name}, {lander}, {minutes:g} min: Drake check of {check['funnel']} (bound {check['landing_time_bound']:.3g} s): "
+                         f"{check['landed']}/{check['states']} landed from its boundary within {check['horizon']:.3g} s, "
+                         f"slowest {_num(check['slowest_time_to_land'])} s, max V/c {check['max_v_over_level']:.4g}.")
         for name, v in ver.items():
+            c = check if check is not None and check["candidate"] == name else {}
             rows.append([run.name, law_settings.box_multiple if law is not None else 0.0, fuel, lander, minutes,
                          name, v["sound"], v["level"], v.get("tolerance_box_multiple", 0.0), v.get("boxes", 0),
                          (v.get("jacobian") or {}).get("tolerance_box_multiple"),
-                         (v.get("jacobian") or {}).get("time_to_tolerances"), rec["level"], rec["proved_volume_fraction"], rec["sampled_fraction"], rec["time_bound"],
-                         boxes, round(wall)])
+                         (v.get("jacobian") or {}).get("time_to_tolerances"), v.get("landing_time_bound"),
+                         c.get("funnel"), c.get("landing_time_bound"),
+                         f"{c['landed']}/{c['states']}" if c else None, c.get("slowest_time_to_land"),
+                         c.get("max_v_over_level"), rec["target"]["name"], rec["level"],
+                         rec["proved_volume_fraction"], rec["sampled_fraction"], rec["time_bound"], boxes, round(wall)])
     return rows
 
 

@@ -311,3 +311,23 @@ def test_reach_with_the_knee_stops_below_states_that_decrease_too_slowly(pd_poli
     assert slow.any() and v[slow].min() < 0.1
     keep = outside & (v <= r["level"])
     assert np.all(vd[keep] <= -required_rate(v[keep], eps, knee)) and np.all(v[keep] >= r["floor"])
+
+
+def test_funnel_landings_start_on_the_boundary_and_land(pd_policy):
+    """funnel_landings draws states on x^T P x = level and lands them in Drake: for the
+    PD loop's Lyapunov-equation P, every landing stays inside (max V / level is 1, met
+    at the start: the draws lie on the boundary) and lands; from inside G at once, from
+    an ellipsoid 100 x the level after a positive time."""
+    from certification.monte_carlo import funnel_landings
+    from certification.verification.candidates import lyapunov_equation_P
+
+    P = lyapunov_equation_P(pd_policy)
+    G = target_box(pd_policy.spec, LandingTolerances())
+    level = 0.5 * np.min(np.asarray(G[1]) ** 2 * np.linalg.eigvalsh(P).min())  # inside G
+    out = funnel_landings(pd_policy, P, level, LandingTolerances(), 6, 10.0, seed=1)
+    assert out["states"] == 6 and out["landed"] == 6
+    assert abs(out["max_v_over_level"] - 1.0) < 1e-6
+    assert out["slowest_time_to_land"] == 0.0  # inside G from the start
+    out = funnel_landings(pd_policy, P, 100 * level, LandingTolerances(), 6, 10.0, seed=1)
+    assert out["landed"] == 6 and 1.0 - 1e-6 < out["max_v_over_level"] < 1.0 + 1e-3
+    assert 0.0 < out["slowest_time_to_land"] < 10.0
