@@ -859,3 +859,42 @@ def test_a_box_is_split_along_its_widest_coordinate_when_the_score_picks_a_thin_
                       [0.0, 0.0, 0.0, 5.0, 0.0, 0.0],                      # picks 3, not thin: kept
                       [0.0, 9.0, 0.0, 0.0, 0.0, 0.0]])                     # picks 1, above the ratio: kept
     assert _split_dims(score, zr).tolist() == [4, 3, 1]
+
+
+def test_the_split_score_shares_the_relaxation_error_by_squared_width():
+    """ClosedLoopBounds.split_score: V_dot's sensitivity, plus, for the kinds the setting
+    names, its relaxation error (the fresh symbols' |g| and the remainder) shared among
+    the box's coordinates in proportion to their squared half-widths, so that a wide side
+    whose dependence the saturation moved into those errors is split. A bad setting is a
+    one-line error naming it."""
+    from certification.lyapunov import NeuralLyapunov, default_input_scale
+    from certification.verification import CandidateGraph, ClosedLoopBounds
+    from certification.verification.search import _branching_map
+
+    policy = _pd_policy(bump=6.0)
+    spec = policy.spec
+    torch.manual_seed(3)
+    quadratic = CandidateGraph(QuadraticLyapunov(lyapunov_equation_P(policy), 6))
+    nnlf = CandidateGraph(NeuralLyapunov(6, (8, 8), input_scale=default_input_scale(spec)).double())
+    rng = np.random.default_rng(4)
+    zc = torch.as_tensor(rng.normal(size=(32, 6)) * 10.0)  # far enough out that the thrust saturates
+    zr = torch.as_tensor(rng.uniform(0.1, 3.0, (32, 6)))
+    for graph, shared_by_default in ((quadratic, True), (nnlf, False)):
+        T, _ = _branching_map(graph, policy, spec)
+        scores = {}
+        for share in ("none", "quadratics", "all"):
+            b = ClosedLoopBounds(graph, policy, spec, T, split_error_share=share)
+            forms = b._forms(zc, zr, T, True)[2]
+            scores[share] = b.evaluate(zc, zr, True)["score"].numpy()
+        sens = forms.sensitivity()[:, :6].numpy()
+        error = (forms.g[:, 6:].abs().sum(-1) + forms.r).numpy()
+        w2 = zr.numpy() ** 2
+        shared = sens + error[:, None] * w2 / w2.sum(1, keepdims=True)
+        assert error.max() > 0.1 * sens.max()  # the boxes relax something: the share is not vacuous
+        np.testing.assert_allclose(scores["none"], sens, rtol=1e-12)
+        np.testing.assert_allclose(scores["all"], shared, rtol=1e-12)
+        np.testing.assert_allclose(scores["quadratics"], shared if shared_by_default else sens, rtol=1e-12)
+    with pytest.raises(ValueError, match="split_error_share"):
+        ClosedLoopBounds(quadratic, policy, spec, torch.eye(6, dtype=F64), split_error_share="yes")
+    with pytest.raises(InputError, match="split_error_share"):
+        VerificationSettings(split_error_share="yes").validate()

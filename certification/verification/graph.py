@@ -84,18 +84,33 @@ class CandidateGraph:
         return sum_of_products(h, h), sum_of_products(h, dh).scale(2.0)
 
 
+ERROR_SHARE_KINDS = ("quadratic", "polynomial")
+"""The candidates whose split score (ClosedLoopBounds.split_score) shares V_dot's
+relaxation error among the box's coordinates under split_error_share "quadratics" (the
+default): those branched in whitened coordinates (search._branching_map), where a side's
+width means the same in every coordinate. benchmarks/split_rule.py measures the rule; on
+the NNLF, branched in rescaled states, it proved lower levels ("all")."""
+
+
 class ClosedLoopBounds:
     """Sound bounds of V and V_dot over boxes of the coordinates z, x = T z."""
 
     def __init__(self, graph: CandidateGraph, policy: PolicyNetwork, spec: LanderSpec, T: torch.Tensor,
-                 intervals_only: bool = False, order: int = 2, sample_device=None):
+                 intervals_only: bool = False, order: int = 2, sample_device=None, split_error_share: str = "quadratics"):
         """``order``: 2 for second-order enclosures (TaylorForm), 1 for affine forms;
         ``intervals_only``: plain interval arithmetic (the same operations with no box
         coordinates), the baseline benchmarks/verification.py compares against;
         ``sample_device``: where the sampled values (:meth:`true_value`,
         :meth:`true_values`: refutation and the cross-check) are computed ("cpu", the
-        default, or "cuda"); the bounds are always computed on the CPU."""
+        default, or "cuda"); the bounds are always computed on the CPU;
+        ``split_error_share``: which kinds :meth:`split_score` shares the error for,
+        "quadratics" (ERROR_SHARE_KINDS), "all" or "none"
+        (VerificationSettings.split_error_share)."""
         self.graph, self.spec, self.intervals_only, self.order = graph, spec, intervals_only, order
+        if split_error_share not in ("quadratics", "all", "none"):
+            raise ValueError(f"split_error_share must be 'quadratics', 'all' or 'none', got {split_error_share!r}")
+        self.error_share = split_error_share == "all" or (split_error_share == "quadratics"
+                                                           and graph.kind in ERROR_SHARE_KINDS)
         self.T = T.to(DTYPE)
         self.layers = [(torch.as_tensor(W, dtype=DTYPE), torch.as_tensor(b, dtype=DTYPE))
                        for W, b in policy.affine_layers()]
@@ -210,8 +225,28 @@ class ClosedLoopBounds:
                                     (V, v_hi, (v_hi >= rho) & (v_lo < rho), rho, "upper")])  # V_hi: read against rho
         v_lo, = tighten_many([(V, v_lo, None if every else vd_hi > -delta, None, "lower")])
         out["V_lo"], out["V_hi"], out["Vd_hi"] = v_lo, v_hi, vd_hi
-        out["score"] = Vd.sensitivity()[:, :zc.shape[1]]  # split where V_dot's enclosure varies most
+        out["score"] = self.split_score(Vd, zr)
         return out
+
+    def split_score(self, Vd: QuadraticForm, zr: torch.Tensor) -> torch.Tensor:
+        """Per box [B] and coordinate [d], how much splitting there should lower V_dot's
+        bound: V_dot's sensitivity to the box's own coordinates and, where
+        ``split_error_share`` asks for it (by default for ERROR_SHARE_KINDS), a share of its relaxation error (the fresh symbols' |g| and the
+        remainder r, which the sensitivity does not read) in proportion to each side's
+        squared half-width (a second-order enclosure's error grows with the square of the
+        widths it relaxes). Far from the target that error was most of V_dot's bound: on
+        the boxes that held the 4 x law's quadratic level, its terms summed to about 20
+        against a true spread of V_dot of about 4 over the box, and the sensitivity alone
+        split coordinates a sixth as wide as others. Where a box is split never bears on
+        soundness."""
+        d = zr.shape[1]
+        score = Vd.sensitivity()[:, :d]
+        if self.error_share:
+            error = Vd.g[:, d:].abs().sum(-1) + Vd.r
+            w2 = zr.to(score.dtype) ** 2
+            share = w2 / w2.sum(-1, keepdim=True).clamp(min=torch.finfo(score.dtype).tiny)
+            score = score + torch.nan_to_num(error, nan=0.0, posinf=0.0)[:, None] * share
+        return score
 
     def _forms(self, zc: torch.Tensor, zr: torch.Tensor, T: torch.Tensor, with_vdot):
         """({x_lo, x_hi}, V's quadratic form, V_dot's or None) for one chunk of boxes."""

@@ -99,16 +99,18 @@ it is split along the widest instead (see _split_dims)."""
 
 
 def _split_dims(score: np.ndarray, zr: np.ndarray) -> np.ndarray:
-    """The coordinate each box [B, d] is split along: where V_dot's enclosure varies most
-    (``score``, ClosedLoopBounds.evaluate), unless that coordinate is already thinner than
-    THIN_SPLIT_RATIO x the box's widest, and then the widest. The score reads only the
-    box's own symbols: where the thrust saturates over a box, its clip keeps none of a
-    coordinate's dependence, which moves into the relaxation's error terms, and the score
-    of that coordinate is near 0 however wide the box is there. Split by the score alone,
-    such a box was halved again and again along coordinates already 10^-8 of its width,
-    and its bound never closed (a search's level then stays where it is for millions of
-    boxes). Where each box is split never bears on soundness, only on how soon a box
-    closes. benchmarks/certified_landing.py measures the levels it reaches."""
+    """The coordinate each box [B, d] is split along: the largest ``score``
+    (ClosedLoopBounds.split_score), unless that coordinate is already thinner than
+    THIN_SPLIT_RATIO x the box's widest, and then the widest. A score that reads only
+    V_dot's sensitivity to the box's own coordinates misses the relaxation's error terms:
+    where the thrust saturates over a box, its clip keeps none of a coordinate's
+    dependence, which moves into those terms, and that coordinate's sensitivity is near 0
+    however wide the box is there. Split by the sensitivity alone, such a box was halved
+    again and again along coordinates already 10^-8 of its width, and its bound never
+    closed (a search's level then stays where it is for millions of boxes). The NNLF's
+    score is that sensitivity, so the guard matters there; the quadratics' score also
+    shares the error by width. Where each box is split never bears on soundness, only on
+    how soon a box closes. benchmarks/split_rule.py measures the levels it reaches."""
     dims = np.argmax(score, 1)
     rows = np.arange(len(dims))
     widest = np.argmax(zr, 1)
@@ -388,7 +390,7 @@ def _verify_candidate(problem, settings, budget_seconds, checkpoint, progress, l
     retain_freed_memory()
     graph = CandidateGraph(problem.candidate)
     T, gamma = _branching_map(graph, pol, spec)
-    bounds = ClosedLoopBounds(graph, pol, spec, T, sample_device=device)
+    bounds = ClosedLoopBounds(graph, pol, spec, T, sample_device=device, split_error_share=settings.split_error_share)
     bounds.start_pool(settings.processes or torch.get_num_threads(), scheduler)
     try:
         D_lo, D_hi = problem.domain_lower.astype(float), problem.domain_upper.astype(float)

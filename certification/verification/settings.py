@@ -71,6 +71,12 @@ class VerificationSettings:
     faces while choosing the box (see _domain_scale) [-]."""
     boundary_search_share: float = 0.15
     """Share of a candidate's budget kept for proving (a) at the level reached [-]."""
+    split_error_share: str = "quadratics"
+    """Which candidates' branch-and-bound split score also gives each coordinate a share of
+    V_dot's relaxation error in proportion to its squared half-width
+    (graph.ClosedLoopBounds.split_score): "quadratics" (the quadratic and quartic
+    candidates, branched in whitened coordinates), "all" (the NNLF too) or "none" (the
+    sensitivity alone). benchmarks/split_rule.py compares them at equal box counts."""
     checkpoint_seconds: float = 30.0
     """How often the branch-and-bound queue is written to disk [s]."""
     sample_states: int = 100000
@@ -153,6 +159,8 @@ class VerificationSettings:
             ("boundary_search_share", 0 < self.boundary_search_share < 1 - self.inner_search_share,
              "must be in (0, 1 - inner_search_share)"),
             ("checkpoint_seconds", self.checkpoint_seconds > 0, "must be > 0"),
+            ("split_error_share", self.split_error_share in ("quadratics", "all", "none"),
+             "must be 'quadratics', 'all' or 'none'"),
             ("sample_states", self.sample_states >= 1, "must be >= 1"),
             ("check_samples", self.check_samples >= 0, "must be >= 0"),
             ("funnel_box_multiple", self.funnel_box_multiple > 0.05, "must be > 0.05"),
