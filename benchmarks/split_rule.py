@@ -84,7 +84,7 @@ def main() -> int:
         "run", "lander", "candidate", "split score", "sound", "level c", "tolerance box ×k proved inside", "boxes",
         "reason", "wall [s]"], rows,
         notes=[f"Each row: one candidate, {args.minutes:g} budget minutes counted at {rate:,} boxes a minute (the "
-               "budget also pays the boundary search and the cross-check, so the boxes column is a little less), "
+               "budget also pays the boundary search and the cross-check, so the boxes column is less), "
                "the run's own verification settings otherwise. The default, split_error_share 'quadratics', is "
                "the error share for the quadratic and quartic candidates and the sensitivity alone for the NNLF; "
                "the NNLF's error-share row is split_error_share 'all'."])

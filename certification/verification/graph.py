@@ -89,7 +89,7 @@ ERROR_SHARE_KINDS = ("quadratic", "polynomial")
 relaxation error among the box's coordinates under split_error_share "quadratics" (the
 default): those branched in whitened coordinates (search._branching_map), where a side's
 width means the same in every coordinate. benchmarks/split_rule.py measures the rule; on
-the NNLF, branched in rescaled states, it proved lower levels ("all")."""
+the NNLF, branched in rescaled states ("all"), it proved the same levels there."""
 
 
 class ClosedLoopBounds:
