@@ -12,7 +12,8 @@ in one row.
 Each budget is split in half: the Lyapunov candidates share one half (verify_lander,
 counted in boxes at the quick preset's rate, verification.boxes_per_minute, so a loaded
 machine proves the same levels, later), the reach certificate gets the other as a count
-of boxes, converted from the rate of a timed pilot search on this machine. Each budget
+of boxes, converted from the rate of a timed pilot search on this machine
+(``--skip-reach``: not run, its half unspent, the candidates' half the same). Each budget
 starts from scratch (no checkpoint carried over); its wall time is reported beside it.
 The verifier and the reach certificate otherwise take the run's own settings for the
 lander (settings.json, with the preset's per-lander values, e.g. the rigid body's first
@@ -97,6 +98,8 @@ def main() -> int:
     ap.add_argument("--quartic-solver", choices=["clarabel", "csdp"],
                     help="the SOS quartic's solver (default: the run's own verification.quartic_solver; "
                          "benchmarks/sos_quartic.py times both)")
+    ap.add_argument("--skip-reach", action="store_true",
+                    help="no reach certificate (its half of each budget is not spent; the candidates keep theirs)")
     ap.add_argument("--name", default="certified_landing",
                     help="the result file's name in benchmarks/results/ (default: certified_landing)")
     args = ap.parse_args()
@@ -167,6 +170,10 @@ def summary_rows(columns: list, rows: list) -> list:
     return out
 
 
+SKIPPED_REACH = {"target": {"name": None}, "level": None, "proved_volume_fraction": None, "sampled_fraction": None,
+                 "time_bound": None}
+"""The reach columns of a row with --skip-reach."""
+
 DRAKE_CHECK_STATES = 50
 """Landings in Drake's Simulator from the boundary of the largest proved quadratic funnel
 per budget (certification.monte_carlo.funnel_landings)."""
@@ -210,9 +217,13 @@ def _run_rows(run: Path, lander: str, args, notes: list) -> list:
     # settings included), with only the budget replaced below.
     own = study.for_lander(spec.name) if study is not None else None
     reach = own.reach if own is not None else ReachSettings()
-    rate = pilot_rate(policy, reach, tol)
-    print(f"{run}: reach search {rate:.0f} boxes/s on this machine")
-    notes.append(f"Run folder {run} ({lander}); reach search rate {rate:.0f} boxes/s (pilot).")
+    if args.skip_reach:
+        rate = 0.0
+        notes.append(f"Run folder {run} ({lander}); no reach certificate (--skip-reach).")
+    else:
+        rate = pilot_rate(policy, reach, tol)
+        print(f"{run}: reach search {rate:.0f} boxes/s on this machine")
+        notes.append(f"Run folder {run} ({lander}); reach search rate {rate:.0f} boxes/s (pilot).")
     rows = []
     for minutes in args.minutes:
         with tempfile.TemporaryDirectory() as tmp:
@@ -227,7 +238,7 @@ def _run_rows(run: Path, lander: str, args, notes: list) -> list:
                                 checkpoint_dir=Path(tmp), progress=False, scheduler=args.scheduler,
                                 terminal_S=None if law is None else law.S)
             boxes = int(rate * 60 * minutes / 2 / reach.rounds)
-            rec = certify_reach(policy, dataclasses.replace(reach, max_boxes=max(boxes, 100)), tol, progress=False,
+            rec = SKIPPED_REACH if args.skip_reach else certify_reach(policy, dataclasses.replace(reach, max_boxes=max(boxes, 100)), tol, progress=False,
                                 scheduler=args.scheduler, target=funnel_target(target_box(spec, tol), ver))
             check = drake_check(policy, ver, tol)
             wall = time.perf_counter() - wall
@@ -244,7 +255,8 @@ def _run_rows(run: Path, lander: str, args, notes: list) -> list:
                          c.get("funnel"), c.get("landing_time_bound"),
                          f"{c['landed']}/{c['states']}" if c else None, c.get("slowest_time_to_land"),
                          c.get("max_v_over_level"), rec["target"]["name"], rec["level"],
-                         rec["proved_volume_fraction"], rec["sampled_fraction"], rec["time_bound"], boxes, round(wall)])
+                         rec["proved_volume_fraction"], rec["sampled_fraction"], rec["time_bound"],
+                         None if args.skip_reach else boxes, round(wall)])
     return rows
 
 
