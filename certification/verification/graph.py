@@ -231,14 +231,13 @@ class ClosedLoopBounds:
     def split_score(self, Vd: QuadraticForm, zr: torch.Tensor) -> torch.Tensor:
         """Per box [B] and coordinate [d], how much splitting there should lower V_dot's
         bound: V_dot's sensitivity to the box's own coordinates and, where
-        ``split_error_share`` asks for it (by default for ERROR_SHARE_KINDS), a share of its relaxation error (the fresh symbols' |g| and the
-        remainder r, which the sensitivity does not read) in proportion to each side's
-        squared half-width (a second-order enclosure's error grows with the square of the
-        widths it relaxes). Far from the target that error was most of V_dot's bound: on
-        the boxes that held the 4 x law's quadratic level, its terms summed to about 20
-        against a true spread of V_dot of about 4 over the box, and the sensitivity alone
-        split coordinates a sixth as wide as others. Where a box is split never bears on
-        soundness."""
+        ``split_error_share`` asks for it (by default for ERROR_SHARE_KINDS), a share of
+        its relaxation error (the fresh symbols' |g| and the remainder r, which the
+        sensitivity does not read) in proportion to each side's squared half-width (a
+        second-order enclosure's error grows with the square of the widths it relaxes).
+        Far from the target that error can be most of V_dot's bound, and the sensitivity
+        alone then splits the narrow sides of a box (docs/verification.md). Where a box is
+        split never bears on soundness."""
         d = zr.shape[1]
         score = Vd.sensitivity()[:, :d]
         if self.error_share:
