@@ -169,31 +169,41 @@ def evaluate_landing(spec, tolerances: LandingTolerances, t, X, U) -> dict:
 
 
 def funnel_landings(policy: PolicyNetwork, P: np.ndarray, level: float, tolerances: LandingTolerances,
-                    count: int, horizon: float, seed: int = 0) -> dict:
+                    count: int, horizon: float, seed: int = 0, inner_level: Optional[float] = None) -> dict:
     """A Drake cross-check of a proved funnel {x^T P x <= level}: ``count`` landings in
     Drake's Simulator from independent uniform draws of its boundary x^T P x = level (the
     states farthest out in V, the slowest to land by the proof's own argument), each run
     ``horizon`` s. Returns the draws' count, how many landed (evaluate_landing), the
     slowest time to land [s] and the largest V / level met along the logged landings
-    (above 1: a landing left the set, which the proof excludes). Samples, not a proof:
-    it can refute a funnel, never prove one."""
+    (above 1: a landing left the set, which the proof excludes). With ``inner_level`` rho,
+    also the slowest first time [s] a logged state has x^T P x <= rho (None where one
+    never did), which a proof's time bound into {V <= rho} must exceed. Samples, not a
+    proof: they can refute a funnel or its time bound, never prove them."""
     P = np.asarray(P, float)
     L = np.linalg.cholesky(P)  # P = L L^T: x = sqrt(level) L^-T u with |u| = 1 gives x^T P x = level
     u = np.random.default_rng(seed).standard_normal((int(count), P.shape[0]))
     u /= np.linalg.norm(u, axis=1, keepdims=True)
     X0 = np.sqrt(level) * np.linalg.solve(L.T, u.T).T
     sim = ClosedLoopSimulator(policy)
-    times, landed, v_max = [], 0, 0.0
+    times, inner_times, landed, v_max = [], [], 0, 0.0
     for x0 in X0:
         t, X, U = sim.simulate(x0, horizon)
         ev = evaluate_landing(sim.spec, tolerances, t, X, U)
         landed += ev["landed"]
         times.append(ev["time_to_land"])
-        v_max = max(v_max, float(np.max(np.einsum("ti,ij,tj->t", X, P, X))) / level)
+        v = np.einsum("ti,ij,tj->t", X, P, X)
+        v_max = max(v_max, float(np.max(v)) / level)
+        if inner_level is not None:
+            hit = np.nonzero(v <= inner_level)[0]
+            inner_times.append(float(t[hit[0]]) if len(hit) else np.inf)
     times = np.asarray(times, float)
-    return {"states": int(count), "landed": int(landed), "horizon": float(horizon),
-            "slowest_time_to_land": float(np.nanmax(times)) if np.isfinite(times).any() else None,
-            "max_v_over_level": v_max, "sampling": "uniform directions u, x = sqrt(level) L^-T u, P = L L^T"}
+    out = {"states": int(count), "landed": int(landed), "horizon": float(horizon),
+           "slowest_time_to_land": float(np.nanmax(times)) if np.isfinite(times).any() else None,
+           "max_v_over_level": v_max, "sampling": "uniform directions u, x = sqrt(level) L^-T u, P = L L^T"}
+    if inner_level is not None:
+        out.update({"inner_level": float(inner_level), "reached_inner": int(np.isfinite(inner_times).sum()),
+                    "slowest_time_to_inner": float(max(inner_times)) if np.isfinite(inner_times).all() else None})
+    return out
 
 _WORKER = {}
 

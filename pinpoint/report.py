@@ -332,13 +332,14 @@ def verified_section(lander: str, ver: dict) -> list:
          "network, the saturation and the lander's equations (`certification.verification`); a sample can only "
          "refute. `box_fraction` and `xmc_mass` are sampled shares of the initial-condition box and of X_MC "
          "inside the proved set: sizes, not certificates.", "",
-         "| candidate | sound | level c | inner level ρ | δ [1/s·V] | reach time bound [s] | boxes | seconds / budget "
-         "| box_fraction | xmc_mass | proved box around the target (half-widths) | tolerance box × k proved inside |",
-         "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+         "| candidate | sound | level c | inner level ρ | δ [1/s·V] | decay rate λ [1/s] | reach time bound [s] | boxes "
+         "| seconds / budget | box_fraction | xmc_mass | proved box around the target (half-widths) "
+         "| tolerance box × k proved inside |",
+         "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, rec in ver.items():
         L.append(f"| {CANDIDATE_NAMES.get(name, name)} | {'**yes**' if rec.get('sound') else 'no'} "
                  f"| {_f(rec.get('level'))} | {_f(rec.get('inner_level'))} | {_f(rec.get('delta'))} "
-                 f"| {_f(rec.get('reach_time_bound'))} | {rec.get('boxes', '—')} "
+                 f"| {_f(rec.get('decay_rate'))} | {_f(rec.get('reach_time_bound'))} | {rec.get('boxes', '—')} "
                  f"| {_f(rec.get('seconds'), '{:.0f}')} / {_f(rec.get('budget_seconds'), '{:.0f}')} "
                  f"| {_pct(rec.get('box_fraction'))} | {_pct(rec.get('xmc_mass'))} "
                  f"| {_widths(rec.get('inner_box_half_widths'))} | {_f(rec.get('tolerance_box_multiple'), '{:.3g}')} |")
@@ -347,9 +348,13 @@ def verified_section(lander: str, ver: dict) -> list:
         label = CANDIDATE_NAMES.get(name, name)
         if rec.get("sound"):
             tol = rec.get("tolerances", {})
+            lam = rec.get("decay_rate") or 0.0
+            simple = (f"ln((λc + δ)/(λρ + δ))/λ = {rec['reach_time_simple']:.3g} s, V̇ ≤ −λV − δ being proved there "
+                      f"with the decay rate λ = {lam:.3g} 1/s" if lam > 0
+                      else f"(c − ρ)/δ = {rec['reach_time_simple']:.3g} s")
             L.append(f"- **{label}**: every trajectory that starts in {{V ≤ {rec['level']:.4g}}} ∩ D_c (D_c: the box "
                      f"±{_widths(rec.get('domain_upper'))}) stays in it and reaches {{V ≤ {rec['inner_level']:.3g}}} "
-                     f"within (c − ρ)/δ = {rec['reach_time_simple']:.3g} s, by the level-wise bound on V̇ within "
+                     f"within {simple}; by the level-wise bound within "
                      f"{rec['reach_time_bound']:.3g} s. V > ρ is proved on the faces of the box inscribed in the "
                      f"landing tolerances (position < {tol.get('position')} m, velocity < {tol.get('velocity')} m/s"
                      + (f", tilt < {tol.get('tilt')} rad" if lander == "rigid-body" else "")

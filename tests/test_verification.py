@@ -163,12 +163,14 @@ def test_planted_violation_is_never_verified(planted):
     assert len(violations) > 1000, "the planted bump must break the decrease"
     assert rec["sound"], rec.get("reason")
     assert rec["rounds"] >= 3, "later rounds (which take the earlier rounds' sets as proved) must be exercised"
-    assert rec["level"] < _planted_violation_levels(policy, rec["delta"]).min(), "a proved set contains a planted violation"
+    assert rec["decay_rate"] > 0  # the default asks V_dot <= -lambda V - delta
+    assert rec["level"] < _planted_violation_levels(policy, rec["delta"], rec["decay_rate"]).min(), \
+        "a proved set contains a planted violation"
     if rec["counterexample"] is not None:  # a refuting state, when the search met one, is a real one
         x = np.array(rec["counterexample"]["state"])[None]
         with torch.no_grad():
             fx = torch_dynamics(spec, torch.as_tensor(x), policy.clipped(torch.as_tensor(x))).numpy()
-        assert 2 * (x @ P @ fx.T).item() > -rec["delta"]
+        assert 2 * (x @ P @ fx.T).item() + rec["decay_rate"] * (x @ P @ x.T).item() > -rec["delta"]
 
 
 def test_proved_set_survives_a_dense_independent_sample(planted):
@@ -215,16 +217,16 @@ def _quadratic_on_true_loop(policy, X):
     return np.einsum("ij,jk,ik->i", X, P, X), 2 * np.einsum("ij,jk,ik->i", X, P, f)
 
 
-def _planted_violation_levels(policy, delta):
+def _planted_violation_levels(policy, delta, rate=0.0):
     """V (the Lyapunov-equation quadratic) at sampled states of the planted slab where
-    V_dot > -delta on the true loop: no proved level may reach their minimum."""
+    V_dot > -rate V - delta on the true loop: no proved level may reach their minimum."""
     spec = policy.spec
     rng = np.random.default_rng(0)
     X = rng.uniform(spec.domain_lower, spec.domain_upper, (400_000, 6))
     X[:, 2] = rng.uniform(2.0, 3.0, len(X))
     X[:, 3:] *= 0.2
     v, vd = _quadratic_on_true_loop(policy, X)
-    return v[vd > -delta]
+    return v[vd + rate * v > -delta]
 
 
 def test_a_weak_planted_violation_is_never_verified():
@@ -233,9 +235,11 @@ def test_a_weak_planted_violation_is_never_verified():
     that accepted a box on an upper bound of V_dot a few hundredths above -delta (a slack
     in the acceptance, a bound too low by that much) proves a level past it: accepting at
     <= +0.05 instead of <= -delta proved c = 8.70 here, and passed the 6 N tests, whose
-    violation lies far above such a slack."""
+    violation lies far above such a slack. No decay rate is asked here (rate_fraction 0):
+    lambda V, about 1 at these levels, would refuse those boxes whatever the slack."""
     policy = _pd_policy(bump=1.78)
-    rec = verify_candidate(_problem(policy), VerificationSettings(check_samples=0), 25.0, progress=False)
+    rec = verify_candidate(_problem(policy), VerificationSettings(check_samples=0, rate_fraction=0.0), 25.0,
+                           progress=False)
     levels, vdots = _violations_in_the_vertical_plane(policy, rec["delta"])
     assert len(levels) > 100 and 0 < vdots.max() < 0.05, "the planted violation must be weak and present"
     assert rec["sound"], rec.get("reason")
@@ -268,7 +272,7 @@ def test_a_search_resumed_from_its_checkpoint_stays_sound(planted, tmp_path):
     resumed = verify_candidate(_problem(policy), s, 12.0, ck, progress=False, log=said.append)
     assert any("resuming" in m for m in said), said
     assert resumed["sound"] and resumed["level"] >= first["level"]
-    assert resumed["level"] < _planted_violation_levels(policy, resumed["delta"]).min()
+    assert resumed["level"] < _planted_violation_levels(policy, resumed["delta"], resumed["decay_rate"]).min()
 
 
 def test_the_parts_beyond_a_box_cover_what_lies_outside_it_and_nothing_inside():
@@ -440,6 +444,14 @@ def test_closed_loop_bounds_hold_on_sampled_states(name):
     assert np.all(vd <= decided["Vd_hi"].numpy()[None] + tol(vd))
     assert np.array_equal(decided["Vd_hi"].numpy() <= -1e-3, out["Vd_hi"].numpy() <= -1e-3)
     assert 0 < int((out["Vd_hi"].numpy() <= -1e-3).sum()) < B  # both kinds of boxes are met
+    # With a decay rate lambda, Vd_hi bounds V_dot + lambda V from one form: it holds on the
+    # samples, and it is tighter than V_dot's bound plus lambda times V's on most boxes.
+    lam = 0.7
+    rated = bounds.evaluate(zc, zr, True, float(np.median(v)), None, chunk=100, rate=lam)
+    assert np.all(vd + lam * v <= rated["Vd_hi"].numpy()[None] + tol(vd + lam * v))
+    apart = out["Vd_hi"].numpy() + lam * out["V_hi"].numpy()
+    assert np.isfinite(rated["Vd_hi"].numpy()).all()
+    assert np.mean(rated["Vd_hi"].numpy() < apart - 1e-9 * np.abs(apart)) > 0.5
 
 
 def test_fused_second_order_operations_are_as_tight_as_their_compositions():
@@ -898,3 +910,54 @@ def test_the_split_score_shares_the_relaxation_error_by_squared_width():
         ClosedLoopBounds(quadratic, policy, spec, torch.eye(6, dtype=F64), split_error_share="yes")
     with pytest.raises(InputError, match="split_error_share"):
         VerificationSettings(split_error_share="yes").validate()
+
+
+def test_the_level_wise_time_with_a_decay_rate_is_the_time_of_its_differential_bound():
+    """reach_time with rate lambda: where V_dot = w_k - lambda V on each level bin (the
+    bound taken with equality), V falls from c to rho in exactly the time it returns;
+    simple_reach_time does the same for V_dot = -lambda V - delta. Checked against the
+    quadrature of dt = dV / -V_dot over a fine grid of levels."""
+    from certification.verification.search import reach_time, simple_reach_time
+
+    edges = np.geomspace(1e-3, 1.0, 9)
+    worst = -np.linspace(1e-4, 3e-3, 8)
+    lam, rho, c = 0.8, 2e-3, 0.7
+    v = np.geomspace(rho, c, 2_000_001)
+    k = np.minimum(np.searchsorted(edges, v, side="right") - 1, len(worst) - 1)
+
+    def time(vdot):
+        return float(np.sum(np.diff(v) * 0.5 * (1 / -vdot[1:] + 1 / -vdot[:-1])))
+
+    assert reach_time(rho, c, edges, worst, lam) == pytest.approx(time(worst[k] - lam * v), rel=1e-4)
+    assert reach_time(rho, c, edges, worst, 0.0) == pytest.approx(time(worst[k]), rel=1e-4)
+    assert simple_reach_time(rho, c, 1e-3, lam) == pytest.approx(time(-lam * v - 1e-3), rel=1e-6)
+    assert simple_reach_time(rho, c, 1e-3, 0.0) == pytest.approx((c - rho) / 1e-3)
+
+
+def test_a_proved_decay_rate_bounds_the_time_drake_landings_take_into_the_inner_level():
+    """The PD loop verified with verification.rate_fraction 0.5: the proof V_dot <=
+    -lambda V - delta survives an independent sample, its time bound into {V <= rho} is
+    several times shorter than the bound from delta alone (the same set), and Drake
+    landings from the proved set's boundary reach {V <= rho} within it."""
+    from certification.monte_carlo import funnel_landings
+
+    pol = _pd_policy()
+    spec = pol.spec
+    recs = {}
+    for rate in (0.0, 0.5):
+        s = VerificationSettings(candidates=("quadratic_lyapunov",), budget_minutes=0.1, boxes_per_minute=60000,
+                                 jacobian_boxes=0, check_samples=20000, sample_states=1000, processes=1,
+                                 rate_fraction=rate)
+        recs[rate] = verify_lander(pol, None, s, LandingTolerances(), spec.domain_lower, spec.domain_upper,
+                                   progress=False, log=lambda m: None)["quadratic_lyapunov"]
+    plain, rated = recs[0.0], recs[0.5]
+    assert plain["sound"] and rated["sound"] and rated["level"] > 1.2 * rated["inner_level"]
+    assert rated["decay_rate"] == pytest.approx(-0.5 * rated["growth_rate"]) and plain["decay_rate"] == 0.0
+    check = rated["sampled_check"]
+    assert check["inside"] > 1000 and check["decay_violations"] == 0 and check["violations"] == 0
+    bound = rated["landing_time_bound"]
+    assert bound == rated["reach_time_bound"] and 3 * bound < plain["landing_time_bound"]
+    drake = funnel_landings(pol, np.asarray(rated["P"]), rated["level"], LandingTolerances(), 12, 1.5 * bound,
+                            seed=3, inner_level=rated["inner_level"])
+    assert drake["reached_inner"] == 12 and drake["slowest_time_to_inner"] <= bound
+    assert drake["slowest_time_to_inner"] > 0.2 * bound  # the bound is not vacuous either

@@ -4,13 +4,14 @@ For a Lyapunov candidate V (positive definite, V(0) = 0), the policy pi and the 
 f, over a domain box D, the verifier proves
 
   (a) V > c on the boundary of D, so {x in D : V(x) <= c} is closed and inside D;
-  (b) V_dot(x) = grad V(x) . f(x, clip(pi(x))) <= -delta < 0 for every x in D with
-      rho <= V(x) <= c;
+  (b) V_dot(x) = grad V(x) . f(x, clip(pi(x))) <= -lambda V(x) - delta < 0 for every x
+      in D with rho <= V(x) <= c (lambda >= 0 a decay rate, delta > 0 a margin);
   (c) {x in D : V(x) <= rho} lies inside the landing tolerances.
 
-Then every trajectory that starts in {V <= c} stays in it, reaches {V <= rho} within
-(c - rho) / delta seconds (and within the sharper ``reach_time_bound``, which integrates
-the proved bound on V_dot level by level), and never leaves it again. Nothing here is a
+Then every trajectory that starts in {V <= c} ∩ D_c stays in it, reaches {V <= rho} within
+ln((lambda c + delta) / (lambda rho + delta)) / lambda seconds ((c - rho) / delta when
+lambda = 0; and within the sharper ``reach_time_bound``, which integrates the proved
+bound on V_dot + lambda V level by level), and never leaves it again. Nothing here is a
 sample: every number called proved comes from the sound bounds of
 :mod:`certification.verification.enclosures` over boxes that cover the set. Samples are used only
 to refute: a state where V_dot > -delta caps the level c at once.

@@ -779,6 +779,31 @@ class QuadraticForm:
             known = (torch.minimum(lo, hi) - pad, torch.maximum(lo, hi) + pad)
         return QuadraticForm(self.c * a, self.g * a, self.H * a, (self.r + ELEMENTWISE_MARGIN * mag) * abs(a), known)
 
+    def plus_scaled(self, other: "QuadraticForm", a: float) -> "QuadraticForm":
+        """self + a * other, both over the same leading symbols: the one with fewer symbols
+        (V's box coordinates, say, beside V_dot's, which adds the policy's fresh symbols
+        after them) is padded with zeros. Rounding: each sum of two terms is within
+        ELEMENTWISE_MARGIN of their magnitudes, added to the radius."""
+        b = other.scale(a)
+        d = max(self.g.shape[1], b.g.shape[1])
+
+        def padded(q):
+            k = d - q.g.shape[1]
+            if k == 0:
+                return q.g, q.H
+            return (torch.nn.functional.pad(q.g, (0, k)), torch.nn.functional.pad(q.H, (0, k, 0, k)))
+
+        (g1, H1), (g2, H2) = padded(self), padded(b)
+        mag = (self.c.abs() + self.g.abs().sum(-1) + self.H.abs().sum((1, 2)) + b.c.abs() + b.g.abs().sum(-1)
+               + b.H.abs().sum((1, 2)) + self.r + b.r)
+        known = None
+        if self.known is not None and b.known is not None:
+            lo, hi = self.known[0] + b.known[0], self.known[1] + b.known[1]
+            pad = ELEMENTWISE_MARGIN * (lo.abs() + hi.abs() + self.known[0].abs() + self.known[1].abs()
+                                        + b.known[0].abs() + b.known[1].abs())
+            known = (lo - pad, hi + pad)
+        return QuadraticForm(self.c + b.c, g1 + g2, H1 + H2, self.r + b.r + ELEMENTWISE_MARGIN * mag, known)
+
     def interval_bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
         """(lo, hi): each g_j s_j + H_jj s_j^2 by its exact range, cross terms by +-|H_jk|."""
         g, H = self.g, self.H

@@ -189,7 +189,8 @@ class ClosedLoopBounds:
         return h.matmul(W, b).clip(self.u_lo, self.u_hi).with_fresh_symbols()
 
     def evaluate(self, zc: torch.Tensor, zr: torch.Tensor, with_vdot=True, rho: float = 0.0,
-                 delta: Optional[float] = 0.0, in_state_coordinates: bool = False, chunk: Optional[int] = None) -> dict:
+                 delta: Optional[float] = 0.0, in_state_coordinates: bool = False, chunk: Optional[int] = None,
+                 rate: float = 0.0) -> dict:
         """Bounds for boxes zc +- zr [B, d]: x_lo, x_hi [B, n_x]; V_lo, V_hi [B]; and with
         ``with_vdot`` Vd_hi [B] and a per-dimension split score [B, d]. ``with_vdot``
         "V_lo" or "V_hi" asks for V alone with only that bound dual-tightened (the other
@@ -202,7 +203,10 @@ class ClosedLoopBounds:
         stopping once -delta is met or out of reach), V's upper bound where it might fall
         below rho, and V's lower bound of the boxes left open; ``delta`` None tightens
         V_dot's and V's bounds in full on every box (to measure them). With
-        ``in_state_coordinates`` the boxes are in x itself (T = I)."""
+        ``in_state_coordinates`` the boxes are in x itself (T = I). With ``rate`` lambda > 0,
+        Vd_hi bounds V_dot + lambda V, from one form over the box's symbols (the decay rate
+        a search asks for: VerificationSettings.rate_fraction), tighter than V_dot's bound
+        plus lambda times V's, and the split score is that form's."""
         T = torch.eye(self.T.shape[0], dtype=DTYPE) if in_state_coordinates else self.T
         step = int(chunk) if chunk else max(len(zc), 1)
         parts = [self._forms(zc[i:i + step], zr[i:i + step], T, with_vdot) for i in range(0, max(len(zc), 1), step)]
@@ -219,6 +223,8 @@ class ClosedLoopBounds:
                 out["V_lo"], out["V_hi"] = v_lo, V.tightened_upper(v_hi)
             return out
         Vd = QuadraticForm.cat([p[2] for p in parts])
+        if rate:
+            Vd = Vd.plus_scaled(V, float(rate))
         _, vd_hi = Vd.interval_bounds()
         every = delta is None  # no decision to take: V_dot's and V's bounds tightened in full, on every box
         vd_hi, v_hi = tighten_many([(Vd, vd_hi, None if every else vd_hi > -delta, None if every else -delta, "upper"),
@@ -297,7 +303,7 @@ the work a box budget (search.BudgetClock) counts."""
 
 
 def _evaluate_np(bounds: ClosedLoopBounds, zc: np.ndarray, zr: np.ndarray, with_vdot: bool, chunk: int,
-                 rho: float = 0.0, delta: float = 0.0, in_state_coordinates: bool = False) -> dict:
+                 rho: float = 0.0, delta: float = 0.0, in_state_coordinates: bool = False, rate: float = 0.0) -> dict:
     """``bounds.evaluate`` over numpy boxes, ``chunk`` boxes per call. With a pool
     (ClosedLoopBounds.start_pool) and more than one chunk, the boxes are cut into
     contiguous parts, one per process: this one bounds the first while the workers bound
@@ -306,21 +312,22 @@ def _evaluate_np(bounds: ClosedLoopBounds, zc: np.ndarray, zr: np.ndarray, with_
     BOXES_BOUNDED[0] += len(zc)
     pool = bounds._workers() if len(zc) > chunk else None
     if pool is None:
-        return _evaluate_here(bounds, zc, zr, with_vdot, chunk, rho, delta, in_state_coordinates)
+        return _evaluate_here(bounds, zc, zr, with_vdot, chunk, rho, delta, in_state_coordinates, rate)
     count = min(pool.parts, -(-len(zc) // chunk))  # no part smaller than a chunk's worth
     cuts = np.linspace(0, len(zc), count + 1).astype(int)
-    futures = [pool.submit(zc[a:b], zr[a:b], with_vdot, chunk, rho, delta, in_state_coordinates)
+    futures = [pool.submit(zc[a:b], zr[a:b], with_vdot, chunk, rho, delta, in_state_coordinates, rate)
                for a, b in zip(cuts[1:-1], cuts[2:])]
-    parts = [_evaluate_here(bounds, zc[:cuts[1]], zr[:cuts[1]], with_vdot, chunk, rho, delta, in_state_coordinates)]
+    parts = [_evaluate_here(bounds, zc[:cuts[1]], zr[:cuts[1]], with_vdot, chunk, rho, delta, in_state_coordinates,
+                            rate)]
     parts += [f.result() for f in futures]
     bounds.boxes_bounded += len(zc) - cuts[1]
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
-def _evaluate_here(bounds, zc, zr, with_vdot, chunk, rho, delta, in_state_coordinates) -> dict:
+def _evaluate_here(bounds, zc, zr, with_vdot, chunk, rho, delta, in_state_coordinates, rate=0.0) -> dict:
     with torch.no_grad():
         out = bounds.evaluate(torch.as_tensor(zc), torch.as_tensor(zr), with_vdot, rho, delta, in_state_coordinates,
-                              chunk=chunk)
+                              chunk=chunk, rate=rate)
     return {k: v.numpy() for k, v in out.items()}
 
 
@@ -383,11 +390,12 @@ def _worker_start(payload: bytes, parent: int) -> None:
     _WORKER_BOUNDS["local"] = pickle.loads(payload)
 
 
-def _worker_evaluate(zc, zr, with_vdot, chunk, rho, delta, in_state_coordinates) -> dict:
-    return _evaluate_here(_WORKER_BOUNDS["local"], zc, zr, with_vdot, chunk, rho, delta, in_state_coordinates)
+def _worker_evaluate(zc, zr, with_vdot, chunk, rho, delta, in_state_coordinates, rate) -> dict:
+    return _evaluate_here(_WORKER_BOUNDS["local"], zc, zr, with_vdot, chunk, rho, delta, in_state_coordinates, rate)
 
 
-def _dask_evaluate(payload: bytes, key: str, zc, zr, with_vdot, chunk, rho, delta, in_state_coordinates) -> dict:
+def _dask_evaluate(payload: bytes, key: str, zc, zr, with_vdot, chunk, rho, delta, in_state_coordinates,
+                   rate) -> dict:
     """Dask task: one part of a call, on one worker thread, with the bounds of ``key``
     (unpickled at the worker's first task for them; earlier candidates' are dropped)."""
     import pickle
@@ -397,6 +405,6 @@ def _dask_evaluate(payload: bytes, key: str, zc, zr, with_vdot, chunk, rho, delt
         retain_freed_memory()
         _WORKER_BOUNDS[key] = pickle.loads(payload)
     torch.set_num_threads(1)
-    return _evaluate_here(_WORKER_BOUNDS[key], zc, zr, with_vdot, chunk, rho, delta, in_state_coordinates)
+    return _evaluate_here(_WORKER_BOUNDS[key], zc, zr, with_vdot, chunk, rho, delta, in_state_coordinates, rate)
 
 

@@ -260,7 +260,8 @@ def _verify_lander(policy, nnlf, settings, tolerances, domain_lower, domain_uppe
             rec.update(describe_verified_set(bounds, proved_in, rec["level"], settings, per * size_share))
             t = time.perf_counter()
             rec["sampled_check"] = sampled_check(bounds, proved_in, rec["level"], rec["inner_level"],
-                                                 settings.check_samples, settings.seed + 1)
+                                                 settings.check_samples, settings.seed + 1, delta=rec["delta"],
+                                                 rate=rec.get("decay_rate", 0.0))
             rec["sampled_check"].update({"seconds": time.perf_counter() - t, "seconds_expected": expected,
                                          "seconds_reserved": reserve})
         else:
@@ -275,7 +276,7 @@ def _verify_lander(policy, nnlf, settings, tolerances, domain_lower, domain_uppe
             rec["M"] = candidate.M.numpy().tolist()
         if jacobian is not None:
             rec["jacobian"] = jacobian
-            rec["landing_time_bound"] = landing_time_bound(rec, jacobian)
+        rec["landing_time_bound"] = landing_time_bound(rec, jacobian)
         rec["budget_seconds"] = per
         rec["budget_kind"] = f"boxes ({settings.boxes_per_minute} per budget minute)" if by_boxes else "wall time"
         rec["wall_seconds"] = time.perf_counter() - wall
@@ -287,25 +288,37 @@ def _verify_lander(policy, nnlf, settings, tolerances, domain_lower, domain_uppe
 
 
 
-def landing_time_bound(rec: dict, jacobian: dict) -> Optional[float]:
+def landing_time_bound(rec: dict, jacobian: Optional[dict] = None) -> Optional[float]:
     """Seconds from the branch and bound's proved set {V <= c} ∩ D_c into the landing
-    tolerances' box, when both proofs hold for the same P: within the Jacobian funnel's
-    level c_J its own bound, and from c down to c_J (when c > c_J >= rho) the branch and
-    bound's level-wise bound on V_dot, then the Jacobian's. None when either is missing."""
+    tolerances' box: the least of
+
+    - its own ``reach_time_bound`` into {V <= rho}, which (c) puts inside the tolerances'
+      box (the level-wise bound on V_dot + lambda V, lambda the decay rate it proved);
+    - when the Jacobian funnel holds for the same P: within its level c_J its own bound,
+      and from c down to c_J (when c > c_J >= rho) the branch and bound's level-wise
+      bound, then the Jacobian's.
+
+    None when the set is not proved."""
     from certification.verification.jacobian import time_to_tolerances
 
-    if not (rec.get("sound") and jacobian.get("sound")) or rec.get("P") is None:
+    if not rec.get("sound"):
         return None
-    if not np.array_equal(np.asarray(rec["P"]), np.asarray(jacobian["P"])):
-        return None  # the funnel quadratic's last attempt may differ from the P the Jacobian proved
-    c, c_j = rec["level"], jacobian["level"]
-    if c <= c_j:
-        return time_to_tolerances(jacobian, c)
-    bins = rec.get("time_bins")
-    tail = jacobian.get("time_to_tolerances")
-    if bins is None or tail is None or c_j < rec["inner_level"]:
-        return None
-    return reach_time(c_j, c, np.asarray(bins["edges"]), np.asarray(bins["worst_vdot"])) + tail
+    own = rec.get("reach_time_bound")
+    options = [float(own)] if own is not None and math.isfinite(own) else []
+    if (jacobian is not None and jacobian.get("sound") and rec.get("P") is not None
+            and np.array_equal(np.asarray(rec["P"]), np.asarray(jacobian["P"]))):
+        # (the funnel quadratic's last attempt may differ from the P the Jacobian proved)
+        c, c_j = rec["level"], jacobian["level"]
+        bins = rec.get("time_bins")
+        tail = jacobian.get("time_to_tolerances")
+        if c <= c_j:
+            t = time_to_tolerances(jacobian, c)
+            if t is not None:
+                options.append(float(t))
+        elif bins is not None and tail is not None and c_j >= rec["inner_level"]:
+            options.append(reach_time(c_j, c, np.asarray(bins["edges"]), np.asarray(bins["worst_vdot"]),
+                                      rec.get("decay_rate", 0.0)) + tail)
+    return min(options) if options else None
 
 
 def _fmt(x) -> str:
@@ -368,12 +381,14 @@ factor 1.85), so to 0.02 %; a state drawn beyond it has V > level and is left ou
 
 
 def sampled_check(bounds: ClosedLoopBounds, problem: CandidateProblem, level: float, rho: float, count: int,
-                  seed: int = 11, per_ray: int = CHECK_PER_RAY, chunk: int = 4096) -> dict:
+                  seed: int = 11, per_ray: int = CHECK_PER_RAY, chunk: int = 4096, delta: float = 0.0,
+                  rate: float = 0.0) -> dict:
     """An independent sampled cross-check of a proved set {rho <= V <= level}: directions
     uniform on the sphere of the branching coordinates, and along each, ``per_ray``
     independent radii R U^(1/n) with R where the ray first leaves {V <= level} (or D);
-    ``count`` states in all. Returns how many fell in the set and how many of those have
-    V_dot >= 0, which a proof admits none of. ``chunk`` rays are scanned at a time: for
+    ``count`` states in all. Returns how many fell in the set, how many of those have
+    V_dot >= 0, and how many break the proved decay V_dot <= -rate V - delta
+    (``decay_violations``): a proof admits none of either. ``chunk`` rays are scanned at a time: for
     the NNLF a chunk of 65,536 rays made [2 M, 300] float64 layers that spent the time on
     memory traffic (69 s for 10^6 states against 3.8 s for 10^5)."""
     spec = problem.spec
@@ -381,7 +396,7 @@ def sampled_check(bounds: ClosedLoopBounds, problem: CandidateProblem, level: fl
     rng = np.random.default_rng(seed)
     T = bounds.T.numpy()
     D_lo, D_hi = problem.domain_lower, problem.domain_upper
-    inside = violations = 0
+    inside = violations = decay_violations = 0
     worst = -math.inf
     rays = max(1, count // per_ray)
     for start in range(0, rays, chunk):
@@ -408,10 +423,11 @@ def sampled_check(bounds: ClosedLoopBounds, problem: CandidateProblem, level: fl
         keep = (v >= rho) & (v <= level) & np.all((x >= D_lo) & (x <= D_hi), 1)
         inside += int(keep.sum())
         violations += int((keep & (vd >= 0)).sum())
+        decay_violations += int((keep & (vd + rate * v > -delta)).sum())
         if keep.any():
             worst = max(worst, float(vd[keep].max()))
     return {"samples": int(rays * per_ray), "directions": int(rays), "inside": inside, "violations": violations,
-            "worst_vdot": worst}
+            "decay_violations": decay_violations, "worst_vdot": worst}
 
 
 def check_seconds(bounds: ClosedLoopBounds, problem: CandidateProblem, count: int,

@@ -221,8 +221,9 @@ def funnel_target(G: tuple, verification: Optional[dict], containing: bool = Tru
 
     - its Jacobian funnel (``rec["jacobian"]``: invariant, into G within
       ``time_to_tolerances``);
-    - the branch and bound's proved set, when ``rec["landing_time_bound"]`` is a number
-      (the set and the Jacobian funnel proved for the same P). By (a), V > c on the
+    - the branch and bound's proved set, with ``rec["landing_time_bound"]`` (its own
+      bound into {V <= rho}, inside G by (c), or through the Jacobian funnel proved for
+      the same P: lander.landing_time_bound). By (a), V > c on the
       boundary of D_c, and the ellipsoid {V <= c} is convex and holds the target, so it
       lies whole inside D_c: (b) then makes it invariant, and its states enter G within
       that bound.

@@ -296,17 +296,28 @@ def _rebin(edges: np.ndarray, worst: np.ndarray, new_edges: np.ndarray) -> np.nd
     return out
 
 
-def reach_time(rho: float, c: float, edges: np.ndarray, worst: np.ndarray) -> float:
-    """Seconds to go from level c to rho when V_dot <= worst[k] < 0 on each level bin."""
+def reach_time(rho: float, c: float, edges: np.ndarray, worst: np.ndarray, rate: float = 0.0) -> float:
+    """Seconds to go from level c to rho when V_dot + rate V <= worst[k] < 0 on each level
+    bin [a, b] (rate [1/s] >= 0): V then falls through the bin within
+    ln((rate b - w) / (rate a - w)) / rate, (b - a) / -w at rate 0."""
     total = 0.0
     for k in range(len(worst)):
         a, b = max(edges[k], rho), min(edges[k + 1], c)
         if b <= a:
             continue
-        if not worst[k] < 0:
+        w = worst[k]
+        if not w < 0:
             return math.inf
-        total += (b - a) / -worst[k]
+        total += (b - a) / -w if rate <= 0 else math.log1p(rate * (b - a) / (rate * a - w)) / rate
     return total
+
+
+def simple_reach_time(rho: float, c: float, delta: float, rate: float = 0.0) -> float:
+    """Seconds from level c to rho when V_dot <= -rate V - delta everywhere between them:
+    ln((rate c + delta) / (rate rho + delta)) / rate, (c - rho) / delta at rate 0."""
+    if rate <= 0:
+        return (c - rho) / delta
+    return math.log1p(rate * (c - rho) / (rate * rho + delta)) / rate
 
 
 def _branching_map(graph: CandidateGraph, policy: PolicyNetwork, spec: LanderSpec) -> tuple[torch.Tensor, float]:
@@ -348,7 +359,7 @@ def _key(problem: CandidateProblem, settings: VerificationSettings) -> str:
     h.update(repr((problem.name, problem.spec.name, dataclasses.asdict(problem.tolerances), settings.delta_fraction,
                    settings.inner_search_share, settings.batch_boxes, settings.seed,
                    settings.inner_level_fraction, settings.quadratic_inner_level_fraction,
-                   settings.boxes_per_minute)).encode())
+                   settings.boxes_per_minute) + ((settings.rate_fraction,) if settings.rate_fraction else ())).encode())
     return h.hexdigest()[:20]
 
 
@@ -415,10 +426,12 @@ def _verify_candidate(problem, settings, budget_seconds, checkpoint, progress, l
             share = settings.inner_level_fraction if graph.kind == "nnlf" else settings.quadratic_inner_level_fraction
             rho = share * inner["lower"] * (1 - 1e-9)
             state = {"rho": rho, "inner": inner, "prior": None, "delta": settings.delta_fraction * max(-gamma, 0.0) * max(rho, 0.0),
+                     "rate": settings.rate_fraction * max(-gamma, 0.0),
                      "round": 0, "best": None, "search": None, "scale": None, "target": None, "boxes": 0,
                      "seconds": CLOCK.now() - start}
-        rho, delta = state["rho"], state["delta"]
-        record.update({"inner_level": float(rho), "delta": float(delta), "inner_search": state["inner"]})
+        rho, delta, rate = state["rho"], state["delta"], state.get("rate", 0.0)
+        record.update({"inner_level": float(rho), "delta": float(delta), "decay_rate": float(rate),
+                       "inner_search": state["inner"]})
         if not (rho > 0 and delta > 0):
             why = ("the candidate grows near the target (local growth rate >= 0), so no margin delta > 0 exists there"
                    if gamma >= 0 else "no positive inner level inside the landing tolerances")
@@ -458,7 +471,7 @@ def _verify_candidate(problem, settings, budget_seconds, checkpoint, progress, l
                                  np.zeros((0, len(z_half))), min(target, c_sample), None, 0,
                                  0 if prior is None else prior["verified"], 0.0, bins,
                                  -np.inf if prior is None else prior["vd_max_verified"])
-                ev = _evaluate_np(bounds, zc, zr, True, settings.bound_chunk, rho, delta)
+                ev = _evaluate_np(bounds, zc, zr, True, settings.bound_chunk, rho, delta, rate=rate)
                 search.floor = _floors(ev["V_lo"], _in_prior(ev, prior), prior)
                 search.dims = _split_dims(ev["score"], zr)
                 search.boxes = len(zc)
@@ -467,7 +480,7 @@ def _verify_candidate(problem, settings, budget_seconds, checkpoint, progress, l
             search = state["search"]
             edges = _time_bins(rho, state["target"])
             _branch_and_bound(bounds, search, sub, settings, rho, delta, edges, left() - reserve, checkpoint, key,
-                              state, progress)
+                              state, progress, rate)
             c_cert = min(search.level_cap, float(search.floor.min()) if len(search.floor) else search.level_cap)
             done = bool(len(search.floor) == 0 or search.floor.min() >= search.level_cap)
             # (a) for the level reached: V > c on every face of this round's box.
@@ -480,8 +493,8 @@ def _verify_candidate(problem, settings, budget_seconds, checkpoint, progress, l
                     "level": float(c), "scale": float(state["scale"]), "domain_lower": sub.domain_lower.tolist(),
                     "domain_upper": sub.domain_upper.tolist(), "boundary_level": float(boundary["lower"]),
                     "verified_boxes": int(search.verified), "counterexample": search.counterexample,
-                    "reach_time_simple": float((c - rho) / delta),
-                    "reach_time_bound": float(reach_time(rho, c, edges, search.bins)), "round": int(state["round"]),
+                    "reach_time_simple": float(simple_reach_time(rho, c, delta, rate)),
+                    "reach_time_bound": float(reach_time(rho, c, edges, search.bins, rate)), "round": int(state["round"]),
                     "converged": done, "time_bins": {"edges": edges.tolist(), "worst_vdot": search.bins.tolist()}}
             if search.counterexample is not None:
                 state["counterexample"] = search.counterexample
@@ -617,9 +630,11 @@ def _least_sampled_on_faces(bounds: ClosedLoopBounds, f_lo: np.ndarray, f_hi: np
 
 def _branch_and_bound(bounds: ClosedLoopBounds, s: _Search, problem: CandidateProblem,
                       settings: VerificationSettings, rho: float, delta: float, edges: np.ndarray,
-                      seconds: float, checkpoint: Optional[Path], key: str, fixed: dict, progress: bool) -> None:
+                      seconds: float, checkpoint: Optional[Path], key: str, fixed: dict, progress: bool,
+                      rate: float = 0.0) -> None:
     """Best-first on V's lower bound until the queue holds nothing below the level cap or
-    the time is up; updates ``s`` in place."""
+    the time is up; updates ``s`` in place. A box is proved when V_dot + rate V <= -delta
+    on it (``rate`` [1/s], 0: V_dot <= -delta); the level bins hold that bound's worst."""
     D_lo, D_hi = problem.domain_lower, problem.domain_upper
     T_lo, T_hi = _tolerance_box(problem)
     # D's image in the branching coordinates lies in this box: a box beyond it misses D,
@@ -639,7 +654,7 @@ def _branch_and_bound(bounds: ClosedLoopBounds, s: _Search, problem: CandidatePr
             keep = np.ones(len(s.floor), bool)
             keep[sel] = False
             cc, cr = _split(s.zc[sel], s.zr[sel], s.dims[sel])
-            ev = _evaluate_np(bounds, cc, cr, True, settings.bound_chunk, rho, delta)
+            ev = _evaluate_np(bounds, cc, cr, True, settings.bound_chunk, rho, delta, rate=rate)
             s.boxes += len(cc)
             outside_d = (np.any(ev["x_hi"] < D_lo, 1) | np.any(ev["x_lo"] > D_hi, 1)
                          | np.any(np.abs(cc) - cr > z_reach, 1))
@@ -670,7 +685,7 @@ def _branch_and_bound(bounds: ClosedLoopBounds, s: _Search, problem: CandidatePr
                 xc = cc[open_] @ bounds.T.numpy().T
                 in_d = np.all((xc >= D_lo) & (xc <= D_hi), 1)
                 v, vd = bounds.true_values(xc)
-                bad = in_d & (v >= rho) & (v <= s.level_cap) & (vd > -delta)
+                bad = in_d & (v >= rho) & (v <= s.level_cap) & (vd + rate * v > -delta)
                 if bad.any():
                     i = int(np.argmin(np.where(bad, v, np.inf)))
                     s.level_cap = float(v[i])

@@ -54,6 +54,14 @@ class VerificationSettings:
     delta_fraction: float = 0.01
     """delta = delta_fraction * |gamma| * rho, gamma < 0 the candidate's local growth
     rate [1/s]: the margin (b) asks for, as a small share of the decay at the inner level."""
+    rate_fraction: float = 0.25
+    """lambda = rate_fraction * |gamma| [1/s]: (b) is proved as V_dot <= -lambda V - delta,
+    a decay rate, so that the time from level c down to rho is at most
+    ln((lambda c + delta) / (lambda rho + delta)) / lambda, where delta alone gives
+    (c - rho) / delta (delta is a small share of the decay, so that bound is long). 0: (b)
+    as V_dot <= -delta. A larger share asks more of every box near the target, where the
+    true rate is about |gamma|, and proves a smaller level in the same boxes:
+    benchmarks/decay_rate.py measures the trade (docs/benchmarks.md)."""
     inner_search_share: float = 0.05
     """Share of a candidate's budget for the bound behind (c) [-]."""
     inner_level_fraction: float = 1.0 / 16.0
@@ -152,6 +160,7 @@ class VerificationSettings:
             ("processes", int(self.processes) == self.processes and self.processes >= 0,
              "must be an integer >= 0 (0: one per torch thread)"),
             ("delta_fraction", 0 < self.delta_fraction < 1, "must be in (0, 1)"),
+            ("rate_fraction", 0 <= self.rate_fraction < 1, "must be in [0, 1) (0: no decay rate asked)"),
             ("inner_search_share", 0 < self.inner_search_share < 1, "must be in (0, 1)"),
             ("inner_level_fraction", 0 < self.inner_level_fraction <= 1, "must be in (0, 1]"),
             ("quadratic_inner_level_fraction", 0 < self.quadratic_inner_level_fraction <= 1, "must be in (0, 1]"),
