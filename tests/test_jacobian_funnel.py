@@ -188,3 +188,22 @@ def test_a_quadratic_that_does_not_decrease_is_refused(law_policy):
     off = prove_jacobian_funnel(_bounds(policy, law.S), law.S, spec.domain_lower, spec.domain_upper, h,
                                 JacobianSettings(max_boxes=0))
     assert not off["sound"] and "off" in off["reason"]
+
+
+def test_a_cover_that_closes_past_the_box_count_ends_the_search_with_its_level(law_policy):
+    """A cover's last batch may take the box count past max_boxes: when that cover closed,
+    the search ends with the level it proved (it once raised a TypeError there, computing
+    the next round's growth from a negative count of boxes left)."""
+    policy, law = law_policy
+    spec = policy.spec
+    h = tolerance_half_widths(spec, LandingTolerances())
+    b = _bounds(policy, law.S)
+    full = prove_jacobian_funnel(b, law.S, spec.domain_lower, spec.domain_upper, h,
+                                 JacobianSettings(max_boxes=3000, decay_fraction=0.1))
+    closed = [r for r in full["rounds"] if r["closed"]]
+    last = closed[-1]  # the last cover that closed: cut the count just below what it used
+    assert len(closed) >= 2 and last["boxes"] > closed[-2]["boxes"] + 2
+    cut = prove_jacobian_funnel(b, law.S, spec.domain_lower, spec.domain_upper, h,
+                                JacobianSettings(max_boxes=last["boxes"] - 1, decay_fraction=0.1))
+    assert cut["boxes"] > last["boxes"] - 1  # the cover's last batch passed the count
+    assert cut["sound"] and cut["level"] == pytest.approx(last["level"]) and cut["rounds"][-1]["closed"]

@@ -590,7 +590,10 @@ def prove_jacobian_funnel(bounds: ClosedLoopBounds, S: np.ndarray, domain_lower:
         if not closed or c_round >= cap or rec.get("wall_guard_fired"):
             break
         used = max(rec["boxes"] - before, 1)
-        growth = min(2.0, ((settings.max_boxes - rec["boxes"]) / used) ** (2.0 / n))
+        left = settings.max_boxes - rec["boxes"]  # a cover's last batch may pass the count
+        if left <= 0:
+            break
+        growth = min(2.0, (left / used) ** (2.0 / n))
         if growth < 1.05:
             break
         c_round = min(growth * c_round, cap)
