@@ -961,3 +961,17 @@ def test_a_proved_decay_rate_bounds_the_time_drake_landings_take_into_the_inner_
                             seed=3, inner_level=rated["inner_level"])
     assert drake["reached_inner"] == 12 and drake["slowest_time_to_inner"] <= bound
     assert drake["slowest_time_to_inner"] > 0.2 * bound  # the bound is not vacuous either
+
+
+def test_a_landing_time_bound_adds_the_way_out_of_a_sublevel_set_that_may_leave_the_box():
+    """A quadratic's {V <= rho} lies in the tolerances' box; another candidate's may not,
+    so its landing-time bound adds the time V_dot <= -lambda V - delta takes from rho to
+    0; an unproved record has none."""
+    from certification.verification.lander import landing_time_bound
+
+    rec = {"sound": True, "reach_time_bound": 2.0, "inner_level": 0.01, "delta": 1e-4, "decay_rate": 0.5,
+           "level": 0.1}
+    assert landing_time_bound({**rec, "P": np.eye(6).tolist()}) == 2.0
+    assert landing_time_bound(rec) == pytest.approx(2.0 + np.log(1 + 0.5 * 0.01 / 1e-4) / 0.5)
+    assert landing_time_bound({**rec, "decay_rate": 0.0}) == pytest.approx(2.0 + 0.01 / 1e-4)
+    assert landing_time_bound({**rec, "sound": False}) is None

@@ -16,6 +16,7 @@ from certification.lyapunov import NeuralLyapunov, PolynomialLyapunov, Quadratic
 from certification.verification.candidates import funnel_quadratic, lyapunov_equation_P, sdp_candidate, sos_quartic
 from certification.verification.graph import CandidateGraph, ClosedLoopBounds
 from certification.verification.search import (CLOCK, CandidateProblem, _branching_map, _scaled, reach_time,
+                                               simple_reach_time,
                                                v_at_most, verify_candidate)
 from certification.verification.settings import VerificationSettings
 from controllers.policy import PolicyNetwork
@@ -292,8 +293,13 @@ def landing_time_bound(rec: dict, jacobian: Optional[dict] = None) -> Optional[f
     """Seconds from the branch and bound's proved set {V <= c} ∩ D_c into the landing
     tolerances' box: the least of
 
-    - its own ``reach_time_bound`` into {V <= rho}, which (c) puts inside the tolerances'
-      box (the level-wise bound on V_dot + lambda V, lambda the decay rate it proved);
+    - its own ``reach_time_bound`` into {V <= rho} (the level-wise bound on
+      V_dot + lambda V, lambda the decay rate it proved). For a quadratic, {V <= rho} is
+      an ellipsoid around the target with V > rho on the faces of the tolerances' box T,
+      so it lies in T. Another candidate's {V <= rho} may have parts outside T; the search
+      proved V_dot <= -lambda V - delta on every box of D_c outside T where V <= c, so a
+      trajectory there leaves them within ln((lambda rho + delta) / delta) / lambda
+      (rho / delta at lambda 0), which is added;
     - when the Jacobian funnel holds for the same P: within its level c_J its own bound,
       and from c down to c_J (when c > c_J >= rho) the branch and bound's level-wise
       bound, then the Jacobian's.
@@ -304,7 +310,11 @@ def landing_time_bound(rec: dict, jacobian: Optional[dict] = None) -> Optional[f
     if not rec.get("sound"):
         return None
     own = rec.get("reach_time_bound")
-    options = [float(own)] if own is not None and math.isfinite(own) else []
+    options = []
+    if own is not None and math.isfinite(own):
+        convex = rec.get("P") is not None  # a quadratic's {V <= rho} lies in T
+        options.append(float(own) if convex else
+                       float(own) + simple_reach_time(0.0, rec["inner_level"], rec["delta"], rec.get("decay_rate", 0.0)))
     if (jacobian is not None and jacobian.get("sound") and rec.get("P") is not None
             and np.array_equal(np.asarray(rec["P"]), np.asarray(jacobian["P"]))):
         # (the funnel quadratic's last attempt may differ from the P the Jacobian proved)
