@@ -2,7 +2,7 @@
 seed, and whether each target holds at every seed.
 
     python benchmarks/seeds.py [--lander point-mass] [--seeds 0 1 2] [--out runs/seeds]
-                               [--reuse 0=runs/quick]
+                               [--reuse 0=runs/quick] [--config FILE --name seeds_NAME]
 
 Seed k shifts every seed of the study by k: the expert campaigns' initial states and
 splits (data), each training stage's draws (imitation, refinement, nnlf, constrained,
@@ -11,7 +11,10 @@ local_decay, polish, and a lander's own overrides of them), and the evaluation d
 certificate's seeds stay: they draw its sampled cross-checks, not the proof. Seed 0 is the
 preset itself. Each seed's run goes to OUT/seed<k> with its config beside it and resumes
 like any run; --reuse takes an existing run folder of that seed instead (it must have been
-made by the preset with no config). Writes benchmarks/results/seeds.json.
+made by the preset with no config, or with ``--config`` alone). ``--config`` (a YAML
+--config of `pinpoint run`) is the base every seed's config is laid over, for a variant
+of the preset (benchmarks/configs/terminal_law_4.yaml, say). Writes
+benchmarks/results/seeds.json (``--name``: another name there).
 """
 
 from __future__ import annotations
@@ -38,8 +41,9 @@ TARGETS = {"point-mass": {"xmc": 0.999, "closed_loop": 0.9999, "landed": 0.99, "
            "rigid-body": {"xmc": 0.999, "closed_loop": 0.9999, "landed": 0.99, "gap_median": 2.0, "gap_p95": 20.0}}
 
 
-def seed_config(k: int) -> dict:
-    """The config that shifts every training and evaluation seed of the quick preset by k."""
+def seed_config(k: int, base: dict | None = None) -> dict:
+    """The config that shifts every training and evaluation seed of the quick preset by k,
+    laid over ``base`` (a config's sections; its own seeds are replaced)."""
     s = preset("quick")
     cfg = {name: {"seed": int(getattr(s, name).seed) + k} for name in TRAINING + EVALUATION}
     by = {}
@@ -49,17 +53,27 @@ def seed_config(k: int) -> dict:
             by[lander] = own
     if by:
         cfg["by_lander"] = by
-    return cfg
+    out = {k2: (dict(v) if isinstance(v, dict) else v) for k2, v in (base or {}).items()}
+    for sec, v in cfg.items():
+        if sec == "by_lander":
+            merged = {lander: dict(x) for lander, x in (out.get("by_lander") or {}).items()}
+            for lander, secs in v.items():
+                for name, val in secs.items():
+                    merged.setdefault(lander, {}).setdefault(name, {}).update(val)
+            out["by_lander"] = merged
+        else:
+            out.setdefault(sec, {}).update(v)
+    return out
 
 
-def run_seed(k: int, lander: str, out: Path) -> Path:
+def run_seed(k: int, lander: str, out: Path, base: dict | None = None) -> Path:
     """OUT/seed<k>, made (or resumed) by `pinpoint run` under seed k's config."""
     folder = out / f"seed{k}"
     folder.mkdir(parents=True, exist_ok=True)
     cmd = [sys.executable, "-m", "pinpoint", "run", "--lander", lander, "--out", str(folder)]
-    if k:
+    if k or base:
         cfg = folder.parent / f"seed{k}.yaml"
-        cfg.write_text(yaml.safe_dump(seed_config(k), sort_keys=True))
+        cfg.write_text(yaml.safe_dump(seed_config(k, base), sort_keys=True))
         cmd += ["--config", str(cfg)]
     print("+", " ".join(cmd), flush=True)
     subprocess.run(cmd, check=True, cwd=ROOT)
@@ -84,6 +98,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="runs/seeds", help="folder of the seeds' run folders (default: runs/seeds)")
     ap.add_argument("--reuse", action="append", default=[], metavar="K=RUN",
                     help="take RUN as seed K's run instead of making one (repeatable)")
+    ap.add_argument("--config", default=None, help="a YAML config every seed's config is laid over")
+    ap.add_argument("--name", default="seeds", help="the result file's name in benchmarks/results/")
     a = ap.parse_args(argv)
     try:
         lander = canonical_lander_name(a.lander)
@@ -92,11 +108,18 @@ def main(argv=None) -> int:
         print(f"error: --reuse takes K=RUN with K an integer seed (got {a.reuse}); or --lander: {a.lander!r} "
               "is not point-mass or rigid-body", file=sys.stderr)
         return 2
+    base = None
+    if a.config is not None:
+        try:
+            base = yaml.safe_load(Path(a.config).read_text()) or {}
+        except (OSError, yaml.YAMLError) as e:
+            print(f"error: --config {a.config}: {e}; give a readable YAML file", file=sys.stderr)
+            return 2
     for k, run in reuse.items():
         if not (run / "report.json").exists():
             print(f"error: --reuse {k}={run}: no report.json there; give a finished run folder", file=sys.stderr)
             return 2
-    runs = {k: reuse[k] if k in reuse else run_seed(k, lander, Path(a.out)) for k in a.seeds}
+    runs = {k: reuse[k] if k in reuse else run_seed(k, lander, Path(a.out), base) for k in a.seeds}
     rows = [row(k, runs[k], lander) for k in a.seeds]
     made = [json.loads((run / "settings.json").read_text()).get("commit", "unknown") for run in runs.values()]
     t = TARGETS[lander]
@@ -110,7 +133,8 @@ def main(argv=None) -> int:
     rows.append(held)
     cols = ["seed", "X_MC P(V̇≤0)", "closed-loop states V̇≤0", "states V̇>0", "states", "landed",
             "fuel gap median %", "fuel gap p95 %", "fuel landings", "NNLF proved level", "NNLF tolerance box ×k"]
-    save("seeds", f"quick preset, {lander}, seeds {' '.join(map(str, a.seeds))}", cols, rows,
+    variant = "quick preset" + (f" with {Path(a.config).name}" if a.config else "")
+    save(a.name, f"{variant}, {lander}, seeds {' '.join(map(str, a.seeds))}", cols, rows,
                 notes=["Shares are fractions (1 = 100 %), sampled estimates: X_MC over the preset's test draws, "
                        "closed-loop states logged along the Monte Carlo's landings (their unit: the landing), "
                        "fuel gaps over the landings with an expert reference. The proved level is a bound.",

@@ -104,6 +104,14 @@ def test_a_seed_shift_moves_every_training_and_evaluation_seed(tmp_path):
             assert getattr(b, name).seed == getattr(a, name).seed + 2, (lander, name)
         assert b.verification.seed == a.verification.seed and b.reach.seed == a.reach.seed
         assert dataclasses.replace(b.local_decay, seed=a.local_decay.seed) == a.local_decay
+    # Laid over a variant's config (--config), the shift keeps the variant's settings.
+    variant = tmp_path / "law.yaml"
+    variant.write_text(yaml.safe_dump(seed_config(1, {"terminal_law": {"box_multiple": 4.0},
+                                                      "by_lander": {"rigid-body": {"nnlf": {"policy_steps": 7}}}})))
+    law = load_settings("quick", str(variant))
+    assert law.terminal_law.box_multiple == 4.0 and law.imitation.seed == base.imitation.seed + 1
+    rb = law.for_lander("rigid-body")
+    assert rb.nnlf.policy_steps == 7 and rb.nnlf.seed == base.for_lander("rigid-body").nnlf.seed + 1
 
 
 def test_background_and_pool_processes_run_one_thread_under_the_cli_environment(root, tmp_path):
