@@ -98,11 +98,16 @@ def main() -> int:
     ap.add_argument("--quartic-solver", choices=["clarabel", "csdp"],
                     help="the SOS quartic's solver (default: the run's own verification.quartic_solver; "
                          "benchmarks/sos_quartic.py times both)")
+    ap.add_argument("--rate-fraction", type=float, default=None,
+                    help="verification.rate_fraction, the decay rate asked as a share of each candidate's local "
+                         "rate (default: the run's own setting)")
     ap.add_argument("--skip-reach", action="store_true",
                     help="no reach certificate (its half of each budget is not spent; the candidates keep theirs)")
     ap.add_argument("--name", default="certified_landing",
                     help="the result file's name in benchmarks/results/ (default: certified_landing)")
     args = ap.parse_args()
+    if args.rate_fraction is not None and not 0 <= args.rate_fraction < 1:
+        raise InputError("argument --rate-fraction must lie in [0, 1)")
     landers = ["point-mass", "rigid-body"] if args.lander == "both" else [args.lander]
     for lander in landers:
         for run in args.runs:
@@ -119,7 +124,8 @@ def main() -> int:
 
 def _save(args, rows: list, notes: list) -> None:
     columns = ["run", "terminal law ×", "fuel gap median [%]", "lander", "budget [min]", "candidate", "sound",
-               "level c", "tolerance box ×k proved inside", "boxes", "Jacobian funnel: tolerance box ×k proved inside",
+               "level c", "decay rate λ [1/s]", "tolerance box ×k proved inside", "boxes",
+               "Jacobian funnel: tolerance box ×k proved inside",
                "Jacobian funnel: time into the tolerances ≤ [s]", "landing-time bound from {V ≤ c} [s]",
                "Drake check: funnel", "Drake check: its landing-time bound [s]",
                "Drake: landed from its boundary", "Drake: slowest landing [s]", "Drake: max V / c",
@@ -234,6 +240,8 @@ def _run_rows(run: Path, lander: str, args, notes: list) -> list:
                                      jacobian_boxes=int(JACOBIAN_BOXES_PER_MINUTE * minutes / 2))
             if args.quartic_solver is not None:
                 vs = dataclasses.replace(vs, quartic_solver=args.quartic_solver)
+            if args.rate_fraction is not None:
+                vs = dataclasses.replace(vs, rate_fraction=args.rate_fraction)
             ver = verify_lander(policy, V, vs, tol, spec.domain_lower, spec.domain_upper, sdp_P,
                                 checkpoint_dir=Path(tmp), progress=False, scheduler=args.scheduler,
                                 terminal_S=None if law is None else law.S)
@@ -249,7 +257,8 @@ def _run_rows(run: Path, lander: str, args, notes: list) -> list:
         for name, v in ver.items():
             c = check if check is not None and check["candidate"] == name else {}
             rows.append([run.name, law_settings.box_multiple if law is not None else 0.0, fuel, lander, minutes,
-                         name, v["sound"], v["level"], v.get("tolerance_box_multiple", 0.0), v.get("boxes", 0),
+                         name, v["sound"], v["level"], v.get("decay_rate"), v.get("tolerance_box_multiple", 0.0),
+                         v.get("boxes", 0),
                          (v.get("jacobian") or {}).get("tolerance_box_multiple"),
                          (v.get("jacobian") or {}).get("time_to_tolerances"), v.get("landing_time_bound"),
                          c.get("funnel"), c.get("landing_time_bound"),
