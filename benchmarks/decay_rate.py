@@ -109,7 +109,7 @@ def main() -> int:
                           f"into rho {slow} s, {rec.get('boxes', 0)} boxes, {wall:.0f} s")
     save(args.name, "The proved decay rate at equal box budgets", [
         "run", "lander", "candidate", "rate share of |γ|", "sound", "decay rate λ [1/s]", "level c", "inner level ρ",
-        "tolerance box ×k proved inside", "boxes", "time bound into {V ≤ ρ} [s]", "Drake: reached {V ≤ ρ}",
+        "tolerance box ×k proved inside", "boxes", "landing-time bound (quadratic: into {V ≤ ρ}) [s]", "Drake: reached {V ≤ ρ}",
         "Drake: slowest into {V ≤ ρ} [s]", "Drake: slowest landing [s]", "bound / Drake slowest into {V ≤ ρ}", "bound / Drake slowest landing",
         "sampled check: decay violations / states", "reason", "wall [s]"], rows,
         notes=[f"Each row: one candidate, {args.minutes:g} budget minutes counted at {rate:,} boxes a minute (the "
