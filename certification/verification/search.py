@@ -296,10 +296,16 @@ def _rebin(edges: np.ndarray, worst: np.ndarray, new_edges: np.ndarray) -> np.nd
     return out
 
 
+TIME_ROUNDING = 1.0 + 1e-12
+"""The factor a time bound is raised by, for its float64 rounding (each operation's
+relative error is 2^-53, far below it, for the 64 bins summed)."""
+
+
 def reach_time(rho: float, c: float, edges: np.ndarray, worst: np.ndarray, rate: float = 0.0) -> float:
     """Seconds to go from level c to rho when V_dot + rate V <= worst[k] < 0 on each level
     bin [a, b] (rate [1/s] >= 0): V then falls through the bin within
-    ln((rate b - w) / (rate a - w)) / rate, (b - a) / -w at rate 0."""
+    ln((rate b - w) / (rate a - w)) / rate, (b - a) / -w at rate 0. The sum is raised by
+    TIME_ROUNDING, which covers its float64 rounding (a few ulps per bin)."""
     total = 0.0
     for k in range(len(worst)):
         a, b = max(edges[k], rho), min(edges[k + 1], c)
@@ -309,15 +315,15 @@ def reach_time(rho: float, c: float, edges: np.ndarray, worst: np.ndarray, rate:
         if not w < 0:
             return math.inf
         total += (b - a) / -w if rate <= 0 else math.log1p(rate * (b - a) / (rate * a - w)) / rate
-    return total
+    return total * TIME_ROUNDING
 
 
 def simple_reach_time(rho: float, c: float, delta: float, rate: float = 0.0) -> float:
     """Seconds from level c to rho when V_dot <= -rate V - delta everywhere between them:
     ln((rate c + delta) / (rate rho + delta)) / rate, (c - rho) / delta at rate 0."""
     if rate <= 0:
-        return (c - rho) / delta
-    return math.log1p(rate * (c - rho) / (rate * rho + delta)) / rate
+        return (c - rho) / delta * TIME_ROUNDING
+    return math.log1p(rate * (c - rho) / (rate * rho + delta)) / rate * TIME_ROUNDING
 
 
 def _branching_map(graph: CandidateGraph, policy: PolicyNetwork, spec: LanderSpec) -> tuple[torch.Tensor, float]:
