@@ -54,7 +54,8 @@ def _value_table(title: str, rows: list) -> list:
 
 
 def _proved_phrase(name: str, v: dict) -> str:
-    """'NAME (c = ..., largest box inside ±(...), X_MC mass ...)' for a sound verification record.
+    """'NAME (c = ..., largest box inside ±(...), its landing-time bound, X_MC mass ...)' for a
+    sound verification record.
 
     The sets proved in a quick budget can hold no sampled X_MC state, so a mass of 0 is
     given as the count it is (0 of N samples), and the box's half-widths (state units: m,
@@ -65,6 +66,8 @@ def _proved_phrase(name: str, v: dict) -> str:
         bits.append("largest box inside ±(" + ", ".join(f"{h:.2g}" for h in hw) + ")")
     if v.get("tolerance_box_multiple"):
         bits.append(f"{v['tolerance_box_multiple']:.3g} × the tolerances' box inside")
+    if v.get("landing_time_bound") is not None:
+        bits.append(f"into the tolerances' box within {v['landing_time_bound']:.3g} s")
     mass, n = v.get("xmc_mass"), v.get("size_samples")
     if mass == 0 and n:
         bits.append(f"X_MC mass 0 of {n:,} samples")

@@ -143,6 +143,7 @@ def test_report_has_every_section(tiny_run):
         for v in rep[lander]["verification"].values():
             if v["sound"]:
                 assert f"c = {v['level']:.3g}" in lines[0]
+                assert f"within {v['landing_time_bound']:.3g} s" in lines[0]  # every sound set has one
                 assert v["xmc_mass"] > 0 or f"X_MC mass 0 of {v['size_samples']:,} samples" in lines[0]
         short = f"{lander}: X_MC's 95 % lower bound" in summary
         no_level = rep[lander]["certificates"]["nnlf_mc_test"]["level"] == "none"
