@@ -25,28 +25,21 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
-import tempfile
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks.record import named_runs, run_cli, save  # noqa: E402
+from benchmarks.record import RunForVerification, named_runs, run_cli, save  # noqa: E402
 from landers.errors import InputError  # noqa: E402
 
 
 def main() -> int:
-    import json
-
     import numpy as np
 
-    from certification.lyapunov import NeuralLyapunov
     from certification.monte_carlo import funnel_landings
-    from certification.verification import CANDIDATES, verify_lander
-    from controllers.policy import PolicyNetwork
-    from controllers.terminal_law import terminal_law
-    from pinpoint.settings import preset, settings_from_record
+    from certification.verification import CANDIDATES
+    from pinpoint.settings import preset
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("runs", nargs="+", metavar="NAME=RUN", help="a run's name and its run folder")
@@ -70,27 +63,19 @@ def main() -> int:
     rows = []
     for lander in landers:
         for name, run in named_runs(args.runs, lander):
-            d = run / lander
-            policy = PolicyNetwork.load(d / "policy.pt")
-            V = NeuralLyapunov.load(d / "nnlf.pt") if (d / "nnlf.pt").exists() else None
-            s = settings_from_record(json.loads((run / "settings.json").read_text())).for_lander(lander)
-            tol = s.monte_carlo.tolerances()
-            law = terminal_law(policy.spec, tol, s.terminal_law) if s.terminal_law is not None else None
+            r = RunForVerification(run, lander)
             for candidate in args.candidates:
                 for fraction in args.fractions:
-                    vs = dataclasses.replace(s.verification, candidates=(candidate,), budget_minutes=args.minutes,
-                                             boxes_per_minute=rate, jacobian_boxes=0, rate_fraction=fraction)
-                    wall = time.perf_counter()
-                    with tempfile.TemporaryDirectory() as tmp:
-                        rec = verify_lander(policy, V, vs, tol, policy.spec.domain_lower, policy.spec.domain_upper,
-                                            None, checkpoint_dir=Path(tmp), progress=False,
-                                            terminal_S=None if law is None else law.S, log=lambda m: None)[candidate]
-                    wall = time.perf_counter() - wall
+                    vs = dataclasses.replace(r.settings.verification, candidates=(candidate,),
+                                             budget_minutes=args.minutes, boxes_per_minute=rate, jacobian_boxes=0,
+                                             rate_fraction=fraction)
+                    rec, wall = r.verify(candidate, vs)
                     bound = rec.get("landing_time_bound")
                     drake = {}
                     if rec["sound"] and rec.get("P") is not None and args.drake and bound is not None:
-                        drake = funnel_landings(policy, np.asarray(rec["P"]), rec["level"], tol, args.drake,
-                                                min(max(1.05 * bound, 10.0), 120.0), seed=s.verification.seed,
+                        drake = funnel_landings(r.policy, np.asarray(rec["P"]), rec["level"], r.tolerances,
+                                                args.drake, min(max(1.05 * bound, 10.0), 120.0),
+                                                seed=r.settings.verification.seed,
                                                 inner_level=rec["inner_level"])
                     slow = drake.get("slowest_time_to_inner")
                     check = rec.get("sampled_check") or {}

@@ -57,6 +57,42 @@ def named_runs(items: list, lander: str) -> list:
     return runs
 
 
+class RunForVerification:
+    """What a verifier benchmark needs of one run folder and lander: the policy, the NNLF
+    (None when the run has none), the lander's settings (settings.json with the preset's
+    per-lander values), the landing tolerances and the terminal law (None without one)."""
+
+    def __init__(self, run: Path, lander: str):
+        from certification.lyapunov import NeuralLyapunov
+        from controllers.policy import PolicyNetwork
+        from controllers.terminal_law import terminal_law
+        from pinpoint.settings import settings_from_record
+
+        d = Path(run) / lander
+        self.policy = PolicyNetwork.load(d / "policy.pt")
+        self.nnlf = NeuralLyapunov.load(d / "nnlf.pt") if (d / "nnlf.pt").exists() else None
+        self.settings = settings_from_record(json.loads((Path(run) / "settings.json").read_text())).for_lander(lander)
+        self.tolerances = self.settings.monte_carlo.tolerances()
+        law = self.settings.terminal_law
+        self.law = terminal_law(self.policy.spec, self.tolerances, law) if law is not None else None
+
+    def verify(self, candidate: str, verification) -> tuple[dict, float]:
+        """(the candidate's verification record, wall seconds) under the settings
+        ``verification``, over the lander's whole domain, from no checkpoint."""
+        import tempfile
+        import time
+
+        from certification.verification import verify_lander
+
+        spec = self.policy.spec
+        wall = time.perf_counter()
+        with tempfile.TemporaryDirectory() as tmp:
+            rec = verify_lander(self.policy, self.nnlf, verification, self.tolerances, spec.domain_lower,
+                                spec.domain_upper, None, checkpoint_dir=Path(tmp), progress=False,
+                                terminal_S=None if self.law is None else self.law.S, log=lambda m: None)[candidate]
+        return rec, time.perf_counter() - wall
+
+
 def run_cli(main) -> None:
     """Run a benchmark's ``main()`` as its script: its return code is the exit status, and
     bad arguments (an InputError) print one line and exit 2."""

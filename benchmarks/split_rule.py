@@ -21,25 +21,18 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
-import tempfile
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks.record import named_runs, run_cli, save  # noqa: E402
+from benchmarks.record import RunForVerification, named_runs, run_cli, save  # noqa: E402
 from landers.errors import InputError  # noqa: E402
 
 
 def main() -> int:
-    import json
-
-    from certification.lyapunov import NeuralLyapunov
-    from certification.verification import CANDIDATES, verify_lander
-    from controllers.policy import PolicyNetwork
-    from controllers.terminal_law import terminal_law
-    from pinpoint.settings import preset, settings_from_record
+    from certification.verification import CANDIDATES
+    from pinpoint.settings import preset
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("runs", nargs="+", metavar="NAME=RUN", help="a run's name and its run folder")
@@ -56,23 +49,14 @@ def main() -> int:
     rows = []
     for lander in landers:
         for name, run in named_runs(args.runs, lander):
-            d = run / lander
-            policy = PolicyNetwork.load(d / "policy.pt")
-            V = NeuralLyapunov.load(d / "nnlf.pt") if (d / "nnlf.pt").exists() else None
-            s = settings_from_record(json.loads((run / "settings.json").read_text())).for_lander(lander)
-            tol = s.monte_carlo.tolerances()
-            law = terminal_law(policy.spec, tol, s.terminal_law) if s.terminal_law is not None else None
+            r = RunForVerification(run, lander)
             for candidate in args.candidates:
                 kind_share = "all" if candidate == "nnlf" else "quadratics"
                 for share in ("none", kind_share):
-                    vs = dataclasses.replace(s.verification, candidates=(candidate,), budget_minutes=args.minutes,
-                                             boxes_per_minute=rate, jacobian_boxes=0, split_error_share=share)
-                    wall = time.perf_counter()
-                    with tempfile.TemporaryDirectory() as tmp:
-                        rec = verify_lander(policy, V, vs, tol, policy.spec.domain_lower, policy.spec.domain_upper,
-                                            None, checkpoint_dir=Path(tmp), progress=False,
-                                            terminal_S=None if law is None else law.S, log=lambda m: None)[candidate]
-                    wall = time.perf_counter() - wall
+                    vs = dataclasses.replace(r.settings.verification, candidates=(candidate,),
+                                             budget_minutes=args.minutes, boxes_per_minute=rate, jacobian_boxes=0,
+                                             split_error_share=share)
+                    rec, wall = r.verify(candidate, vs)
                     rule = "sensitivity alone" if share == "none" else f"sensitivity + error share ({share})"
                     rows.append([name, lander, candidate, rule, bool(rec["sound"]), rec["level"],
                                  rec.get("tolerance_box_multiple", 0.0), rec.get("boxes", 0), rec.get("reason"),
